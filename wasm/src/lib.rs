@@ -1,0 +1,1 @@
+//! WebAssembly bindings for steermap (being built: see issue 3).
