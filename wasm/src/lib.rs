@@ -1,1 +1,295 @@
-//! WebAssembly bindings for steermap (being built: see issue 3).
+//! WebAssembly bindings for the steermap runtime.
+//!
+//! Two surfaces are exported from the same `.wasm` module:
+//!
+//! * a [wasm-bindgen] JS API (this file): `loadArtifact(bytes) -> Artifact`,
+//!   `Artifact.prepare() -> Steerer`, `Steerer.apply(...)`; errors are JS `Error` objects whose
+//!   `code` property is the stable spec §8 code;
+//! * a minimal C ABI ([`abi`]) for hosts that are not JavaScript (wasmtime, wasmer, …).
+//!
+//! Neither holds steering logic of its own: every check and every computation is the core
+//! crate's (`steermap`). The only decisions made here are how JS values are converted to the
+//! core's argument types ([`index_arg`], [`alpha_arg`]); they are chosen so that a value that is
+//! out of range in JS is still rejected by the core with the spec's code instead of being
+//! silently rounded into range.
+//!
+//! [wasm-bindgen]: https://rustwasm.github.io/wasm-bindgen/
+
+use js_sys::{Float32Array, Object, Reflect, Uint32Array};
+use wasm_bindgen::prelude::*;
+
+pub mod abi;
+
+#[wasm_bindgen(typescript_custom_section)]
+const TS_TYPES: &'static str = r#"
+/** Stable error codes of the steermap spec (§8). */
+export type SteermapErrorCode =
+  | "io" | "truncated" | "limit_exceeded" | "invalid_header" | "invalid_offsets"
+  | "missing_manifest" | "invalid_manifest" | "unsupported_format" | "unsupported_version"
+  | "unsupported_feature" | "invalid_value" | "missing_tensor" | "dtype_mismatch"
+  | "shape_mismatch" | "non_finite" | "image_mismatch" | "invalid_alpha"
+  | "step_out_of_range" | "hidden_size_mismatch" | "token_out_of_range" | "non_finite_input";
+
+/** Every error thrown by this module is an `Error` with `name === "SteermapError"` and a spec code. */
+export interface SteermapError extends Error {
+  name: "SteermapError";
+  code: SteermapErrorCode;
+}
+
+/** Options of `Artifact.validate`. */
+export interface ValidateOptions {
+  /** Also run the §4.4 deep validation (images vs. barycentric projection of the plan). */
+  deep?: boolean;
+}
+
+/** Result of `Steerer.apply`. */
+export interface ApplyResult {
+  /** The steered block (a new array; the caller's input is not modified). */
+  hidden: Float32Array;
+  /** Steered token positions, increasing; empty when the gate did not fire. */
+  steered: Uint32Array;
+}
+
+/** The artifact manifest (spec §3), as parsed JSON. Unknown fields are kept. */
+export interface Manifest {
+  format: "steermap";
+  format_version: string;
+  requires: string[];
+  target: {
+    policy_id: string; policy_type: string; hook: string; layer?: number | null;
+    hidden_size: number; num_steps: number; tokens: number[];
+    activation_dtype: "f32" | "f16" | "bf16"; [key: string]: unknown;
+  };
+  feature: {
+    name: string; definition?: string; tau: number; q_low: number; q_high: number;
+    direction: "decrease" | "increase"; [key: string]: unknown;
+  };
+  method: "dimas" | "mean-difference" | "regression";
+  alpha: number;
+  gate: {
+    kind: "linear"; calibration: "none" | "platt"; threshold: number;
+    aggregation: "per-token" | "majority" | "token-mean"; [key: string]: unknown;
+  };
+  map?: { plan: "none" | "dense" | "low-rank" | "sparse"; target_samples: boolean; [key: string]: unknown };
+  provenance: Record<string, unknown>;
+  [key: string]: unknown;
+}
+"#;
+
+/// Converts a core error into a JS `Error` with `name = "SteermapError"` and `code` = spec code.
+fn js_error(err: &steermap::Error) -> JsValue {
+    let e = js_sys::Error::new(&err.to_string());
+    e.set_name("SteermapError");
+    // Reflect.set on a fresh ordinary object cannot fail.
+    let _ = Reflect::set(
+        &e,
+        &JsValue::from_str("code"),
+        &JsValue::from_str(err.code().as_str()),
+    );
+    e.into()
+}
+
+/// A JS number used as an index/count (`step`, `nTokens`). A value that is not a non-negative
+/// integer representable as `usize` becomes `usize::MAX`, which the core then rejects with the
+/// code of the check it fails (`step_out_of_range`; `hidden_size_mismatch` for `nTokens`, whose
+/// product with d overflows or differs from the block length), instead of being truncated or
+/// wrapped into a valid value.
+pub fn index_arg(x: f64) -> usize {
+    // `usize::MAX as f64` rounds up on 64-bit targets, hence the strict `<`.
+    if x.is_finite() && x >= 0.0 && x.fract() == 0.0 && x < usize::MAX as f64 {
+        x as usize
+    } else {
+        usize::MAX
+    }
+}
+
+/// A JS number (f64) used as α. The core takes f32; casting first would round e.g.
+/// `1 + 1e-9` to `1.0` or `-1e-50` to `-0.0` and accept them. Values outside [0, 1] (and NaN)
+/// are therefore mapped to an f32 that is also outside (NaN stays NaN), so the core reports
+/// `invalid_alpha` exactly when the f64 value is invalid.
+pub fn alpha_arg(alpha: f64) -> f32 {
+    if alpha.is_nan() {
+        f32::NAN
+    } else if alpha < 0.0 {
+        -1.0
+    } else if alpha > 1.0 {
+        2.0
+    } else {
+        alpha as f32
+    }
+}
+
+/// Loads and validates (spec §2–§4.3) a steering artifact from the bytes of a
+/// `.steer.safetensors` file. Throws a `SteermapError` on any failure.
+#[wasm_bindgen(js_name = loadArtifact)]
+pub fn load_artifact(bytes: &[u8]) -> Result<Artifact, JsValue> {
+    steermap::Artifact::from_bytes(bytes)
+        .map(|inner| Artifact { inner })
+        .map_err(|e| js_error(&e))
+}
+
+/// A loaded, validated steering artifact.
+#[wasm_bindgen]
+#[derive(Debug)]
+pub struct Artifact {
+    inner: steermap::Artifact,
+}
+
+#[wasm_bindgen]
+impl Artifact {
+    /// The manifest as a plain JS object (`JSON.parse` of the stored manifest).
+    #[wasm_bindgen(unchecked_return_type = "Manifest")]
+    pub fn manifest(&self) -> Result<JsValue, JsValue> {
+        js_sys::JSON::parse(&self.inner.manifest_json())
+    }
+
+    /// The manifest JSON text.
+    #[wasm_bindgen(js_name = manifestJson)]
+    pub fn manifest_json(&self) -> String {
+        self.inner.manifest_json()
+    }
+
+    /// Validation beyond what `loadArtifact` already did. Loading performs all of §2–§4.3, so
+    /// without `{deep: true}` this is a no-op that always succeeds; with it, runs the §4.4 deep
+    /// validation and throws a `SteermapError` (`image_mismatch`) on failure.
+    pub fn validate(
+        &self,
+        #[wasm_bindgen(unchecked_optional_param_type = "ValidateOptions")] options: Option<Object>,
+    ) -> Result<(), JsValue> {
+        let deep = match options {
+            Some(o) => Reflect::get(&o, &JsValue::from_str("deep"))?.is_truthy(),
+            None => false,
+        };
+        if deep {
+            self.inner.validate_deep().map_err(|e| js_error(&e))?;
+        }
+        Ok(())
+    }
+
+    /// Builds the runtime state used to apply the artifact.
+    pub fn prepare(&self) -> Result<Steerer, JsValue> {
+        steermap::Steerer::new(&self.inner)
+            .map(|inner| Steerer { inner })
+            .map_err(|e| js_error(&e))
+    }
+
+    /// The artifact serialised again (canonical bytes, spec §9).
+    #[wasm_bindgen(js_name = toBytes)]
+    pub fn to_bytes(&self) -> Result<Vec<u8>, JsValue> {
+        self.inner.to_bytes().map_err(|e| js_error(&e))
+    }
+}
+
+/// Runtime state for one artifact: applies the steering map to blocks of activations.
+#[wasm_bindgen]
+#[derive(Debug)]
+pub struct Steerer {
+    inner: steermap::Steerer,
+}
+
+fn to_u32(v: &[usize]) -> Vec<u32> {
+    // Token indices are < max_token_index (§7, ≤ 2^32 for any sane configuration).
+    v.iter()
+        .map(|&t| u32::try_from(t).unwrap_or(u32::MAX))
+        .collect()
+}
+
+#[wasm_bindgen]
+impl Steerer {
+    /// d, the hidden size.
+    #[wasm_bindgen(getter, js_name = hiddenSize)]
+    pub fn hidden_size(&self) -> usize {
+        self.inner.hidden_size()
+    }
+
+    /// M, the number of flow-matching steps.
+    #[wasm_bindgen(getter, js_name = numSteps)]
+    pub fn num_steps(&self) -> usize {
+        self.inner.num_steps()
+    }
+
+    /// The selected token positions T (increasing).
+    #[wasm_bindgen(getter)]
+    pub fn tokens(&self) -> Vec<u32> {
+        to_u32(self.inner.tokens())
+    }
+
+    /// The manifest's default α.
+    #[wasm_bindgen(getter, js_name = defaultAlpha)]
+    pub fn default_alpha(&self) -> f32 {
+        self.inner.default_alpha()
+    }
+
+    /// Applies step `step` to a block of `nTokens × hiddenSize` f32 values (row-major).
+    /// `alpha` defaults to `defaultAlpha`. Returns `{hidden, steered}`: `hidden` is a **new**
+    /// Float32Array with the result; the caller's array is never modified. Throws a
+    /// `SteermapError` (§6.1 codes) on invalid input.
+    #[wasm_bindgen(unchecked_return_type = "ApplyResult")]
+    pub fn apply(
+        &mut self,
+        step: f64,
+        hidden: Vec<f32>,
+        #[wasm_bindgen(js_name = nTokens)] n_tokens: f64,
+        alpha: Option<f64>,
+    ) -> Result<JsValue, JsValue> {
+        let mut hidden = hidden;
+        let alpha = alpha.map_or_else(|| self.inner.default_alpha(), alpha_arg);
+        let steered = self
+            .inner
+            .apply(index_arg(step), &mut hidden, index_arg(n_tokens), alpha)
+            .map_err(|e| js_error(&e))?;
+        let steered = Uint32Array::from(&to_u32(steered)[..]);
+        let out = Object::new();
+        Reflect::set(
+            &out,
+            &JsValue::from_str("hidden"),
+            &Float32Array::from(&hidden[..]),
+        )?;
+        Reflect::set(&out, &JsValue::from_str("steered"), &steered)?;
+        Ok(out.into())
+    }
+
+    /// Like `apply`, but writes the result into `hidden` itself (which must be a
+    /// Float32Array) and returns only the steered positions. On error `hidden` is unchanged.
+    #[wasm_bindgen(js_name = applyInPlace)]
+    pub fn apply_in_place(
+        &mut self,
+        step: f64,
+        hidden: &mut [f32],
+        #[wasm_bindgen(js_name = nTokens)] n_tokens: f64,
+        alpha: Option<f64>,
+    ) -> Result<Vec<u32>, JsValue> {
+        let alpha = alpha.map_or_else(|| self.inner.default_alpha(), alpha_arg);
+        let steered = self
+            .inner
+            .apply(index_arg(step), hidden, index_arg(n_tokens), alpha)
+            .map_err(|e| js_error(&e))?;
+        Ok(to_u32(steered))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn index_arg_rejects_non_indices() {
+        assert_eq!(index_arg(3.0), 3);
+        assert_eq!(index_arg(0.0), 0);
+        for bad in [-1.0, 2.5, f64::NAN, f64::INFINITY, -0.5, 1e300] {
+            assert_eq!(index_arg(bad), usize::MAX, "{bad}");
+        }
+    }
+
+    #[test]
+    fn alpha_arg_keeps_out_of_range_out_of_range() {
+        assert_eq!(alpha_arg(0.5), 0.5);
+        assert_eq!(alpha_arg(1.0), 1.0);
+        assert_eq!(alpha_arg(0.0), 0.0);
+        assert!(alpha_arg(f64::NAN).is_nan());
+        assert!(alpha_arg(1.0 + 1e-12) > 1.0);
+        assert!(alpha_arg(-1e-50) < 0.0);
+        assert!(alpha_arg(f64::INFINITY) > 1.0);
+        assert!(alpha_arg(f64::NEG_INFINITY) < 0.0);
+    }
+}

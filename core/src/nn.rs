@@ -1,0 +1,480 @@
+//! Exact nearest-neighbour search over a step's source rows (spec §6.4, §6.7).
+//!
+//! The result is always `argmin_i dist(h, X_i)` with ties to the lowest index, where `dist` is
+//! [`sq_dist`] (differences and sum in f64 over the original coordinates). Pruning only skips
+//! rows that provably cannot win:
+//!
+//! At prepare time the rows are centred on their mean μ and a k-dimensional orthonormal basis
+//! U (k ≤ 32) of their dominant subspace is found by randomised subspace iteration on a row
+//! sample. Every row stores p_i = Uᵀ(x_i − μ) and the norm ρ_i of its residual
+//! (I − UUᵀ)(x_i − μ). Because U is orthonormal,
+//!
+//! ```text
+//! ‖h − x_i‖² = ‖p_h − p_i‖² + ‖r_h − r_i‖² ≥ ‖p_h − p_i‖² + (ρ_h − ρ_i)² =: L_i .
+//! ```
+//!
+//! At apply time L_i is computed for every row in f32 (k + 1 terms instead of d), the row with
+//! the smallest L_i gives an initial best distance D, and rows are then scanned in increasing
+//! index; a row's exact distance is computed only when `L_i ≤ D·(1 + 1e-4) + slack`, where
+//! `slack` bounds the rounding error of L_i (f32 storage and arithmetic, f64 projections and
+//! the cancellation in ρ² = ‖x − μ‖² − ‖p‖²) relative to the scale (‖h − μ‖ + max‖x_i − μ‖)².
+//! The true winner always satisfies the test, so the result equals brute force exactly.
+//! Data whose scale risks f32 overflow or underflow falls back to brute force.
+
+use faer::{Accum, MatMut, MatRef, Par};
+
+/// Rows below which pruning is not worth it.
+const MIN_ROWS: usize = 64;
+/// Hidden sizes below which pruning is not worth it.
+const MIN_DIM: usize = 48;
+/// Subspace dimension (a multiple of [`LANES`]).
+const MAX_K: usize = 32;
+/// SIMD-friendly lane count for the f32 bound loop.
+const LANES: usize = 8;
+/// Rows sampled to learn the subspace.
+const SAMPLE_ROWS: usize = 1024;
+/// Subspace iterations.
+const ITERATIONS: usize = 2;
+/// Rows projected per GEMM block at prepare time.
+const PROJECT_BLOCK: usize = 512;
+
+/// Exact squared Euclidean distance used for every nearest-neighbour decision.
+#[inline]
+pub fn sq_dist(a: &[f32], b: &[f32]) -> f64 {
+    let mut acc = [0.0f64; 8];
+    let ca = a.chunks_exact(8);
+    let cb = b.chunks_exact(8);
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for q in 0..8 {
+            let t = f64::from(x[q]) - f64::from(y[q]);
+            acc[q] += t * t;
+        }
+    }
+    let mut tail = 0.0f64;
+    for (x, y) in ra.iter().zip(rb) {
+        let t = f64::from(*x) - f64::from(*y);
+        tail += t * t;
+    }
+    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
+}
+
+/// Brute-force nearest neighbour (ties to the lowest index); `None` when there are no rows.
+pub fn brute_force(rows: &[f32], d: usize, h: &[f32]) -> Option<usize> {
+    let mut best: Option<(usize, f64)> = None;
+    if d == 0 {
+        return None;
+    }
+    for (i, x) in rows.chunks_exact(d).enumerate() {
+        let dist = sq_dist(h, x);
+        if best.is_none_or(|(_, b)| dist < b) {
+            best = Some((i, dist));
+        }
+    }
+    best.map(|(i, _)| i)
+}
+
+/// Statistics of the last search (for benchmarks and tests).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct SearchStats {
+    /// Exact distances evaluated.
+    pub exact_evaluations: usize,
+    /// Whether the pruned path was used (otherwise brute force).
+    pub pruned: bool,
+}
+
+/// A prepared nearest-neighbour index over the source rows of one step.
+#[derive(Debug, Clone)]
+pub struct NnIndex {
+    n: usize,
+    d: usize,
+    rows: Vec<f32>,
+    pruner: Option<Pruner>,
+    last: SearchStats,
+    force_brute: bool,
+}
+
+#[derive(Debug, Clone)]
+struct Pruner {
+    /// Padded subspace dimension (multiple of LANES; padding columns are zero).
+    kp: usize,
+    mean: Vec<f64>,
+    /// d × kp, row-major: basis[l·kp + j] = U_lj.
+    basis: Vec<f64>,
+    /// n × kp, row-major projections p_i (f32).
+    proj: Vec<f32>,
+    /// n residual norms ρ_i (f32).
+    resid: Vec<f32>,
+    /// max_i ‖x_i − μ‖.
+    r_max: f64,
+    /// Relative slack coefficient (see module docs).
+    slack_coef: f64,
+    // Scratch, sized at prepare time.
+    ph: Vec<f64>,
+    ph32: Vec<f32>,
+    bounds: Vec<f32>,
+}
+
+impl NnIndex {
+    /// Prepares the index; `rows` is n × d row-major with n ≥ 1.
+    pub fn new(rows: Vec<f32>, d: usize) -> NnIndex {
+        let n = if d == 0 { 0 } else { rows.len() / d };
+        let pruner = if n >= MIN_ROWS && d >= MIN_DIM {
+            Pruner::build(&rows, n, d)
+        } else {
+            None
+        };
+        NnIndex {
+            n,
+            d,
+            rows,
+            pruner,
+            last: SearchStats::default(),
+            force_brute: false,
+        }
+    }
+
+    /// Number of rows.
+    pub fn len(&self) -> usize {
+        self.n
+    }
+
+    /// Whether there are no rows.
+    pub fn is_empty(&self) -> bool {
+        self.n == 0
+    }
+
+    /// Disables pruning (for benchmarks and tests: always brute force).
+    pub fn set_force_brute_force(&mut self, on: bool) {
+        self.force_brute = on;
+    }
+
+    /// Whether a pruning structure was built.
+    pub fn has_pruning(&self) -> bool {
+        self.pruner.is_some()
+    }
+
+    /// Statistics of the last [`NnIndex::search`].
+    pub fn last_stats(&self) -> SearchStats {
+        self.last
+    }
+
+    /// The nearest row to `h` (length d), ties to the lowest index. Allocates nothing.
+    pub fn search(&mut self, h: &[f32]) -> Option<usize> {
+        if h.len() != self.d || self.n == 0 {
+            return None;
+        }
+        if !self.force_brute {
+            if let Some(p) = self.pruner.as_mut() {
+                if let Some((i, evals)) = p.search(&self.rows, self.d, h) {
+                    self.last = SearchStats {
+                        exact_evaluations: evals,
+                        pruned: true,
+                    };
+                    return Some(i);
+                }
+            }
+        }
+        self.last = SearchStats {
+            exact_evaluations: self.n,
+            pruned: false,
+        };
+        brute_force(&self.rows, self.d, h)
+    }
+}
+
+/// splitmix64, for a deterministic random start of the subspace iteration.
+fn splitmix(state: &mut u64) -> f64 {
+    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    let mut z = *state;
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^= z >> 31;
+    // uniform in [-1, 1)
+    (z >> 11) as f64 / (1u64 << 52) as f64 - 1.0
+}
+
+/// Orthonormalises the columns of `z` (d × k, column-major) by modified Gram–Schmidt, twice;
+/// returns the number of columns kept (dependent columns are dropped, survivors compacted).
+fn orthonormalise(z: &mut [f64], d: usize, k: usize) -> usize {
+    let mut kept = 0;
+    for j in 0..k {
+        let (done, rest) = z.split_at_mut(j * d);
+        let Some(col) = rest.get_mut(..d) else { break };
+        let original: f64 = col.iter().map(|v| v * v).sum::<f64>().sqrt();
+        for _ in 0..2 {
+            for q in 0..kept {
+                let Some(prev) = done.get(q * d..(q + 1) * d) else { break };
+                let dot: f64 = prev.iter().zip(col.iter()).map(|(a, b)| a * b).sum();
+                col.iter_mut().zip(prev).for_each(|(c, p)| *c -= dot * p);
+            }
+        }
+        let norm: f64 = col.iter().map(|v| v * v).sum::<f64>().sqrt();
+        if !(norm > 1e-10 * original && norm.is_finite()) {
+            continue;
+        }
+        col.iter_mut().for_each(|v| *v /= norm);
+        if kept != j {
+            let src: Vec<f64> = col.to_vec();
+            if let Some(dst) = done.get_mut(kept * d..(kept + 1) * d) {
+                dst.copy_from_slice(&src);
+            }
+        }
+        kept += 1;
+    }
+    kept
+}
+
+impl Pruner {
+    fn build(rows: &[f32], n: usize, d: usize) -> Option<Pruner> {
+        // Mean.
+        let mut mean = vec![0.0f64; d];
+        for x in rows.chunks_exact(d) {
+            mean.iter_mut().zip(x).for_each(|(m, &v)| *m += f64::from(v));
+        }
+        let inv_n = 1.0 / n as f64;
+        mean.iter_mut().for_each(|m| *m *= inv_n);
+        if !mean.iter().all(|m| m.is_finite()) {
+            return None;
+        }
+
+        // Centred row sample, s × d row-major.
+        let s = n.min(SAMPLE_ROWS);
+        let mut sample = vec![0.0f64; s * d];
+        for (t, dst) in sample.chunks_exact_mut(d).enumerate() {
+            let i = (t as u64 * n as u64 / s as u64) as usize;
+            let src = rows.get(i * d..(i + 1) * d)?;
+            dst.iter_mut()
+                .zip(src.iter().zip(&mean))
+                .for_each(|(o, (&x, &m))| *o = f64::from(x) - m);
+        }
+        let k = MAX_K.min(d).min(s);
+        let mut z = vec![0.0f64; d * k]; // column-major d × k
+        let mut state = 0x5EED_0F_57EE_u64 ^ (n as u64) << 32 ^ d as u64;
+        z.iter_mut().for_each(|v| *v = splitmix(&mut state));
+        let mut y = vec![0.0f64; s * k]; // column-major s × k
+        let mut k_eff = orthonormalise(&mut z, d, k);
+        for _ in 0..ITERATIONS {
+            if k_eff == 0 {
+                break;
+            }
+            let a = MatRef::from_row_major_slice(&sample, s, d);
+            faer::linalg::matmul::matmul(
+                MatMut::from_column_major_slice_mut(&mut y[..s * k_eff], s, k_eff),
+                Accum::Replace,
+                a,
+                MatRef::from_column_major_slice(&z[..d * k_eff], d, k_eff),
+                1.0,
+                Par::Seq,
+            );
+            faer::linalg::matmul::matmul(
+                MatMut::from_column_major_slice_mut(&mut z[..d * k_eff], d, k_eff),
+                Accum::Replace,
+                a.transpose(),
+                MatRef::from_column_major_slice(&y[..s * k_eff], s, k_eff),
+                1.0,
+                Par::Seq,
+            );
+            // Normalise columns first so tiny singular values do not look dependent.
+            for col in z.chunks_exact_mut(d).take(k_eff) {
+                let norm: f64 = col.iter().map(|v| v * v).sum::<f64>().sqrt();
+                if norm > 0.0 && norm.is_finite() {
+                    col.iter_mut().for_each(|v| *v /= norm);
+                }
+            }
+            k_eff = orthonormalise(&mut z, d, k_eff);
+        }
+        if k_eff == 0 {
+            return None;
+        }
+        let kp = k_eff.div_ceil(LANES) * LANES;
+        let mut basis = vec![0.0f64; d * kp];
+        for (j, col) in z.chunks_exact(d).take(k_eff).enumerate() {
+            for (l, &v) in col.iter().enumerate() {
+                if let Some(b) = basis.get_mut(l * kp + j) {
+                    *b = v;
+                }
+            }
+        }
+
+        // Project every row: P = (X − μ) U, in f64 blocks.
+        let mut proj = vec![0.0f32; n * kp];
+        let mut resid = vec![0.0f32; n];
+        let mut r_max = 0.0f64;
+        let block = PROJECT_BLOCK.min(n);
+        let mut xc = vec![0.0f64; block * d];
+        let mut pb = vec![0.0f64; block * kp];
+        let u = MatRef::from_row_major_slice(&basis, d, kp);
+        let mut start = 0;
+        while start < n {
+            let b = block.min(n - start);
+            let src = rows.get(start * d..(start + b) * d)?;
+            for (dst, x) in xc.chunks_exact_mut(d).zip(src.chunks_exact(d)) {
+                dst.iter_mut()
+                    .zip(x.iter().zip(&mean))
+                    .for_each(|(o, (&v, &m))| *o = f64::from(v) - m);
+            }
+            faer::linalg::matmul::matmul(
+                MatMut::from_row_major_slice_mut(&mut pb[..b * kp], b, kp),
+                Accum::Replace,
+                MatRef::from_row_major_slice(&xc[..b * d], b, d),
+                u,
+                1.0,
+                Par::Seq,
+            );
+            for r in 0..b {
+                let i = start + r;
+                let (Some(xr), Some(pr)) = (xc.get(r * d..(r + 1) * d), pb.get(r * kp..(r + 1) * kp)) else {
+                    return None;
+                };
+                let c2: f64 = xr.iter().map(|v| v * v).sum();
+                let p2: f64 = pr.iter().map(|v| v * v).sum();
+                r_max = r_max.max(c2.sqrt());
+                if let Some(rho) = resid.get_mut(i) {
+                    *rho = (c2 - p2).max(0.0).sqrt() as f32;
+                }
+                if let Some(dst) = proj.get_mut(i * kp..(i + 1) * kp) {
+                    dst.iter_mut().zip(pr).for_each(|(o, &v)| *o = v as f32);
+                }
+            }
+            start += b;
+        }
+        if !r_max.is_finite() {
+            return None;
+        }
+        // Rounding-error budget of L_i relative to S² (see module docs): f32 storage and
+        // arithmetic (≈ (k + 6)·2⁻²⁴ ≤ 2.3e-6 for k = 32, budgeted 2e-5) plus the f64
+        // cancellation in ρ² (≈ 8·sqrt(4(d + k)·ε₆₄)).
+        let eta = 4.0 * (d + kp + 16) as f64 * f64::EPSILON;
+        let slack_coef = 2e-5 + 8.0 * eta.sqrt();
+        Some(Pruner {
+            kp,
+            mean,
+            basis,
+            proj,
+            resid,
+            r_max,
+            slack_coef,
+            ph: vec![0.0; kp],
+            ph32: vec![0.0; kp],
+            bounds: vec![0.0; n],
+        })
+    }
+
+    /// Pruned search; `None` when the query's scale is unsafe for the f32 bounds (the caller
+    /// then uses brute force). Returns (index, exact evaluations).
+    fn search(&mut self, rows: &[f32], d: usize, h: &[f32]) -> Option<(usize, usize)> {
+        let kp = self.kp;
+        // p_h = Uᵀ(h − μ) and ‖h − μ‖², in f64.
+        self.ph.iter_mut().for_each(|v| *v = 0.0);
+        let mut c2 = 0.0f64;
+        for ((&hv, &m), urow) in h.iter().zip(&self.mean).zip(self.basis.chunks_exact(kp)) {
+            let c = f64::from(hv) - m;
+            c2 += c * c;
+            self.ph.iter_mut().zip(urow).for_each(|(p, &u)| *p += c * u);
+        }
+        let p2: f64 = self.ph.iter().map(|v| v * v).sum();
+        let rho_h = (c2 - p2).max(0.0).sqrt();
+        let scale = c2.sqrt() + self.r_max;
+        let scale2 = scale * scale;
+        if !(scale2 < 1e34 && scale2 > 1e-28) {
+            return None;
+        }
+        self.ph32.iter_mut().zip(&self.ph).for_each(|(o, &v)| *o = v as f32);
+        let rho_h32 = rho_h as f32;
+
+        // Lower bounds L_i, and the row with the smallest one.
+        let mut best_i = 0usize;
+        let mut best_l = f32::INFINITY;
+        let ph32 = &self.ph32;
+        for (i, ((out, prow), &rho)) in self
+            .bounds
+            .iter_mut()
+            .zip(self.proj.chunks_exact(kp))
+            .zip(&self.resid)
+            .enumerate()
+        {
+            let mut acc = [0.0f32; LANES];
+            for (pc, hc) in prow.chunks_exact(LANES).zip(ph32.chunks_exact(LANES)) {
+                for q in 0..LANES {
+                    let t = hc[q] - pc[q];
+                    acc[q] += t * t;
+                }
+            }
+            let dr = rho_h32 - rho;
+            let l = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + dr * dr;
+            *out = l;
+            if l < best_l {
+                best_l = l;
+                best_i = i;
+            }
+        }
+
+        let slack = self.slack_coef * scale2 + 1e-37;
+        let mut best_d = sq_dist(h, rows.get(best_i * d..(best_i + 1) * d)?);
+        let mut evals = 1usize;
+        let mut thr = (best_d * (1.0 + 1e-4) + slack) as f32;
+        for (i, (&l, x)) in self.bounds.iter().zip(rows.chunks_exact(d)).enumerate() {
+            if l > thr || i == best_i {
+                continue;
+            }
+            let dist = sq_dist(h, x);
+            evals += 1;
+            if dist < best_d || (dist == best_d && i < best_i) {
+                best_d = dist;
+                best_i = i;
+                thr = (best_d * (1.0 + 1e-4) + slack) as f32;
+            }
+        }
+        Some((best_i, evals))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn lcg(state: &mut u64) -> f32 {
+        *state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((*state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    }
+
+    #[test]
+    fn brute_force_ties_to_lowest_index() {
+        let rows = vec![1.0, 0.0, 3.0, 0.0, 1.0, 0.0];
+        assert_eq!(brute_force(&rows, 2, &[2.0, 0.0]), Some(0));
+        assert_eq!(brute_force(&rows, 2, &[2.9, 0.2]), Some(1));
+        assert_eq!(brute_force(&[], 2, &[2.9, 0.2]), None);
+    }
+
+    #[test]
+    fn pruned_equals_brute_force_small_random() {
+        let mut s = 7u64;
+        let (n, d) = (300, 64);
+        let rows: Vec<f32> = (0..n * d).map(|_| lcg(&mut s)).collect();
+        let mut idx = NnIndex::new(rows.clone(), d);
+        assert!(idx.has_pruning());
+        for _ in 0..50 {
+            let h: Vec<f32> = (0..d).map(|_| lcg(&mut s)).collect();
+            assert_eq!(idx.search(&h), brute_force(&rows, d, &h));
+        }
+        // exact copies of rows, including duplicates
+        let mut rows2 = rows.clone();
+        let (a, b) = rows2.split_at_mut(10 * d);
+        b[..d].copy_from_slice(&a[3 * d..4 * d]);
+        let mut idx = NnIndex::new(rows2.clone(), d);
+        let q = rows2[3 * d..4 * d].to_vec();
+        assert_eq!(idx.search(&q), Some(3));
+        assert_eq!(brute_force(&rows2, d, &q), Some(3));
+    }
+
+    #[test]
+    fn orthonormalise_drops_dependent_columns() {
+        let d = 4;
+        let mut z = vec![1.0, 0.0, 0.0, 0.0, 2.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0];
+        let k = orthonormalise(&mut z, d, 3);
+        assert_eq!(k, 2);
+        let dot: f64 = z[..4].iter().zip(&z[4..8]).map(|(a, b)| a * b).sum();
+        assert!(dot.abs() < 1e-12);
+    }
+}

@@ -1,0 +1,83 @@
+#!/usr/bin/env bash
+# Builds the steermap WebAssembly module (crate steermap-wasm), idempotently:
+#   1. ensures the wasm32-unknown-unknown target and the pinned wasm-bindgen-cli (same version as
+#      the wasm-bindgen crate pin in Cargo.toml; installed under $STEERMAP_CACHE only if missing
+#      or of another version),
+#   2. cargo build --release --target wasm32-unknown-unknown with SIMD (simd128) enabled,
+#   3. wasm-bindgen → wasm/pkg/node (--target nodejs) and wasm/pkg/web (--target web), with
+#      TypeScript declarations,
+#   4. builds the native examples used by the tests and the benchmark (gen_artifact,
+#      native_apply) and the npm test dependencies of tests/wasm (npm ci, when missing),
+#   5. prints the module size (raw / gzip -9) and the number of SIMD (v128) instructions.
+# Environment:
+#   STEERMAP_CACHE   tool cache (default ~/.cache/steermap)
+#   WASM_BINDGEN     use this wasm-bindgen binary instead (must report the pinned version)
+#   STEERMAP_WASM_NO_SIMD=1  build without simd128 (for comparison only)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+STEERMAP_CACHE="${STEERMAP_CACHE:-$HOME/.cache/steermap}"
+TARGET=wasm32-unknown-unknown
+OUT=wasm/pkg
+
+say() { printf '[build-wasm] %s\n' "$*"; }
+die() { printf '[build-wasm] error: %s\n' "$*" >&2; exit 1; }
+
+# The CLI must match the wasm-bindgen crate exactly (the schema version is checked).
+WB_VERSION="$(sed -n 's/^wasm-bindgen *= *"=\([0-9.]*\)".*/\1/p' Cargo.toml | head -1)"
+[ -n "$WB_VERSION" ] || die "no exact wasm-bindgen pin (wasm-bindgen = \"=X.Y.Z\") in Cargo.toml"
+
+if ! rustup target list --installed 2>/dev/null | grep -qx "$TARGET"; then
+  say "installing Rust target $TARGET"
+  rustup target add "$TARGET"
+fi
+
+WB="${WASM_BINDGEN:-$STEERMAP_CACHE/wasm-bindgen-$WB_VERSION/bin/wasm-bindgen}"
+if [ "$("$WB" --version 2>/dev/null || true)" != "wasm-bindgen $WB_VERSION" ]; then
+  [ -z "${WASM_BINDGEN:-}" ] || die "$WASM_BINDGEN is not wasm-bindgen $WB_VERSION"
+  say "installing wasm-bindgen-cli $WB_VERSION into $STEERMAP_CACHE/wasm-bindgen-$WB_VERSION (takes minutes)"
+  cargo install wasm-bindgen-cli --version "$WB_VERSION" --root "$STEERMAP_CACHE/wasm-bindgen-$WB_VERSION"
+  [ "$("$WB" --version)" = "wasm-bindgen $WB_VERSION" ] || die "wasm-bindgen-cli install failed"
+fi
+
+# simd128 only for the wasm target (the variable does not touch native builds or build
+# scripts), so the release build of the rest of the workspace is not invalidated.
+if [ "${STEERMAP_WASM_NO_SIMD:-0}" = 1 ]; then
+  export CARGO_TARGET_WASM32_UNKNOWN_UNKNOWN_RUSTFLAGS="${CARGO_TARGET_WASM32_UNKNOWN_UNKNOWN_RUSTFLAGS:-}"
+else
+  export CARGO_TARGET_WASM32_UNKNOWN_UNKNOWN_RUSTFLAGS="${CARGO_TARGET_WASM32_UNKNOWN_UNKNOWN_RUSTFLAGS:-} -C target-feature=+simd128"
+fi
+say "cargo build -p steermap-wasm --release --target $TARGET (RUSTFLAGS:${CARGO_TARGET_WASM32_UNKNOWN_UNKNOWN_RUSTFLAGS})"
+cargo build -p steermap-wasm --release --target "$TARGET" --quiet
+TARGET_DIR="$(cargo metadata --format-version 1 --no-deps | sed -n 's/.*"target_directory":"\([^"]*\)".*/\1/p')"
+RAW="$TARGET_DIR/$TARGET/release/steermap_wasm.wasm"
+[ -f "$RAW" ] || die "$RAW not built"
+
+for t in nodejs web; do
+  dir="$OUT/$([ "$t" = nodejs ] && echo node || echo web)"
+  rm -rf "$dir"
+  "$WB" --target "$t" --typescript --remove-name-section --remove-producers-section --out-dir "$dir" "$RAW"
+  [ -f "$dir/steermap_wasm.d.ts" ] || die "no TypeScript declarations in $dir"
+done
+
+say "native examples (gen_artifact, native_apply) for tests and benchmark"
+cargo build -p steermap-wasm --release --examples --quiet
+
+if [ ! -f tests/wasm/node_modules/@msgpack/msgpack/package.json ]; then
+  say "npm ci (tests/wasm)"
+  npm ci --prefix tests/wasm --no-audit --no-fund --loglevel=error
+fi
+
+MOD="$OUT/web/steermap_wasm_bg.wasm"
+raw=$(wc -c < "$MOD")
+gz=$(gzip -9 -c "$MOD" | wc -c)
+say "module $MOD: $raw bytes raw, $gz bytes gzip -9"
+if command -v wasm-objdump >/dev/null 2>&1; then
+  simd=$(wasm-objdump -d "$MOD" | grep -cE ' (v128|i8x16|i16x8|i32x4|i64x2|f32x4|f64x2)\.' || true)
+  say "SIMD (v128) instructions in the module: $simd (wasm-objdump -d)"
+  if [ "${STEERMAP_WASM_NO_SIMD:-0}" != 1 ] && [ "$simd" -eq 0 ]; then
+    say "warning: no SIMD instructions although simd128 is enabled"
+  fi
+else
+  say "wasm-objdump (Debian package wabt) not found: SIMD instruction count not checked"
+fi
+say "done: $OUT/node (CommonJS, Node) and $OUT/web (ES module, browsers)"

@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# Sets up everything steermap needs on a fresh machine, idempotently:
+#   - Rust release build of the workspace (core, CLI, wasm crate),
+#   - the wasm32 target, the pinned wasm-bindgen-cli (cached under $STEERMAP_CACHE) and the wasm build,
+#   - a project-local Python 3.12 virtual environment (.venv) with steermap-export and its test deps,
+#   - Debian's chromium for the browser conformance run.
+# Environment knobs:
+#   STEERMAP_CACHE        where tools are cached (default: ~/.cache/steermap)
+#   STEERMAP_NO_LEROBOT=1 skip the (large, ~5.6 GB) LeRobot/torch/MuJoCo install
+#   STEERMAP_SKIP_BROWSER=1 skip installing chromium
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export STEERMAP_CACHE="${STEERMAP_CACHE:-$HOME/.cache/steermap}"
+mkdir -p "$STEERMAP_CACHE"
+
+step() { printf '\n==> %s\n' "$*"; }
+
+step "Python virtual environment (.venv, Python >= 3.12)"
+if [ ! -x .venv/bin/python ]; then
+  PY=""
+  for cand in python3.12 python3.13 /root/.pyenv/versions/3.12.1/bin/python3.12; do
+    if command -v "$cand" >/dev/null 2>&1 && "$cand" -c 'import sys; sys.exit(sys.version_info < (3, 12))'; then
+      PY="$cand"; break
+    fi
+  done
+  [ -n "$PY" ] || { echo "error: Python >= 3.12 not found (LeRobot >= 0.5 needs it)" >&2; exit 1; }
+  "$PY" -m venv .venv
+  .venv/bin/python -m pip install -q --upgrade pip
+fi
+extras="test"
+if [ "${STEERMAP_NO_LEROBOT:-0}" != 1 ]; then extras="test,lerobot"; fi
+# pip is quick when everything is already satisfied; the pip cache makes a fresh install fast.
+.venv/bin/python -m pip install -q -e "python-export[$extras]"
+.venv/bin/python -m pip install -q wasmtime
+
+step "Rust workspace (release)"
+cargo build --release --workspace --quiet
+
+step "WebAssembly build"
+bash scripts/build-wasm.sh
+
+if [ "${STEERMAP_SKIP_BROWSER:-0}" != 1 ] && ! command -v chromium >/dev/null 2>&1; then
+  step "Chromium (Debian package) for the browser conformance run"
+  if [ "$(id -u)" = 0 ]; then
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
+  else
+    echo "warning: chromium missing and not root; install Debian's chromium package or set STEERMAP_SKIP_BROWSER=1" >&2
+  fi
+fi
+echo "setup done"

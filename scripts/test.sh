@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# Runs every steermap test: Rust unit/integration/property tests, native conformance,
+# vector determinism (regenerate and diff), the Python reference on the same vectors,
+# the Python test suite (exporter, LeRobot integration, cross-implementation checks),
+# and the WebAssembly conformance runs in Node and headless Chromium.
+# Sets up first (scripts/setup.sh, idempotent). Exit status is non-zero if any stage failed.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+export STEERMAP_CACHE="${STEERMAP_CACHE:-$HOME/.cache/steermap}"
+bash scripts/setup.sh || { echo "setup failed" >&2; exit 1; }
+
+PY=.venv/bin/python
+STEERMAP=target/release/steermap
+passed=0; failed=0; failed_names=()
+stage() {
+  local name="$1"; shift
+  printf '\n==> %s\n' "$name"
+  if "$@"; then passed=$((passed + 1)); else failed=$((failed + 1)); failed_names+=("$name"); fi
+}
+
+regen_vectors_and_diff() {
+  local tmp; tmp="$(mktemp -d)"
+  "$PY" -m steermap_export.reference.vectors "$tmp/vectors" >/dev/null || return 1
+  if ! diff -r "$tmp/vectors" spec/vectors >/dev/null; then
+    echo "spec/vectors differs from a fresh regeneration:"; diff -rq "$tmp/vectors" spec/vectors | head -20
+    rm -rf "$tmp"; return 1
+  fi
+  rm -rf "$tmp"; echo "vectors regenerate byte-identically"
+}
+
+stage "cargo test (workspace)" cargo test --workspace --release --quiet
+stage "native conformance (steermap conformance spec/vectors)" "$STEERMAP" conformance spec/vectors
+stage "vectors are reproducible" regen_vectors_and_diff
+stage "reference conformance (Python)" "$PY" -m steermap_export.reference.conformance spec/vectors
+stage "pytest (python-export, tests/)" "$PY" -m pytest -q -p no:cacheprovider python-export/tests tests
+stage "wasm conformance (Node + Chromium)" node --test tests/wasm/
+
+printf '\n'
+for n in "${failed_names[@]}"; do echo "FAILED stage: $n"; done
+echo "stages: $passed passed, $failed failed"
+[ "$failed" -eq 0 ]

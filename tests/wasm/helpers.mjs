@@ -1,0 +1,100 @@
+// Node-only helpers shared by the tests and bench.mjs.
+import { spawnSync } from 'node:child_process';
+import { existsSync, readFileSync } from 'node:fs';
+import { createRequire } from 'node:module';
+import path from 'node:path';
+import { fileURLToPath } from 'node:url';
+
+export const here = path.dirname(fileURLToPath(import.meta.url));
+export const repoRoot = path.resolve(here, '..', '..');
+/** wasm-bindgen output (scripts/build-wasm.sh): pkg/node and pkg/web. */
+export const pkgDir = process.env.STEERMAP_WASM_PKG ?? path.join(repoRoot, 'wasm', 'pkg');
+/** Conformance vectors (spec §10). */
+export const vectorsDir = process.env.STEERMAP_VECTORS ?? path.join(repoRoot, 'spec', 'vectors');
+/** Native examples built by scripts/build-wasm.sh (cargo build --release -p steermap-wasm --examples). */
+export const targetDir = process.env.CARGO_TARGET_DIR ?? path.join(repoRoot, 'target');
+export const nativeExample = (name) => path.join(targetDir, 'release', 'examples', name);
+
+const BUILD_HINT = 'build it with scripts/build-wasm.sh';
+
+/** The `--target nodejs` module, or throws with a clear message. */
+export function loadNodeModule() {
+  const js = path.join(pkgDir, 'node', 'steermap_wasm.js');
+  if (!existsSync(js)) throw new Error(`wasm module not found at ${js}: ${BUILD_HINT}`);
+  return createRequire(import.meta.url)(js);
+}
+
+export function requireFile(p, what) {
+  if (!existsSync(p)) throw new Error(`${what} not found at ${p}: ${BUILD_HINT}`);
+  return p;
+}
+
+/** The parsed vector manifest, or null when spec/vectors has none. */
+export function readVectorManifest() {
+  const p = path.join(vectorsDir, 'manifest.json');
+  if (!existsSync(p)) return null;
+  return JSON.parse(readFileSync(p, 'utf8'));
+}
+
+export const readVector = async (rel) => new Uint8Array(readFileSync(path.join(vectorsDir, rel)));
+
+/** Minimal safetensors reader (F32 tensors only): name → {shape, data: Float32Array}. */
+export function readSafetensorsF32(bytes) {
+  const view = new DataView(bytes.buffer, bytes.byteOffset, bytes.byteLength);
+  const n = Number(view.getBigUint64(0, true));
+  const header = JSON.parse(new TextDecoder().decode(bytes.subarray(8, 8 + n)));
+  const base = 8 + n;
+  const out = {};
+  for (const [name, t] of Object.entries(header)) {
+    if (name === '__metadata__' || t.dtype !== 'F32') continue;
+    const [b, e] = t.data_offsets;
+    const data = new Float32Array((e - b) / 4);
+    for (let i = 0; i < data.length; i++) data[i] = view.getFloat32(base + b + 4 * i, true);
+    out[name] = { shape: t.shape, data };
+  }
+  return out;
+}
+
+/** Deterministic PRNG (mulberry32) → uniform in [-1, 1). */
+export function rng(seed) {
+  let a = seed >>> 0;
+  return () => {
+    a = (a + 0x6d2b79f5) >>> 0;
+    let t = a;
+    t = Math.imul(t ^ (t >>> 15), t | 1);
+    t ^= t + Math.imul(t ^ (t >>> 7), t | 61);
+    return (((t ^ (t >>> 14)) >>> 0) / 4294967296) * 2 - 1;
+  };
+}
+
+/** Runs a native example; throws with its stderr on failure. Returns stdout. */
+export function runNative(name, args) {
+  const exe = requireFile(nativeExample(name), `native example ${name}`);
+  const r = spawnSync(exe, args, { encoding: 'utf8', maxBuffer: 1 << 28 });
+  if (r.status !== 0) throw new Error(`${name} ${args.join(' ')} failed (${r.status ?? r.signal}):\n${r.stderr}`);
+  return r.stdout;
+}
+
+/**
+ * B blocks of nTokens × d inputs near the source rows of `artifactBytes` (block i uses the
+ * source set of step i mod M): every token row is a source row plus noise of amplitude `noise`,
+ * so nearest neighbours and the synthetic "mixed" gate (sign of x₀) have wide margins (§10.4).
+ */
+export function nearSourceInputs(artifactBytes, { blocks, nTokens, noise = 1e-2, seed = 1 }) {
+  const t = readSafetensorsF32(artifactBytes);
+  const r = rng(seed);
+  const first = t['steps.0.source'];
+  const d = first.shape[1];
+  let m = 0;
+  while (t[`steps.${m}.source`]) m++;
+  const all = new Float32Array(blocks * nTokens * d);
+  for (let b = 0; b < blocks; b++) {
+    const src = t[`steps.${b % m}.source`];
+    const n = src.shape[0];
+    for (let p = 0; p < nTokens; p++) {
+      const row = Math.floor(((r() + 1) / 2) * n) % n;
+      for (let j = 0; j < d; j++) all[(b * nTokens + p) * d + j] = src.data[row * d + j] + noise * r();
+    }
+  }
+  return { all, d, m };
+}
