@@ -74,6 +74,13 @@ say "module $MOD: $raw bytes raw, $gz bytes gzip -9"
 if command -v wasm-objdump >/dev/null 2>&1; then
   simd=$(wasm-objdump -d "$MOD" | grep -cE ' (v128|i8x16|i16x8|i32x4|i64x2|f32x4|f64x2)\.' || true)
   say "SIMD (v128) instructions in the module: $simd (wasm-objdump -d)"
+  # Per crate, from the cargo output (which still has its name section): where the SIMD code is.
+  wasm-objdump -d "$RAW" | awk '
+    function crate(n,  m, len) { if (n !~ /^_ZN[0-9]+/) return "(other)"; m = substr(n, 4); len = m + 0;
+                                 return substr(m, length(len "") + 1, len) }
+    / func\[[0-9]+\] </ { name = $0; sub(/^[^<]*</, "", name); sub(/>:$/, "", name); cr = crate(name) }
+    / (v128|i8x16|i16x8|i32x4|i64x2|f32x4|f64x2)\./ { c[cr]++; if (!(name in seen)) { seen[name] = 1; f[cr]++ } }
+    END { for (k in c) printf "  %6d v128 instructions in %4d functions of %s\n", c[k], f[k], k }' | sort -rn | head -12
   if [ "${STEERMAP_WASM_NO_SIMD:-0}" != 1 ] && [ "$simd" -eq 0 ]; then
     say "warning: no SIMD instructions although simd128 is enabled"
   fi

@@ -75,8 +75,10 @@ impl Artifact {
             .iter()
             .map(|&t| usize::try_from(t).map_err(|_| too_big("a token index")))
             .collect::<Result<Vec<_>, _>>()?;
-        let hidden_size = usize::try_from(manifest.target.hidden_size).map_err(|_| too_big("hidden_size"))?;
-        let num_steps = usize::try_from(manifest.target.num_steps).map_err(|_| too_big("num_steps"))?;
+        let hidden_size =
+            usize::try_from(manifest.target.hidden_size).map_err(|_| too_big("hidden_size"))?;
+        let num_steps =
+            usize::try_from(manifest.target.num_steps).map_err(|_| too_big("num_steps"))?;
         Ok(Artifact {
             manifest,
             tensors,
@@ -149,12 +151,16 @@ impl Artifact {
         }
         let gate_weight = self.role(m, Role::GateWeight)?.as_f32()?;
         let gate_bias = self.scalar(m, Role::GateBias, 0)?;
-        let gate_platt = match (self.scalar(m, Role::GatePlatt, 0), self.scalar(m, Role::GatePlatt, 1)) {
+        let gate_platt = match (
+            self.scalar(m, Role::GatePlatt, 0),
+            self.scalar(m, Role::GatePlatt, 1),
+        ) {
             (Some(a), Some(b)) => Some((a, b)),
             _ => None,
         };
         let regression = match (
-            self.role(m, Role::RegressionWeight).and_then(Tensor::as_f32),
+            self.role(m, Role::RegressionWeight)
+                .and_then(Tensor::as_f32),
             self.scalar(m, Role::RegressionBias, 0),
             self.scalar(m, Role::RegressionTarget, 0),
         ) {

@@ -163,10 +163,12 @@ impl<'a> Container<'a> {
         // Every range now lies in the buffer, so these conversions cannot fail.
         let mut checked = BTreeMap::new();
         for (name, (dtype, shape, begin, end)) in tensors {
-            let begin = usize::try_from(begin)
-                .map_err(|_| Error::invalid_offsets(format!("tensor {name:?}: offset overflows")))?;
-            let end = usize::try_from(end)
-                .map_err(|_| Error::invalid_offsets(format!("tensor {name:?}: offset overflows")))?;
+            let begin = usize::try_from(begin).map_err(|_| {
+                Error::invalid_offsets(format!("tensor {name:?}: offset overflows"))
+            })?;
+            let end = usize::try_from(end).map_err(|_| {
+                Error::invalid_offsets(format!("tensor {name:?}: offset overflows"))
+            })?;
             checked.insert(
                 name,
                 TensorEntry {
@@ -349,7 +351,9 @@ mod tests {
     }
 
     fn code(bytes: &[u8]) -> ErrorCode {
-        Container::parse(bytes, &Limits::default()).unwrap_err().code()
+        Container::parse(bytes, &Limits::default())
+            .unwrap_err()
+            .code()
     }
 
     #[test]
@@ -359,11 +363,17 @@ mod tests {
         // N huge: limit before truncation
         assert_eq!(code(&u64::MAX.to_le_bytes()), ErrorCode::LimitExceeded);
         assert_eq!(code(&(16u64 << 20).to_le_bytes()), ErrorCode::Truncated);
-        assert_eq!(code(&((16u64 << 20) + 1).to_le_bytes()), ErrorCode::LimitExceeded);
+        assert_eq!(
+            code(&((16u64 << 20) + 1).to_le_bytes()),
+            ErrorCode::LimitExceeded
+        );
         let mut f = file("{}", b"");
         f.pop();
         assert_eq!(code(&f), ErrorCode::Truncated);
-        let lim = Limits { max_file_bytes: 9, ..Limits::default() };
+        let lim = Limits {
+            max_file_bytes: 9,
+            ..Limits::default()
+        };
         assert_eq!(
             Container::parse(&file("{}", b""), &lim).unwrap_err().code(),
             ErrorCode::LimitExceeded
@@ -380,8 +390,14 @@ mod tests {
         bad_utf8.extend_from_slice(&[b'{', 0xff, b'}']);
         assert_eq!(code(&bad_utf8), ErrorCode::InvalidHeader);
         assert!(Container::parse(&file("{}      ", b""), &Limits::default()).is_ok());
-        assert_eq!(code(&file("{\"__metadata__\":{\"a\":1}}", b"")), ErrorCode::InvalidHeader);
-        assert_eq!(code(&file("{\"__metadata__\":null}", b"")), ErrorCode::InvalidHeader);
+        assert_eq!(
+            code(&file("{\"__metadata__\":{\"a\":1}}", b"")),
+            ErrorCode::InvalidHeader
+        );
+        assert_eq!(
+            code(&file("{\"__metadata__\":null}", b"")),
+            ErrorCode::InvalidHeader
+        );
         for entry in [
             "1",
             "{\"shape\":[],\"data_offsets\":[0,0]}",
@@ -401,7 +417,8 @@ mod tests {
     #[test]
     fn offsets() {
         let ok = "{\"a\":{\"dtype\":\"F32\",\"shape\":[1],\"data_offsets\":[0,4]},\"b\":{\"dtype\":\"U8\",\"shape\":[2],\"data_offsets\":[4,6]}}";
-        let c = Container::parse(&file(ok, &[0; 6]), &Limits::default()).unwrap();
+        let f = file(ok, &[0; 6]);
+        let c = Container::parse(&f, &Limits::default()).unwrap();
         assert_eq!(c.tensors.len(), 2);
         assert_eq!(code(&file(ok, &[0; 7])), ErrorCode::InvalidOffsets);
         assert_eq!(code(&file(ok, &[0; 5])), ErrorCode::InvalidOffsets);
@@ -411,7 +428,8 @@ mod tests {
         assert_eq!(code(&file(not0, &[0; 6])), ErrorCode::InvalidOffsets);
         let size = "{\"a\":{\"dtype\":\"F32\",\"shape\":[2],\"data_offsets\":[0,4]}}";
         assert_eq!(code(&file(size, &[0; 4])), ErrorCode::InvalidOffsets);
-        let overflow = "{\"a\":{\"dtype\":\"F32\",\"shape\":[4294967296,4294967296],\"data_offsets\":[0,4]}}";
+        let overflow =
+            "{\"a\":{\"dtype\":\"F32\",\"shape\":[4294967296,4294967296],\"data_offsets\":[0,4]}}";
         assert_eq!(code(&file(overflow, &[0; 4])), ErrorCode::InvalidOffsets);
         let empty_first = "{\"z\":{\"dtype\":\"F32\",\"shape\":[0],\"data_offsets\":[0,0]},\"a\":{\"dtype\":\"F32\",\"shape\":[1],\"data_offsets\":[0,4]}}";
         assert!(Container::parse(&file(empty_first, &[0; 4]), &Limits::default()).is_ok());
@@ -419,9 +437,11 @@ mod tests {
 
     #[test]
     fn missing_manifest() {
-        let c = Container::parse(&file("{}", b""), &Limits::default()).unwrap();
+        let f1 = file("{}", b"");
+        let c = Container::parse(&f1, &Limits::default()).unwrap();
         assert_eq!(c.manifest_str().unwrap_err().code(), ErrorCode::MissingManifest);
-        let c = Container::parse(&file("{\"__metadata__\":{\"x\":\"y\"}}", b""), &Limits::default()).unwrap();
+        let f2 = file("{\"__metadata__\":{\"x\":\"y\"}}", b"");
+        let c = Container::parse(&f2, &Limits::default()).unwrap();
         assert_eq!(c.manifest_str().unwrap_err().code(), ErrorCode::MissingManifest);
     }
 

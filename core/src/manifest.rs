@@ -310,7 +310,13 @@ impl Manifest {
             }
             None => return Err(Error::invalid_manifest("target.tokens is missing")),
         };
-        let activation_dtype = enumeration(target_obj, "target", "activation_dtype", ActivationDtype::from_name, ActivationDtype::ALL.iter().map(|v| v.as_str()))?;
+        let activation_dtype = enumeration(
+            target_obj,
+            "target",
+            "activation_dtype",
+            ActivationDtype::from_name,
+            ActivationDtype::ALL.iter().map(|v| v.as_str()),
+        )?;
 
         let feature_obj = object(root, "feature")?;
         let name = string(feature_obj, "feature", "name")?;
@@ -321,20 +327,56 @@ impl Manifest {
         let tau = number(feature_obj, "feature", "tau")?;
         let q_low = number(feature_obj, "feature", "q_low")?;
         let q_high = number(feature_obj, "feature", "q_high")?;
-        let direction = enumeration(feature_obj, "feature", "direction", Direction::from_name, Direction::ALL.iter().map(|v| v.as_str()))?;
+        let direction = enumeration(
+            feature_obj,
+            "feature",
+            "direction",
+            Direction::from_name,
+            Direction::ALL.iter().map(|v| v.as_str()),
+        )?;
 
-        let method = enumeration(root, "", "method", Method::from_name, Method::ALL.iter().map(|v| v.as_str()))?;
+        let method = enumeration(
+            root,
+            "",
+            "method",
+            Method::from_name,
+            Method::ALL.iter().map(|v| v.as_str()),
+        )?;
         let alpha = number(root, "", "alpha")?;
 
         let gate_obj = object(root, "gate")?;
-        let kind = enumeration(gate_obj, "gate", "kind", GateKind::from_name, GateKind::ALL.iter().map(|v| v.as_str()))?;
-        let calibration = enumeration(gate_obj, "gate", "calibration", Calibration::from_name, Calibration::ALL.iter().map(|v| v.as_str()))?;
+        let kind = enumeration(
+            gate_obj,
+            "gate",
+            "kind",
+            GateKind::from_name,
+            GateKind::ALL.iter().map(|v| v.as_str()),
+        )?;
+        let calibration = enumeration(
+            gate_obj,
+            "gate",
+            "calibration",
+            Calibration::from_name,
+            Calibration::ALL.iter().map(|v| v.as_str()),
+        )?;
         let threshold = number(gate_obj, "gate", "threshold")?;
-        let aggregation = enumeration(gate_obj, "gate", "aggregation", Aggregation::from_name, Aggregation::ALL.iter().map(|v| v.as_str()))?;
+        let aggregation = enumeration(
+            gate_obj,
+            "gate",
+            "aggregation",
+            Aggregation::from_name,
+            Aggregation::ALL.iter().map(|v| v.as_str()),
+        )?;
 
         let map = if method == Method::Dimas {
             let map_obj = object(root, "map")?;
-            let plan = enumeration(map_obj, "map", "plan", Plan::from_name, Plan::ALL.iter().map(|v| v.as_str()))?;
+            let plan = enumeration(
+                map_obj,
+                "map",
+                "plan",
+                Plan::from_name,
+                Plan::ALL.iter().map(|v| v.as_str()),
+            )?;
             let target_samples = match map_obj.get("target_samples") {
                 Some(Value::Bool(b)) => *b,
                 Some(other) => {
@@ -440,7 +482,9 @@ impl Manifest {
     pub fn check_values(&self) -> Result<(), Error> {
         let t = &self.target;
         if t.hidden_size < 1 {
-            return Err(Error::invalid_value("target.hidden_size must be ≥ 1, got 0"));
+            return Err(Error::invalid_value(
+                "target.hidden_size must be ≥ 1, got 0",
+            ));
         }
         if t.num_steps < 1 {
             return Err(Error::invalid_value("target.num_steps must be ≥ 1, got 0"));
@@ -817,13 +861,24 @@ mod tests {
         assert_eq!(code(&v), ErrorCode::InvalidManifest);
         // map is ignored for linear methods
         v["method"] = json!("mean-difference");
-        assert!(Manifest::from_value(&v, &Limits::default()).unwrap().map.is_none());
+        assert!(
+            Manifest::from_value(&v, &Limits::default())
+                .unwrap()
+                .map
+                .is_none()
+        );
         // layer may be null or absent; negative allowed
         let mut v = base();
         v["target"]["layer"] = json!(null);
         assert!(Manifest::from_value(&v, &Limits::default()).is_ok());
         v["target"]["layer"] = json!(-3);
-        assert_eq!(Manifest::from_value(&v, &Limits::default()).unwrap().target.layer, Some(-3));
+        assert_eq!(
+            Manifest::from_value(&v, &Limits::default())
+                .unwrap()
+                .target
+                .layer,
+            Some(-3)
+        );
     }
 
     #[test]
@@ -833,14 +888,32 @@ mod tests {
             *v.pointer_mut(ptr).unwrap() = val;
             code(&v)
         };
-        assert_eq!(lim("/target/hidden_size", json!(65537)), ErrorCode::LimitExceeded);
-        assert_eq!(lim("/target/num_steps", json!(1025)), ErrorCode::LimitExceeded);
-        assert_eq!(lim("/target/tokens", json!([0, 65536])), ErrorCode::LimitExceeded);
-        assert_eq!(lim("/target/tokens", json!((0..4097).collect::<Vec<_>>())), ErrorCode::LimitExceeded);
+        assert_eq!(
+            lim("/target/hidden_size", json!(65537)),
+            ErrorCode::LimitExceeded
+        );
+        assert_eq!(
+            lim("/target/num_steps", json!(1025)),
+            ErrorCode::LimitExceeded
+        );
+        assert_eq!(
+            lim("/target/tokens", json!([0, 65536])),
+            ErrorCode::LimitExceeded
+        );
+        assert_eq!(
+            lim("/target/tokens", json!((0..4097).collect::<Vec<_>>())),
+            ErrorCode::LimitExceeded
+        );
         assert_eq!(lim("/target/num_steps", json!(0)), ErrorCode::InvalidValue);
         assert_eq!(lim("/target/tokens", json!([])), ErrorCode::InvalidValue);
-        assert_eq!(lim("/target/tokens", json!([1, 1])), ErrorCode::InvalidValue);
-        assert_eq!(lim("/target/tokens", json!([2, 1])), ErrorCode::InvalidValue);
+        assert_eq!(
+            lim("/target/tokens", json!([1, 1])),
+            ErrorCode::InvalidValue
+        );
+        assert_eq!(
+            lim("/target/tokens", json!([2, 1])),
+            ErrorCode::InvalidValue
+        );
         assert_eq!(lim("/feature/tau", json!(0)), ErrorCode::InvalidValue);
         assert_eq!(lim("/feature/tau", json!(0.51)), ErrorCode::InvalidValue);
         assert_eq!(lim("/feature/q_low", json!(1.0)), ErrorCode::InvalidValue);
@@ -857,12 +930,30 @@ mod tests {
 
     #[test]
     fn strict_json_and_size_limit() {
-        let text = base().to_string().replace("0.5,\"gate\"", "NaN,\"gate\"");
+        let text = base().to_string().replace("\"alpha\":0.5", "\"alpha\":NaN");
         assert!(text.contains("NaN"));
-        assert_eq!(Manifest::parse(&text, &Limits::default()).unwrap_err().code(), ErrorCode::InvalidManifest);
-        assert_eq!(Manifest::parse("[1]", &Limits::default()).unwrap_err().code(), ErrorCode::InvalidManifest);
-        let limits = Limits { max_manifest_bytes: 10, ..Limits::default() };
-        assert_eq!(Manifest::parse(&base().to_string(), &limits).unwrap_err().code(), ErrorCode::LimitExceeded);
+        assert_eq!(
+            Manifest::parse(&text, &Limits::default())
+                .unwrap_err()
+                .code(),
+            ErrorCode::InvalidManifest
+        );
+        assert_eq!(
+            Manifest::parse("[1]", &Limits::default())
+                .unwrap_err()
+                .code(),
+            ErrorCode::InvalidManifest
+        );
+        let limits = Limits {
+            max_manifest_bytes: 10,
+            ..Limits::default()
+        };
+        assert_eq!(
+            Manifest::parse(&base().to_string(), &limits)
+                .unwrap_err()
+                .code(),
+            ErrorCode::LimitExceeded
+        );
     }
 
     #[test]
@@ -875,8 +966,14 @@ mod tests {
         let s = m.to_canonical_json().unwrap();
         assert!(!s.contains(' ') || s.contains("\"ü\""));
         assert!(!s.contains("zzz") && !s.contains("extra"));
-        assert!(s.starts_with("{\"alpha\":0.5,\"feature\":{\"direction\":\"decrease\""), "{s}");
-        assert!(s.contains("\"provenance\":{\"a\":{\"x\":[1,2],\"y\":2},\"b\":1,\"é\":\"ü\"}"), "{s}");
+        assert!(
+            s.starts_with("{\"alpha\":0.5,\"feature\":{\"direction\":\"decrease\""),
+            "{s}"
+        );
+        assert!(
+            s.contains("\"provenance\":{\"a\":{\"x\":[1,2],\"y\":2},\"b\":1,\"é\":\"ü\"}"),
+            "{s}"
+        );
         let again = Manifest::parse(&s, &Limits::default()).unwrap();
         assert_eq!(again, m);
         assert_eq!(again.to_canonical_json().unwrap(), s);

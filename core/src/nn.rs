@@ -204,7 +204,9 @@ fn orthonormalise(z: &mut [f64], d: usize, k: usize) -> usize {
         let original: f64 = col.iter().map(|v| v * v).sum::<f64>().sqrt();
         for _ in 0..2 {
             for q in 0..kept {
-                let Some(prev) = done.get(q * d..(q + 1) * d) else { break };
+                let Some(prev) = done.get(q * d..(q + 1) * d) else {
+                    break;
+                };
                 let dot: f64 = prev.iter().zip(col.iter()).map(|(a, b)| a * b).sum();
                 col.iter_mut().zip(prev).for_each(|(c, p)| *c -= dot * p);
             }
@@ -230,7 +232,9 @@ impl Pruner {
         // Mean.
         let mut mean = vec![0.0f64; d];
         for x in rows.chunks_exact(d) {
-            mean.iter_mut().zip(x).for_each(|(m, &v)| *m += f64::from(v));
+            mean.iter_mut()
+                .zip(x)
+                .for_each(|(m, &v)| *m += f64::from(v));
         }
         let inv_n = 1.0 / n as f64;
         mean.iter_mut().for_each(|m| *m *= inv_n);
@@ -324,7 +328,9 @@ impl Pruner {
             );
             for r in 0..b {
                 let i = start + r;
-                let (Some(xr), Some(pr)) = (xc.get(r * d..(r + 1) * d), pb.get(r * kp..(r + 1) * kp)) else {
+                let (Some(xr), Some(pr)) =
+                    (xc.get(r * d..(r + 1) * d), pb.get(r * kp..(r + 1) * kp))
+                else {
                     return None;
                 };
                 let c2: f64 = xr.iter().map(|v| v * v).sum();
@@ -380,7 +386,10 @@ impl Pruner {
         if !(scale2 < 1e34 && scale2 > 1e-28) {
             return None;
         }
-        self.ph32.iter_mut().zip(&self.ph).for_each(|(o, &v)| *o = v as f32);
+        self.ph32
+            .iter_mut()
+            .zip(&self.ph)
+            .for_each(|(o, &v)| *o = v as f32);
         let rho_h32 = rho_h as f32;
 
         // Lower bounds L_i, and the row with the smallest one.
@@ -402,7 +411,9 @@ impl Pruner {
                 }
             }
             let dr = rho_h32 - rho;
-            let l = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + dr * dr;
+            let l = ((acc[0] + acc[4]) + (acc[1] + acc[5]))
+                + ((acc[2] + acc[6]) + (acc[3] + acc[7]))
+                + dr * dr;
             *out = l;
             if l < best_l {
                 best_l = l;
@@ -435,7 +446,9 @@ mod tests {
     use super::*;
 
     fn lcg(state: &mut u64) -> f32 {
-        *state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        *state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         ((*state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
     }
 

@@ -46,9 +46,17 @@ struct StepState {
 
 #[derive(Debug, Clone)]
 enum StepMap {
-    Dimas { index: NnIndex, image: Vec<f32> },
+    Dimas {
+        index: NnIndex,
+        image: Vec<f32>,
+    },
     Shift(Vec<f32>),
-    Regression { w: Vec<f32>, b: f64, s_star: f64, inv_norm2: f64 },
+    Regression {
+        w: Vec<f32>,
+        b: f64,
+        s_star: f64,
+        inv_norm2: f64,
+    },
 }
 
 fn dot(w: &[f32], h: &[f32]) -> f64 {
@@ -61,7 +69,11 @@ fn dot(w: &[f32], h: &[f32]) -> f64 {
             acc[q] += f64::from(a[q]) * f64::from(b[q]);
         }
     }
-    let tail: f64 = rw.iter().zip(rh).map(|(&a, &b)| f64::from(a) * f64::from(b)).sum();
+    let tail: f64 = rw
+        .iter()
+        .zip(rh)
+        .map(|(&a, &b)| f64::from(a) * f64::from(b))
+        .sum();
     (acc[0] + acc[2]) + (acc[1] + acc[3]) + tail
 }
 
@@ -169,20 +181,6 @@ impl Steerer {
         }
     }
 
-}
-
-impl Config {
-    fn fires(&self, step: &StepState, score_input: Either<'_>) -> bool {
-        let s = match score_input {
-            Either::F32(h) => dot(&step.gate_w, h),
-            Either::F64(h) => dot64(&step.gate_w, h),
-        } + step.gate_b;
-        match self.calibration {
-            Calibration::None => s > 0.0,
-            Calibration::Platt => step.platt.0 * s + step.platt.1 < self.platt_boundary,
-        }
-    }
-
     /// Applies step `step` to the block `hidden` (`n_tokens × d` f32, token-major) in place
     /// (spec §6). Returns the steered token positions in increasing order. On error the block is
     /// left unchanged. Allocates nothing on success.
@@ -236,10 +234,25 @@ impl Config {
         }
 
         let Some(st) = self.steps.get_mut(step) else {
-            return Err(Error::step_out_of_range(format!("step {step} is out of range")));
+            return Err(Error::step_out_of_range(format!(
+                "step {step} is out of range"
+            )));
         };
         run(&self.cfg, st, &mut self.scratch, hidden, f64::from(alpha));
         Ok(&self.scratch.steered)
+    }
+}
+
+impl Config {
+    fn fires(&self, step: &StepState, score_input: Either<'_>) -> bool {
+        let s = match score_input {
+            Either::F32(h) => dot(&step.gate_w, h),
+            Either::F64(h) => dot64(&step.gate_w, h),
+        } + step.gate_b;
+        match self.calibration {
+            Calibration::None => s > 0.0,
+            Calibration::Platt => step.platt.0 * s + step.platt.1 < self.platt_boundary,
+        }
     }
 }
 
@@ -248,93 +261,110 @@ fn row(hidden: &[f32], d: usize, p: usize) -> &[f32] {
 }
 
 fn run(cfg: &Config, st: &mut StepState, scratch: &mut Scratch, hidden: &mut [f32], alpha: f64) {
-        let d = cfg.d;
-        scratch.steered.clear();
-        let token_mean = cfg.aggregation == Aggregation::TokenMean;
+    let d = cfg.d;
+    scratch.steered.clear();
+    let token_mean = cfg.aggregation == Aggregation::TokenMean;
 
-        // §6.3 gate aggregation.
-        if token_mean {
-            scratch.mean.iter_mut().for_each(|v| *v = 0.0);
-            for &p in &cfg.tokens {
-                let row = row(hidden, d, p);
-                scratch.mean.iter_mut().zip(row).for_each(|(m, &v)| *m += f64::from(v));
+    // §6.3 gate aggregation.
+    if token_mean {
+        scratch.mean.iter_mut().for_each(|v| *v = 0.0);
+        for &p in &cfg.tokens {
+            let row = row(hidden, d, p);
+            scratch
+                .mean
+                .iter_mut()
+                .zip(row)
+                .for_each(|(m, &v)| *m += f64::from(v));
+        }
+        let inv = 1.0 / cfg.tokens.len() as f64;
+        scratch.mean.iter_mut().for_each(|m| *m *= inv);
+        if cfg.fires(st, Either::F64(&scratch.mean)) {
+            scratch.steered.extend_from_slice(&cfg.tokens);
+        }
+    } else {
+        let mut count = 0usize;
+        for (i, &p) in cfg.tokens.iter().enumerate() {
+            let f = cfg.fires(st, Either::F32(row(hidden, d, p)));
+            if let Some(slot) = scratch.fired.get_mut(i) {
+                *slot = f;
             }
-            let inv = 1.0 / cfg.tokens.len() as f64;
-            scratch.mean.iter_mut().for_each(|m| *m *= inv);
-            if cfg.fires(st, Either::F64(&scratch.mean)) {
-                scratch.steered.extend_from_slice(&cfg.tokens);
-            }
-        } else {
-            let mut count = 0usize;
-            for (i, &p) in cfg.tokens.iter().enumerate() {
-                let f = cfg.fires(st, Either::F32(row(hidden, d, p)));
-                if let Some(slot) = scratch.fired.get_mut(i) {
-                    *slot = f;
+            count += usize::from(f);
+        }
+        match cfg.aggregation {
+            Aggregation::Majority => {
+                if 2 * count > cfg.tokens.len() {
+                    scratch.steered.extend_from_slice(&cfg.tokens);
                 }
-                count += usize::from(f);
             }
-            match cfg.aggregation {
-                Aggregation::Majority => {
-                    if 2 * count > cfg.tokens.len() {
-                        scratch.steered.extend_from_slice(&cfg.tokens);
-                    }
-                }
-                _ => {
-                    for (&p, &f) in cfg.tokens.iter().zip(&scratch.fired) {
-                        if f {
-                            scratch.steered.push(p);
-                        }
+            _ => {
+                for (&p, &f) in cfg.tokens.iter().zip(&scratch.fired) {
+                    if f {
+                        scratch.steered.push(p);
                     }
                 }
             }
         }
-        // §6.5: α = 0 leaves the block bit-for-bit unchanged.
-        if scratch.steered.is_empty() || alpha == 0.0 {
-            return;
-        }
+    }
+    // §6.5: α = 0 leaves the block bit-for-bit unchanged.
+    if scratch.steered.is_empty() || alpha == 0.0 {
+        return;
+    }
 
-        // §6.4 maps.
-        match &mut st.map {
-            StepMap::Dimas { index, image } => {
-                for &p in &scratch.steered {
-                    let Some(h) = hidden.get_mut(p * d..(p + 1) * d) else { continue };
-                    let Some(i) = index.search(h) else { continue };
-                    let Some(y) = image.get(i * d..(i + 1) * d) else { continue };
-                    if alpha == 1.0 {
-                        h.copy_from_slice(y);
-                    } else {
-                        let beta = 1.0 - alpha;
-                        h.iter_mut()
-                            .zip(y)
-                            .for_each(|(v, &yv)| *v = (beta * f64::from(*v) + alpha * f64::from(yv)) as f32);
-                    }
-                }
-            }
-            StepMap::Shift(delta) => {
-                for &p in &scratch.steered {
-                    let Some(h) = hidden.get_mut(p * d..(p + 1) * d) else { continue };
-                    h.iter_mut()
-                        .zip(delta.iter())
-                        .for_each(|(v, &dv)| *v = (f64::from(*v) + alpha * f64::from(dv)) as f32);
-                }
-            }
-            StepMap::Regression { w, b, s_star, inv_norm2 } => {
-                let shared = if token_mean {
-                    // ŝ on h̄, one δ for every token (§6.4).
-                    Some((*s_star - (dot64(w, &scratch.mean) + *b)) * *inv_norm2)
-                } else {
-                    None
+    // §6.4 maps.
+    match &mut st.map {
+        StepMap::Dimas { index, image } => {
+            for &p in &scratch.steered {
+                let Some(h) = hidden.get_mut(p * d..(p + 1) * d) else {
+                    continue;
                 };
-                for &p in &scratch.steered {
-                    let Some(h) = hidden.get_mut(p * d..(p + 1) * d) else { continue };
-                    let coef = shared.unwrap_or_else(|| (*s_star - (dot(w, h) + *b)) * *inv_norm2);
-                    let scale = alpha * coef;
-                    h.iter_mut()
-                        .zip(w.iter())
-                        .for_each(|(v, &wv)| *v = (f64::from(*v) + scale * f64::from(wv)) as f32);
+                let Some(i) = index.search(h) else { continue };
+                let Some(y) = image.get(i * d..(i + 1) * d) else {
+                    continue;
+                };
+                if alpha == 1.0 {
+                    h.copy_from_slice(y);
+                } else {
+                    let beta = 1.0 - alpha;
+                    h.iter_mut().zip(y).for_each(|(v, &yv)| {
+                        *v = (beta * f64::from(*v) + alpha * f64::from(yv)) as f32
+                    });
                 }
             }
         }
+        StepMap::Shift(delta) => {
+            for &p in &scratch.steered {
+                let Some(h) = hidden.get_mut(p * d..(p + 1) * d) else {
+                    continue;
+                };
+                h.iter_mut()
+                    .zip(delta.iter())
+                    .for_each(|(v, &dv)| *v = (f64::from(*v) + alpha * f64::from(dv)) as f32);
+            }
+        }
+        StepMap::Regression {
+            w,
+            b,
+            s_star,
+            inv_norm2,
+        } => {
+            let shared = if token_mean {
+                // ŝ on h̄, one δ for every token (§6.4).
+                Some((*s_star - (dot64(w, &scratch.mean) + *b)) * *inv_norm2)
+            } else {
+                None
+            };
+            for &p in &scratch.steered {
+                let Some(h) = hidden.get_mut(p * d..(p + 1) * d) else {
+                    continue;
+                };
+                let coef = shared.unwrap_or_else(|| (*s_star - (dot(w, h) + *b)) * *inv_norm2);
+                let scale = alpha * coef;
+                h.iter_mut()
+                    .zip(w.iter())
+                    .for_each(|(v, &wv)| *v = (f64::from(*v) + scale * f64::from(wv)) as f32);
+            }
+        }
+    }
 }
 
 #[derive(Clone, Copy)]

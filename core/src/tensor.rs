@@ -145,8 +145,12 @@ impl Tensor {
         check_len(&shape, values.len())?;
         match dtype {
             Dtype::F32 => {}
-            Dtype::F16 => values.iter_mut().for_each(|v| *v = f16::from_f32(*v).to_f32()),
-            Dtype::BF16 => values.iter_mut().for_each(|v| *v = bf16::from_f32(*v).to_f32()),
+            Dtype::F16 => values
+                .iter_mut()
+                .for_each(|v| *v = f16::from_f32(*v).to_f32()),
+            Dtype::BF16 => values
+                .iter_mut()
+                .for_each(|v| *v = bf16::from_f32(*v).to_f32()),
             other => {
                 return Err(Error::dtype_mismatch(format!(
                     "a floating-point tensor cannot be stored as {other}"

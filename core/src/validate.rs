@@ -165,7 +165,9 @@ pub fn check_tensors(
                 .iter()
                 .map(|&s| usize::try_from(s))
                 .collect::<Result<Vec<usize>, _>>()
-                .map_err(|_| Error::limit_exceeded(format!("tensor {name:?}: shape does not fit in memory")))?;
+                .map_err(|_| {
+                    Error::limit_exceeded(format!("tensor {name:?}: shape does not fit in memory"))
+                })?;
             let tensor = Tensor::decode(entry.dtype, shape, container.bytes_of(entry)?)?;
             if let Some(values) = tensor.as_f32() {
                 if let Some(i) = values.iter().position(|v| !v.is_finite()) {
@@ -328,23 +330,38 @@ fn describe_index(shape: &[usize], flat: usize) -> String {
     }
 }
 
-fn get<'t>(tensors: &'t BTreeMap<String, Tensor>, m: usize, role: Role) -> Result<&'t Tensor, Error> {
+fn get<'t>(
+    tensors: &'t BTreeMap<String, Tensor>,
+    m: usize,
+    role: Role,
+) -> Result<&'t Tensor, Error> {
     let name = tensor_name(m, role);
     tensors
         .get(&name)
         .ok_or_else(|| Error::missing_tensor(format!("tensor {name:?} is missing")))
 }
 
-fn f32s<'t>(tensors: &'t BTreeMap<String, Tensor>, m: usize, role: Role) -> Result<&'t [f32], Error> {
-    get(tensors, m, role)?
-        .as_f32()
-        .ok_or_else(|| Error::dtype_mismatch(format!("tensor {:?} is not floating point", tensor_name(m, role))))
+fn f32s<'t>(
+    tensors: &'t BTreeMap<String, Tensor>,
+    m: usize,
+    role: Role,
+) -> Result<&'t [f32], Error> {
+    get(tensors, m, role)?.as_f32().ok_or_else(|| {
+        Error::dtype_mismatch(format!(
+            "tensor {:?} is not floating point",
+            tensor_name(m, role)
+        ))
+    })
 }
 
-fn i64s<'t>(tensors: &'t BTreeMap<String, Tensor>, m: usize, role: Role) -> Result<&'t [i64], Error> {
-    get(tensors, m, role)?
-        .as_i64()
-        .ok_or_else(|| Error::dtype_mismatch(format!("tensor {:?} is not I64", tensor_name(m, role))))
+fn i64s<'t>(
+    tensors: &'t BTreeMap<String, Tensor>,
+    m: usize,
+    role: Role,
+) -> Result<&'t [i64], Error> {
+    get(tensors, m, role)?.as_i64().ok_or_else(|| {
+        Error::dtype_mismatch(format!("tensor {:?} is not I64", tensor_name(m, role)))
+    })
 }
 
 fn rows_of(tensors: &BTreeMap<String, Tensor>, m: usize, role: Role) -> Result<usize, Error> {
@@ -352,10 +369,16 @@ fn rows_of(tensors: &BTreeMap<String, Tensor>, m: usize, role: Role) -> Result<u
         .shape()
         .first()
         .copied()
-        .ok_or_else(|| Error::shape_mismatch(format!("tensor {:?} has rank 0", tensor_name(m, role))))
+        .ok_or_else(|| {
+            Error::shape_mismatch(format!("tensor {:?} has rank 0", tensor_name(m, role)))
+        })
 }
 
-fn check_step_values(m: usize, roles: &[Role], tensors: &BTreeMap<String, Tensor>) -> Result<(), Error> {
+fn check_step_values(
+    m: usize,
+    roles: &[Role],
+    tensors: &BTreeMap<String, Tensor>,
+) -> Result<(), Error> {
     for &role in roles {
         match role {
             Role::RegressionWeight => {
@@ -459,7 +482,10 @@ fn row_mass(m: usize, last: Role, tensors: &BTreeMap<String, Tensor>) -> Result<
             }
         }
         _ => {
-            let (rows, vals) = (i64s(tensors, m, Role::PlanRows)?, f32s(tensors, m, Role::PlanValues)?);
+            let (rows, vals) = (
+                i64s(tensors, m, Role::PlanRows)?,
+                f32s(tensors, m, Role::PlanValues)?,
+            );
             for (&i, &v) in rows.iter().zip(vals) {
                 if let Some(s) = usize::try_from(i).ok().and_then(|i| mass.get_mut(i)) {
                     *s += f64::from(v);
@@ -474,7 +500,11 @@ fn row_mass(m: usize, last: Role, tensors: &BTreeMap<String, Tensor>) -> Result<
 /// the barycentric projection B_i = Σ_j P_ij t_j / Σ_j P_ij (computed in f64) within
 /// |Y_ij − B_ij| ≤ ε(1 + |B_ij|), ε = 1e-4 (F32 images), 1e-3 (F16), 8e-3 (BF16).
 pub fn check_deep(manifest: &Manifest, tensors: &BTreeMap<String, Tensor>) -> Result<(), Error> {
-    let Some(map) = manifest.map.as_ref().filter(|_| manifest.method == Method::Dimas) else {
+    let Some(map) = manifest
+        .map
+        .as_ref()
+        .filter(|_| manifest.method == Method::Dimas)
+    else {
         return Ok(());
     };
     if map.plan == Plan::None || !map.target_samples {
@@ -534,13 +564,20 @@ pub fn check_deep(manifest: &Manifest, tensors: &BTreeMap<String, Tensor>) -> Re
                 } else {
                     None
                 };
-                let dense = if low_rank.is_none() { Some(f32s(tensors, m, Role::PlanDense)?) } else { None };
+                let dense = if low_rank.is_none() {
+                    Some(f32s(tensors, m, Role::PlanDense)?)
+                } else {
+                    None
+                };
                 let mut start = 0;
                 while start < n {
                     let rows = BLOCK.min(n - start);
                     let out = MatMut::from_row_major_slice_mut(&mut bary[..rows * d], rows, d);
                     if let Some((q, rank, w)) = &low_rank {
-                        let qb: Vec<f64> = q[start * rank..(start + rows) * rank].iter().map(|&v| f64::from(v)).collect();
+                        let qb: Vec<f64> = q[start * rank..(start + rows) * rank]
+                            .iter()
+                            .map(|&v| f64::from(v))
+                            .collect();
                         faer::linalg::matmul::matmul(
                             out,
                             Accum::Replace,
@@ -550,7 +587,10 @@ pub fn check_deep(manifest: &Manifest, tensors: &BTreeMap<String, Tensor>) -> Re
                             Par::Seq,
                         );
                     } else if let Some(p) = dense {
-                        let pb: Vec<f64> = p[start * k..(start + rows) * k].iter().map(|&v| f64::from(v)).collect();
+                        let pb: Vec<f64> = p[start * k..(start + rows) * k]
+                            .iter()
+                            .map(|&v| f64::from(v))
+                            .collect();
                         faer::linalg::matmul::matmul(
                             out,
                             Accum::Replace,
@@ -570,8 +610,13 @@ pub fn check_deep(manifest: &Manifest, tensors: &BTreeMap<String, Tensor>) -> Re
                 let vals = f32s(tensors, m, Role::PlanValues)?;
                 let mut full = vec![0.0f64; n * d];
                 for ((&i, &j), &v) in rows_idx.iter().zip(cols_idx).zip(vals) {
-                    let (Ok(i), Ok(j)) = (usize::try_from(i), usize::try_from(j)) else { continue };
-                    let (Some(dst), Some(src)) = (full.get_mut(i * d..(i + 1) * d), target64.get(j * d..(j + 1) * d)) else {
+                    let (Ok(i), Ok(j)) = (usize::try_from(i), usize::try_from(j)) else {
+                        continue;
+                    };
+                    let (Some(dst), Some(src)) = (
+                        full.get_mut(i * d..(i + 1) * d),
+                        target64.get(j * d..(j + 1) * d),
+                    ) else {
                         continue;
                     };
                     let v = f64::from(v);
@@ -600,8 +645,13 @@ fn compare_block(
     for r in 0..rows {
         let i = start + r;
         let s = mass.get(i).copied().unwrap_or(0.0);
-        let (Some(b_row), Some(y_row)) = (weighted.get(r * d..(r + 1) * d), image.get(i * d..(i + 1) * d)) else {
-            return Err(Error::image_mismatch(format!("step {m}: row {i} out of range")));
+        let (Some(b_row), Some(y_row)) = (
+            weighted.get(r * d..(r + 1) * d),
+            image.get(i * d..(i + 1) * d),
+        ) else {
+            return Err(Error::image_mismatch(format!(
+                "step {m}: row {i} out of range"
+            )));
         };
         for (j, (&w, &y)) in b_row.iter().zip(y_row).enumerate() {
             let b = w / s;

@@ -60,7 +60,13 @@ def decode(data: bytes | bytearray | memoryview, limits: Limits = Limits()) -> A
     check_tensors(manifest, src, limits)
     tensors = {}
     for name in sorted(infos):
-        arr = values(name)
+        try:
+            arr = values(name)
+        except ValueError:
+            # Only an unknown tensor can get here: a zero-element tensor whose shape numpy
+            # cannot represent (a dimension >= 2^63, or more than 64 dimensions). Unknown
+            # tensors are ignored (§3.5), so it is left out of the artifact.
+            continue
         tensors[name] = BF16Array(arr) if infos[name].dtype == "BF16" else arr
     return Artifact(manifest, tensors)
 
@@ -82,6 +88,16 @@ def read_file(path, limits: Limits = Limits()) -> Artifact:
     return decode(data, limits)
 
 
+def _target_mode(path: str) -> int:
+    """Keep an existing file's mode; otherwise 0o666 minus the umask (mkstemp uses 0o600)."""
+    try:
+        return os.stat(path).st_mode & 0o7777
+    except OSError:
+        mask = os.umask(0)
+        os.umask(mask)
+        return 0o666 & ~mask
+
+
 def write_bytes_atomic(path, data: bytes) -> None:
     """Write ``data`` to ``path`` via a temporary file in the same directory + os.replace."""
     path = os.fspath(path)
@@ -93,6 +109,7 @@ def write_bytes_atomic(path, data: bytes) -> None:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, _target_mode(path))
         os.replace(tmp, path)
         tmp = None
     except OSError as e:

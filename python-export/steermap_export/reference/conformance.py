@@ -8,7 +8,6 @@ Prints one line per failing case and a final line ``N passed, N failed``; exits 
 from __future__ import annotations
 
 import json
-import math
 import os
 import sys
 from dataclasses import dataclass

@@ -17,7 +17,7 @@ import os
 import shutil
 import sys
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import msgpack
 import numpy as np
@@ -30,7 +30,7 @@ from .container import build_raw, parse_container
 from .deep import validate_deep
 from .errors import ErrorCode as E
 from .errors import SteermapError
-from .halfprec import BF16Array, to_half
+from .halfprec import BF16Array
 from .margins import MarginError, check_call_margins
 
 BASE_SEED = 20250101
@@ -527,6 +527,19 @@ def valid_cases() -> list[Case]:
     c.standard(alphas=(0.5,))
     cases.append(Case("header-space-padding", "2.1", "header padded at its end with 61 ASCII spaces (not a multiple of 8).", data, "valid", calls=c.calls))
 
+    # zero-element tensors with huge dimensions (no overflow: partial products stay < 2^64)
+    rng = rng_for("zero-size-huge-dims")
+    a = synth.dimas_artifact(rng, d=4, ns=[5], tokens=[0])
+    hdr, buf = split(encode(a))
+    hdr["x.zero.a"] = {"dtype": "F64", "shape": [0, 1 << 40], "data_offsets": [0, 0]}
+    hdr["x.zero.b"] = {"dtype": "U8", "shape": [1 << 32, 0, 1 << 31], "data_offsets": [len(buf), len(buf)]}
+    hdr["x.zero.c"] = {"dtype": "I16", "shape": [0, (1 << 64) - 1], "data_offsets": [0, 0]}
+    data = rebuild(hdr, buf)
+    decode(data)
+    c = Calls(a, rng)
+    c.standard(alphas=(0.5,))
+    cases.append(Case("zero-size-huge-dims", "2.2.6", "unknown zero-element tensors with shapes [0, 2^40], [2^32, 0, 2^31] and [0, 2^64-1]: no partial product reaches 2^64, so the container is valid (readers must not allocate by shape).", data, "valid", calls=c.calls))
+
     # ---------------- runtime errors (§6.1)
     rng = rng_for("apply-errors")
     a = synth.dimas_artifact(rng, d=4, ns=[6, 6], tokens=[1, 2])
@@ -662,6 +675,7 @@ def invalid_cases() -> list[Case]:
     endb = len(buf)
     bad("bad-offsets-shape-overflow", "2.2.6", "an extra tensor of shape [2^32, 2^32, 1] U8: the element count overflows 64 bits.", hedit(lambda h: h.update({"x.huge": {"dtype": "U8", "shape": [1 << 32, 1 << 32, 1], "data_offsets": [endb, endb]}})), E.INVALID_OFFSETS)
     bad("bad-offsets-bytes-overflow", "2.2.6", "an extra F32 tensor of shape [2^62]: the byte size overflows 64 bits.", hedit(lambda h: h.update({"x.huge": {"dtype": "F32", "shape": [1 << 62], "data_offsets": [endb, endb]}})), E.INVALID_OFFSETS)
+    bad("bad-offsets-partial-product-overflow", "2.2.6", "an extra U8 tensor of shape [2^32, 2^32, 0]: the left-to-right product overflows before the factor 0.", hedit(lambda h: h.update({"x.huge": {"dtype": "U8", "shape": [1 << 32, 1 << 32, 0], "data_offsets": [endb, endb]}})), E.INVALID_OFFSETS)
     bad("bad-offsets-huge-claim", "2.2.6", "an extra F32 tensor claiming 2^63 bytes: consistent with its shape but past the buffer (no allocation may follow).", hedit(lambda h: h.update({"x.huge": {"dtype": "F32", "shape": [1 << 61], "data_offsets": [endb, endb + (1 << 63)]}})), E.INVALID_OFFSETS)
     bad("bad-offsets-zero-size-tie-wrong-length", "2.2.6", "a zero-size tensor ([b, b]) whose shape says 4 bytes.", hedit(lambda h: h.update({"x.empty": {"dtype": "F32", "shape": [1], "data_offsets": [0, 0]}})), E.INVALID_OFFSETS)
 
@@ -847,7 +861,7 @@ def sparse_dup_wrong(a: Artifact) -> bytes:
     cols = np.asarray(t["steps.0.plan.cols"])
     vals = np.asarray(t["steps.0.plan.values"]).astype(np.float64)
     tg = synth.stored(t["steps.0.target"])
-    n = rows.max() + 1
+    n = a.tensors["steps.0.source"].shape[0]
     seen = {}
     for r, c_, v in zip(rows, cols, vals):
         seen.setdefault((int(r), int(c_)), v)  # first occurrence only

@@ -1,0 +1,75 @@
+//! `Steerer::apply` allocates nothing on success (after `Steerer::new`).
+#![allow(unsafe_code)]
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use steermap::manifest::{Aggregation, Method};
+use steermap::{ArtifactBuilder, Steerer};
+
+struct Counting;
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::SeqCst);
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::SeqCst);
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn apply_does_not_allocate() {
+    let d = 96;
+    let n = 300;
+    let mut state = 11u64;
+    let mut rnd = move || {
+        state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    };
+    for (method, agg) in [
+        (Method::Dimas, Aggregation::PerToken),
+        (Method::Dimas, Aggregation::TokenMean),
+        (Method::MeanDifference, Aggregation::Majority),
+        (Method::Regression, Aggregation::TokenMean),
+        (Method::Regression, Aggregation::PerToken),
+    ] {
+        let mut b = ArtifactBuilder::new(method, d, 2, &[0, 2, 3]);
+        b.manifest_mut().gate.aggregation = agg;
+        for m in 0..2 {
+            b.gate(m, vec![0.0; d], 1.0);
+            match method {
+                Method::Dimas => {
+                    let s: Vec<f32> = (0..n * d).map(|_| rnd()).collect();
+                    let y: Vec<f32> = (0..n * d).map(|_| rnd()).collect();
+                    b.dimas(m, s, y);
+                }
+                Method::MeanDifference => {
+                    b.shift(m, vec![0.5; d]);
+                }
+                Method::Regression => {
+                    b.regression(m, vec![0.5; d], 0.0, 1.0);
+                }
+            }
+        }
+        let mut s = Steerer::new(&b.build().unwrap()).unwrap();
+        let mut h: Vec<f32> = (0..5 * d).map(|_| rnd()).collect();
+        s.apply(0, &mut h, 5, 0.5).unwrap(); // warm-up
+        let before = ALLOCS.load(Ordering::SeqCst);
+        for m in [0, 1, 0, 1] {
+            let steered = s.apply(m, &mut h, 5, 0.5).unwrap();
+            assert_eq!(steered.len(), 3);
+            let _ = s.apply(m, &mut h, 5, 1.0).unwrap();
+        }
+        assert_eq!(ALLOCS.load(Ordering::SeqCst) - before, 0, "{method:?} {agg:?} allocated");
+    }
+}
