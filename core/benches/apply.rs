@@ -1,4 +1,5 @@
-//! `Steerer::apply` per flow-matching step, pruned vs brute-force nearest neighbour.
+//! `Steerer::apply` per flow-matching step: pruned (PCA bound, then GEMV filter) vs GEMV filter
+//! alone vs brute-force nearest neighbour.
 //!
 //! Paper-sized DiMaS artifact: n = 3500 source samples, d = 720, 1 token, 10 steps, the gate
 //! always firing. Two synthetic data sets:
@@ -18,6 +19,7 @@ use std::hint::black_box;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use steermap::manifest::Method;
+use steermap::nn::Strategy;
 use steermap::{Artifact, ArtifactBuilder, Steerer};
 
 const N: usize = 3500;
@@ -126,9 +128,13 @@ fn bench_set(c: &mut Criterion, label: &str, artifact: &Artifact, queries: &[Vec
     let mut group = c.benchmark_group(format!("apply/{label}"));
     let steps = artifact.num_steps();
     let d = artifact.hidden_size();
-    for brute in [false, true] {
+    for (name, strategy) in [
+        ("pruned", Strategy::Auto),
+        ("gemv-filter", Strategy::GemvFilter),
+        ("brute", Strategy::BruteForce),
+    ] {
         let mut steerer = Steerer::new(artifact).expect("prepare");
-        steerer.set_force_brute_force(brute);
+        steerer.set_nn_strategy(strategy);
         let alpha = steerer.default_alpha();
         // Report how often the gate fires and how many exact distances the search evaluates.
         let (mut fired, mut evals, mut calls) = (0usize, 0usize, 0usize);
@@ -144,12 +150,12 @@ fn bench_set(c: &mut Criterion, label: &str, artifact: &Artifact, queries: &[Vec
         }
         eprintln!(
             "apply/{label}/{}: gate fired on {fired}/{calls} calls, mean exact distance evaluations {:.1}",
-            if brute { "brute" } else { "pruned" },
+            name,
             evals as f64 / calls.max(1) as f64
         );
         let mut buf = vec![0.0f32; queries.first().and_then(|q| q.first()).map_or(0, Vec::len)];
         let mut i = 0usize;
-        group.bench_function(BenchmarkId::from_parameter(if brute { "brute" } else { "pruned" }), |b| {
+        group.bench_function(BenchmarkId::from_parameter(name), |b| {
             b.iter(|| {
                 let m = i % steps;
                 let qs = &queries[m];

@@ -1,24 +1,30 @@
 //! Exact nearest-neighbour search over a step's source rows (spec §6.4, §6.7).
 //!
 //! The result is always `argmin_i dist(h, X_i)` with ties to the lowest index, where `dist` is
-//! [`sq_dist`] (differences and sum in f64 over the original coordinates). Pruning only skips
-//! rows that provably cannot win:
+//! [`sq_dist`] (differences and sum in f64 over the original coordinates). The faster stages
+//! only skip rows that provably cannot win, so every [`Strategy`] returns the brute-force answer.
 //!
-//! At prepare time the rows are centred on their mean μ and a k-dimensional orthonormal basis
-//! U (k ≤ 32) of their dominant subspace is found by randomised subspace iteration on a row
-//! sample. Every row stores p_i = Uᵀ(x_i − μ) and the norm ρ_i of its residual
-//! (I − UUᵀ)(x_i − μ). Because U is orthonormal,
+//! **PCA lower bound.** At prepare time the rows are centred on their mean μ and a
+//! k-dimensional orthonormal basis U (k ≤ 32) of their dominant subspace is found by randomised
+//! subspace iteration on a row sample. Every row stores p_i = Uᵀ(x_i − μ) and the norm ρ_i of
+//! its residual (I − UUᵀ)(x_i − μ). Because U is orthonormal,
 //!
 //! ```text
 //! ‖h − x_i‖² = ‖p_h − p_i‖² + ‖r_h − r_i‖² ≥ ‖p_h − p_i‖² + (ρ_h − ρ_i)² =: L_i .
 //! ```
 //!
-//! At apply time L_i is computed for every row in f32 (k + 1 terms instead of d), the row with
-//! the smallest L_i gives an initial best distance D, and rows are then scanned in increasing
-//! index; a row's exact distance is computed only when `L_i ≤ D·(1 + 1e-4) + slack`, where
-//! `slack` bounds the rounding error of L_i (f32 storage and arithmetic, f64 projections and
-//! the cancellation in ρ² = ‖x − μ‖² − ‖p‖²) relative to the scale (‖h − μ‖ + max‖x_i − μ‖)².
-//! The true winner always satisfies the test, so the result equals brute force exactly.
+//! At apply time L_i is computed for every row with one f32 GEMV (n × k instead of n × d), the
+//! row with the smallest L_i gives an initial best distance D, and rows are scanned in
+//! increasing index; a row's exact distance is computed only when
+//! `L_i ≤ D·(1 + 1e-4) + slack`, where `slack` bounds the rounding error of L_i (f32 storage,
+//! GEMV and combination, f64 projections and the cancellation in ρ² = ‖x − μ‖² − ‖p‖²)
+//! relative to the scale (‖h − μ‖ + max‖x_i − μ‖)². The true winner always passes the test.
+//!
+//! **GEMV filter.** When the bound cannot prune (isotropic data), one f32 GEMV gives
+//! `‖x_i‖² − 2x_i·h + ‖h‖²` for all rows with a rigorous error bound γ_d(‖x_i‖² + ‖h‖²);
+//! exact distances are computed only for rows whose lower bound is below the smallest upper
+//! bound.
+//!
 //! Data whose scale risks f32 overflow or underflow falls back to brute force.
 
 use faer::{Accum, MatMut, MatRef, Par};
@@ -31,6 +37,7 @@ const MIN_DIM: usize = 48;
 const MAX_K: usize = 32;
 /// SIMD-friendly lane count for the f32 bound loop.
 const LANES: usize = 8;
+
 /// Rows sampled to learn the subspace.
 const SAMPLE_ROWS: usize = 1024;
 /// Subspace iterations.
@@ -79,8 +86,22 @@ pub fn brute_force(rows: &[f32], d: usize, h: &[f32]) -> Option<usize> {
 pub struct SearchStats {
     /// Exact distances evaluated.
     pub exact_evaluations: usize,
-    /// Whether the pruned path was used (otherwise brute force).
-    pub pruned: bool,
+    /// Which stage decided the result.
+    pub strategy: Strategy,
+}
+
+/// How [`NnIndex::search`] finds the nearest row. Every strategy returns the same (exact)
+/// result; they differ only in speed.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
+pub enum Strategy {
+    /// PCA lower bound first; if it cannot prune enough, the GEMV filter.
+    #[default]
+    Auto,
+    /// One f32 GEMV `‖x‖² − 2x·h + ‖h‖²` over all rows with a rigorous rounding-error band,
+    /// then exact distances for the rows inside the band.
+    GemvFilter,
+    /// Exact f64 distance to every row.
+    BruteForce,
 }
 
 /// A prepared nearest-neighbour index over the source rows of one step.
@@ -89,9 +110,14 @@ pub struct NnIndex {
     n: usize,
     d: usize,
     rows: Vec<f32>,
+    /// ‖x_i‖² (f64 of the f32 rows).
+    row_norms: Vec<f64>,
+    max_row_norm: f64,
     pruner: Option<Pruner>,
+    /// n scratch values for GEMV results.
+    dots: Vec<f32>,
     last: SearchStats,
-    force_brute: bool,
+    strategy: Strategy,
 }
 
 #[derive(Debug, Clone)]
@@ -103,6 +129,8 @@ struct Pruner {
     basis: Vec<f64>,
     /// n × kp, row-major projections p_i (f32).
     proj: Vec<f32>,
+    /// ‖p_i‖² of the stored f32 projections.
+    proj_norms: Vec<f32>,
     /// n residual norms ρ_i (f32).
     resid: Vec<f32>,
     /// max_i ‖x_i − μ‖.
@@ -110,13 +138,17 @@ struct Pruner {
     /// Relative slack coefficient (see module docs).
     slack_coef: f64,
     // Scratch, sized at prepare time.
+    centred: Vec<f64>,
     ph: Vec<f64>,
     ph32: Vec<f32>,
     bounds: Vec<f32>,
 }
 
+/// Rows that must be exactly evaluated, above which the pruned scan hands over to the GEMV filter.
+const PRUNE_FRACTION: usize = 8;
+
 impl NnIndex {
-    /// Prepares the index; `rows` is n × d row-major with n ≥ 1.
+    /// Prepares the index; `rows` is n × d row-major.
     pub fn new(rows: Vec<f32>, d: usize) -> NnIndex {
         let n = if d == 0 { 0 } else { rows.len() / d };
         let pruner = if n >= MIN_ROWS && d >= MIN_DIM {
@@ -124,13 +156,21 @@ impl NnIndex {
         } else {
             None
         };
+        let row_norms: Vec<f64> = rows
+            .chunks_exact(d.max(1))
+            .map(|x| x.iter().map(|&v| f64::from(v) * f64::from(v)).sum())
+            .collect();
+        let max_row_norm = row_norms.iter().copied().fold(0.0, f64::max);
         NnIndex {
             n,
             d,
             rows,
+            row_norms,
+            max_row_norm,
             pruner,
+            dots: vec![0.0; n],
             last: SearchStats::default(),
-            force_brute: false,
+            strategy: Strategy::Auto,
         }
     }
 
@@ -144,12 +184,12 @@ impl NnIndex {
         self.n == 0
     }
 
-    /// Disables pruning (for benchmarks and tests: always brute force).
-    pub fn set_force_brute_force(&mut self, on: bool) {
-        self.force_brute = on;
+    /// Chooses the search strategy (benchmarks and tests; the result never changes).
+    pub fn set_strategy(&mut self, strategy: Strategy) {
+        self.strategy = strategy;
     }
 
-    /// Whether a pruning structure was built.
+    /// Whether a PCA pruning structure was built.
     pub fn has_pruning(&self) -> bool {
         self.pruner.is_some()
     }
@@ -164,22 +204,80 @@ impl NnIndex {
         if h.len() != self.d || self.n == 0 {
             return None;
         }
-        if !self.force_brute {
+        if self.strategy == Strategy::Auto && self.n <= PRUNE_FRACTION {
+            return self.brute(h);
+        }
+        if self.strategy == Strategy::Auto {
             if let Some(p) = self.pruner.as_mut() {
-                if let Some((i, evals)) = p.search(&self.rows, self.d, h) {
-                    self.last = SearchStats {
-                        exact_evaluations: evals,
-                        pruned: true,
-                    };
+                if let Some((i, evals)) = p.search(&self.rows, self.d, h, self.n / PRUNE_FRACTION) {
+                    self.last = SearchStats { exact_evaluations: evals, strategy: Strategy::Auto };
                     return Some(i);
                 }
             }
         }
-        self.last = SearchStats {
-            exact_evaluations: self.n,
-            pruned: false,
-        };
+        if self.strategy != Strategy::BruteForce {
+            if let Some((i, evals)) = self.gemv_filter(h) {
+                self.last = SearchStats { exact_evaluations: evals, strategy: Strategy::GemvFilter };
+                return Some(i);
+            }
+        }
+        self.brute(h)
+    }
+
+    fn brute(&mut self, h: &[f32]) -> Option<usize> {
+        self.last = SearchStats { exact_evaluations: self.n, strategy: Strategy::BruteForce };
         brute_force(&self.rows, self.d, h)
+    }
+
+    /// f32 GEMV `X·h`, then exact distances only for rows whose approximate distance is within
+    /// its rounding-error bound of the smallest upper bound. `None` when the scale risks f32
+    /// overflow (the caller then uses brute force).
+    fn gemv_filter(&mut self, h: &[f32]) -> Option<(usize, usize)> {
+        let (n, d) = (self.n, self.d);
+        let h2: f64 = h.iter().map(|&v| f64::from(v) * f64::from(v)).sum();
+        let scale = self.max_row_norm.sqrt() + h2.sqrt();
+        if !(scale * scale < 1e34) {
+            return None;
+        }
+        faer::linalg::matmul::matmul(
+            MatMut::from_column_major_slice_mut(&mut self.dots, n, 1),
+            Accum::Replace,
+            MatRef::from_row_major_slice(&self.rows, n, d),
+            MatRef::from_column_major_slice(h, d, 1),
+            1.0f32,
+            Par::Seq,
+        );
+        // |x·h − fl(x·h)| ≤ γ_d Σ|x_l h_l| ≤ γ_d (‖x‖² + ‖h‖²)/2, any summation order; plus the
+        // f64 combination and the f64 rounding of the exact distance itself.
+        let gamma = (d as f64 + 4.0) * f64::from(f32::EPSILON) * 0.5 * 1.1 + 1e-12;
+        let tiny = (d as f64 + 4.0) * 1e-44;
+        let mut upper = f64::INFINITY;
+        for (&dot, &rn) in self.dots.iter().zip(&self.row_norms) {
+            let approx = rn + h2 - 2.0 * f64::from(dot);
+            let err = gamma * (rn + h2) + tiny;
+            upper = upper.min(approx + err);
+        }
+        let mut best: Option<(usize, f64)> = None;
+        let mut evals = 0usize;
+        for (i, ((&dot, &rn), x)) in self
+            .dots
+            .iter()
+            .zip(&self.row_norms)
+            .zip(self.rows.chunks_exact(d))
+            .enumerate()
+        {
+            let approx = rn + h2 - 2.0 * f64::from(dot);
+            let err = gamma * (rn + h2) + tiny;
+            if approx - err > upper {
+                continue;
+            }
+            evals += 1;
+            let dist = sq_dist(h, x);
+            if best.is_none_or(|(_, b)| dist < b) {
+                best = Some((i, dist));
+            }
+        }
+        best.map(|(i, _)| (i, evals))
     }
 }
 
@@ -353,11 +451,17 @@ impl Pruner {
         // cancellation in ρ² (≈ 8·sqrt(4(d + k)·ε₆₄)).
         let eta = 4.0 * (d + kp + 16) as f64 * f64::EPSILON;
         let slack_coef = 2e-5 + 8.0 * eta.sqrt();
+        let proj_norms = proj
+            .chunks_exact(kp)
+            .map(|p| p.iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>() as f32)
+            .collect();
         Some(Pruner {
             kp,
+            centred: vec![0.0; d],
             mean,
             basis,
             proj,
+            proj_norms,
             resid,
             r_max,
             slack_coef,
@@ -367,54 +471,52 @@ impl Pruner {
         })
     }
 
-    /// Pruned search; `None` when the query's scale is unsafe for the f32 bounds (the caller
-    /// then uses brute force). Returns (index, exact evaluations).
-    fn search(&mut self, rows: &[f32], d: usize, h: &[f32]) -> Option<(usize, usize)> {
+    /// Pruned search; `None` when the query's scale is unsafe for the f32 bounds or more than
+    /// `max_evals` rows would need an exact distance (the caller then uses the GEMV filter).
+    /// Returns (index, exact evaluations).
+    fn search(&mut self, rows: &[f32], d: usize, h: &[f32], max_evals: usize) -> Option<(usize, usize)> {
         let kp = self.kp;
-        // p_h = Uᵀ(h − μ) and ‖h − μ‖², in f64.
-        self.ph.iter_mut().for_each(|v| *v = 0.0);
+        let n = self.resid.len();
+        // c = h − μ, ‖c‖², p_h = Uᵀc (f64).
         let mut c2 = 0.0f64;
-        for ((&hv, &m), urow) in h.iter().zip(&self.mean).zip(self.basis.chunks_exact(kp)) {
-            let c = f64::from(hv) - m;
-            c2 += c * c;
-            self.ph.iter_mut().zip(urow).for_each(|(p, &u)| *p += c * u);
+        for ((c, &hv), &m) in self.centred.iter_mut().zip(h).zip(&self.mean) {
+            *c = f64::from(hv) - m;
+            c2 += *c * *c;
         }
+        faer::linalg::matmul::matmul(
+            MatMut::from_column_major_slice_mut(&mut self.ph, kp, 1),
+            Accum::Replace,
+            MatRef::from_row_major_slice(&self.basis, d, kp).transpose(),
+            MatRef::from_column_major_slice(&self.centred, d, 1),
+            1.0f64,
+            Par::Seq,
+        );
         let p2: f64 = self.ph.iter().map(|v| v * v).sum();
-        let rho_h = (c2 - p2).max(0.0).sqrt();
+        let rho_h = (c2 - p2).max(0.0).sqrt() as f32;
         let scale = c2.sqrt() + self.r_max;
         let scale2 = scale * scale;
         if !(scale2 < 1e34 && scale2 > 1e-28) {
             return None;
         }
-        self.ph32
-            .iter_mut()
-            .zip(&self.ph)
-            .for_each(|(o, &v)| *o = v as f32);
-        let rho_h32 = rho_h as f32;
+        self.ph32.iter_mut().zip(&self.ph).for_each(|(o, &v)| *o = v as f32);
+        let ph2 = self.ph32.iter().map(|&v| v * v).sum::<f32>();
 
-        // Lower bounds L_i, and the row with the smallest one.
+        // L_i = ‖p_i‖² + ‖p_h‖² − 2 p_i·p_h + (ρ_h − ρ_i)², one f32 GEMV.
+        faer::linalg::matmul::matmul(
+            MatMut::from_column_major_slice_mut(&mut self.bounds, n, 1),
+            Accum::Replace,
+            MatRef::from_row_major_slice(&self.proj, n, kp),
+            MatRef::from_column_major_slice(&self.ph32, kp, 1),
+            -2.0f32,
+            Par::Seq,
+        );
+        for ((l, &pn), &rho) in self.bounds.iter_mut().zip(&self.proj_norms).zip(&self.resid) {
+            let dr = rho_h - rho;
+            *l += pn + ph2 + dr * dr;
+        }
         let mut best_i = 0usize;
         let mut best_l = f32::INFINITY;
-        let ph32 = &self.ph32;
-        for (i, ((out, prow), &rho)) in self
-            .bounds
-            .iter_mut()
-            .zip(self.proj.chunks_exact(kp))
-            .zip(&self.resid)
-            .enumerate()
-        {
-            let mut acc = [0.0f32; LANES];
-            for (pc, hc) in prow.chunks_exact(LANES).zip(ph32.chunks_exact(LANES)) {
-                for q in 0..LANES {
-                    let t = hc[q] - pc[q];
-                    acc[q] += t * t;
-                }
-            }
-            let dr = rho_h32 - rho;
-            let l = ((acc[0] + acc[4]) + (acc[1] + acc[5]))
-                + ((acc[2] + acc[6]) + (acc[3] + acc[7]))
-                + dr * dr;
-            *out = l;
+        for (i, &l) in self.bounds.iter().enumerate() {
             if l < best_l {
                 best_l = l;
                 best_i = i;
@@ -423,8 +525,12 @@ impl Pruner {
 
         let slack = self.slack_coef * scale2 + 1e-37;
         let mut best_d = sq_dist(h, rows.get(best_i * d..(best_i + 1) * d)?);
-        let mut evals = 1usize;
         let mut thr = (best_d * (1.0 + 1e-4) + slack) as f32;
+        let candidates = self.bounds.iter().filter(|&&l| l <= thr).count();
+        if candidates > max_evals {
+            return None;
+        }
+        let mut evals = 1usize;
         for (i, (&l, x)) in self.bounds.iter().zip(rows.chunks_exact(d)).enumerate() {
             if l > thr || i == best_i {
                 continue;

@@ -3,7 +3,7 @@
 use crate::artifact::Artifact;
 use crate::error::Error;
 use crate::manifest::{Aggregation, Calibration, Method};
-use crate::nn::{NnIndex, SearchStats};
+use crate::nn::{NnIndex, SearchStats, Strategy};
 
 /// A prepared steering runtime for one artifact.
 ///
@@ -172,11 +172,12 @@ impl Steerer {
         }
     }
 
-    /// Forces brute-force nearest-neighbour search (benchmarks, tests).
-    pub fn set_force_brute_force(&mut self, on: bool) {
+    /// Chooses the nearest-neighbour search strategy of every step (benchmarks, tests); the
+    /// results never change, only the speed.
+    pub fn set_nn_strategy(&mut self, strategy: Strategy) {
         for s in &mut self.steps {
             if let StepMap::Dimas { index, .. } = &mut s.map {
-                index.set_force_brute_force(on);
+                index.set_strategy(strategy);
             }
         }
     }

@@ -1,6 +1,6 @@
 //! The pruned nearest-neighbour search equals brute force exactly.
 
-use steermap::nn::{brute_force, NnIndex};
+use steermap::nn::{brute_force, NnIndex, Strategy};
 
 struct Rng(u64);
 impl Rng {
@@ -33,13 +33,16 @@ fn structured(rng: &mut Rng, n: usize, d: usize, r: usize, noise: f32) -> Vec<f3
     out
 }
 
+/// Checks every strategy against brute force; returns the mean exact evaluations of `Auto`.
 fn check(rows: &[f32], d: usize, queries: &[Vec<f32>]) -> usize {
     let mut idx = NnIndex::new(rows.to_vec(), d);
     let mut evals = 0;
     for q in queries {
-        let got = idx.search(q);
         let want = brute_force(rows, d, q);
-        assert_eq!(got, want);
+        for strategy in [Strategy::GemvFilter, Strategy::BruteForce, Strategy::Auto] {
+            idx.set_strategy(strategy);
+            assert_eq!(idx.search(q), want, "{strategy:?}");
+        }
         evals += idx.last_stats().exact_evaluations;
     }
     evals / queries.len().max(1)

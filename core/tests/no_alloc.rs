@@ -5,6 +5,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use steermap::manifest::{Aggregation, Method};
+use steermap::nn::Strategy;
 use steermap::{ArtifactBuilder, Steerer};
 
 struct Counting;
@@ -62,14 +63,40 @@ fn apply_does_not_allocate() {
             }
         }
         let mut s = Steerer::new(&b.build().unwrap()).unwrap();
-        let mut h: Vec<f32> = (0..5 * d).map(|_| rnd()).collect();
-        s.apply(0, &mut h, 5, 0.5).unwrap(); // warm-up
-        let before = ALLOCS.load(Ordering::SeqCst);
-        for m in [0, 1, 0, 1] {
-            let steered = s.apply(m, &mut h, 5, 0.5).unwrap();
-            assert_eq!(steered.len(), 3);
-            let _ = s.apply(m, &mut h, 5, 1.0).unwrap();
+        for strategy in [Strategy::Auto, Strategy::GemvFilter, Strategy::BruteForce] {
+            s.set_nn_strategy(strategy);
+            let mut h: Vec<f32> = (0..5 * d).map(|_| rnd()).collect();
+            let before = ALLOCS.load(Ordering::SeqCst);
+            for m in [0, 1, 0, 1] {
+                let steered = s.apply(m, &mut h, 5, 0.5).unwrap();
+                assert_eq!(steered.len(), 3);
+                let _ = s.apply(m, &mut h, 5, 1.0).unwrap();
+            }
+            assert_eq!(ALLOCS.load(Ordering::SeqCst) - before, 0, "{method:?} {agg:?} {strategy:?} allocated");
         }
-        assert_eq!(ALLOCS.load(Ordering::SeqCst) - before, 0, "{method:?} {agg:?} allocated");
     }
+}
+
+#[test]
+fn apply_on_a_fresh_thread_does_not_allocate() {
+    let d = 64;
+    let n = 200;
+    let rows: Vec<f32> = (0..n * d).map(|i| ((i * 7919) % 1000) as f32 / 1000.0).collect();
+    let mut b = ArtifactBuilder::new(Method::Dimas, d, 1, &[0]);
+    b.gate(0, vec![0.0; d], 1.0).dimas(0, rows.clone(), rows);
+    let mut s = Steerer::new(&b.build().unwrap()).unwrap();
+    std::thread::scope(|scope| {
+        scope
+            .spawn(|| {
+                let mut h: Vec<f32> = (0..d).map(|i| i as f32 / 64.0).collect();
+                for strategy in [Strategy::GemvFilter, Strategy::Auto] {
+                    s.set_nn_strategy(strategy);
+                    let before = ALLOCS.load(Ordering::SeqCst);
+                    s.apply(0, &mut h, 1, 0.5).unwrap();
+                    assert_eq!(ALLOCS.load(Ordering::SeqCst) - before, 0, "{strategy:?}");
+                }
+            })
+            .join()
+            .unwrap();
+    });
 }

@@ -95,8 +95,12 @@ def _resolve(module: str, name: str):
             f"legacy file references {module}.{name}, which is not on the allow-list "
             f"(see steermap_export.legacy.ALLOWED_GLOBALS); refusing to load it",
         )
+    import warnings
+
     try:
-        return getattr(importlib.import_module(module), name)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)  # numpy.core.* aliases on numpy 2
+            return getattr(importlib.import_module(module), name)
     except (ImportError, AttributeError) as e:
         raise ExportError("legacy_format", f"cannot import allowed class {module}.{name}: {e}") from None
 
@@ -117,11 +121,14 @@ def restricted_loads(data: bytes):
 
 def _torch_safe_globals():
     import importlib
+    import warnings
 
     objs = []
     for module, name in sorted(ALLOWED_GLOBALS):
         try:
-            objs.append(getattr(importlib.import_module(module), name))
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)  # numpy.core.* aliases on numpy 2
+                objs.append(getattr(importlib.import_module(module), name))
         except (ImportError, AttributeError):
             continue
     return objs
@@ -193,7 +200,9 @@ def _classifier(obj, m):
     classes = list(getattr(obj, "classes_", []))
     if len(classes) != 2:
         raise ExportError("legacy_format", f"classifiers[{m}] is not a binary classifier (classes {classes})")
-    probA, probB = np.asarray(obj.probA_).reshape(-1), np.asarray(obj.probB_).reshape(-1)
+    # the libsvm Platt parameters live in _probA/_probB (probA_/probB_ are deprecated views of them)
+    probA = np.asarray(obj.__dict__["_probA"] if "_probA" in obj.__dict__ else getattr(obj, "probA_", [])).reshape(-1)
+    probB = np.asarray(obj.__dict__["_probB"] if "_probB" in obj.__dict__ else getattr(obj, "probB_", [])).reshape(-1)
     if probA.size != 1 or probB.size != 1:
         raise ExportError("legacy_format", f"classifiers[{m}] has no Platt model (fitted without probability=True)")
     w = np.asarray(obj.coef_, dtype=np.float64).reshape(-1)

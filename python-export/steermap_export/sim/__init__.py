@@ -9,9 +9,14 @@ LeRobot's tooling can use it with
 
 from __future__ import annotations
 
-import gymnasium as gym
+import os
 
-from .env import ACTION_DIM, N_INIT_STATES, STATE_DIM, TASK_NAMES, TASKS, TabletopEnv, init_state
+# MuJoCo picks its OpenGL backend when it is first imported: headless EGL unless the user chose.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium as gym  # noqa: E402
+
+from .env import ACTION_DIM, N_INIT_STATES, STATE_DIM, TASK_NAMES, TASKS, TabletopEnv, init_state  # noqa: E402
 
 GYM_IDS = {name: f"steermap_sim/{name.capitalize()}-v0" for name in TASK_NAMES}
 

@@ -1,0 +1,91 @@
+"""The steermap-export console script: synth -> fit -> read back; convert-legacy; bad input; no partial output."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+
+import steermap_export.fit as fitmod
+from _export_helpers import save_artifact, small_data
+from steermap_export.cli import main
+from steermap_export.dataset import save_input
+from steermap_export.reference import read_file, validate_deep
+
+
+@pytest.fixture(scope="module")
+def input_file(tmp_path_factory):
+    p = tmp_path_factory.mktemp("cli") / "synth.npz"
+    assert main(["synth", "--output", str(p), "--d", "8", "--num-steps", "2", "--episodes-per-task", "5",
+                 "--frames", "12"]) == 0
+    return p
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["--method", "dimas", "--solver", "emd", "--store-plan", "--direction", "decrease"],
+        ["--method", "dimas", "--solver", "pot-lowrank", "--solver-params", '{"numItermax": 20}',
+         "--direction", "increase", "--steps", "1", "--store-plan"],
+        ["--method", "mean-difference", "--direction", "increase", "--split", "2"],
+        ["--method", "regression", "--direction", "decrease", "--feature", "z-displacement", "--split", "cross-suite",
+         "--train-suite", "suite-0", "--test-suite", "suite-1", "--min-tail-samples", "5"],
+    ],
+)
+def test_fit_command(input_file, tmp_path, args, capsys):
+    out = tmp_path / "a.steer.safetensors"
+    rc = main(["fit", "--input", str(input_file), "--output", str(out), "--no-progress", "--no-gate-cv",
+               "--policy-id", "test/policy", "--created-at", "2025-01-01T00:00:00Z", *args])
+    assert rc == 0, capsys.readouterr().err
+    art = read_file(out)
+    validate_deep(art)
+    assert art.manifest["target"]["policy_id"] == "test/policy"
+    assert art.manifest["provenance"]["created_at"] == "2025-01-01T00:00:00Z"
+    assert "wrote" in capsys.readouterr().out
+    save_artifact("cli-" + "-".join(a.strip("-") for a in args if not a.startswith("{"))[:60], art)
+
+
+def test_fit_bad_input_exit_code_and_message(input_file, tmp_path, capsys):
+    out = tmp_path / "bad.steer.safetensors"
+    rc = main(["fit", "--input", str(input_file), "--output", str(out), "--direction", "decrease",
+               "--solver", "simplex"])
+    assert rc == 2 and "error [unknown_solver]" in capsys.readouterr().err and not out.exists()
+    d = small_data()
+    d.hidden[0][3, 1] = np.nan
+    bad_in = save_input(tmp_path / "nan.npz", d)
+    rc = main(["fit", "--input", str(bad_in), "--output", str(out), "--direction", "decrease"])
+    assert rc == 2 and "error [non_finite_input]" in capsys.readouterr().err and not out.exists()
+
+
+def test_interrupted_fit_leaves_no_artifact(input_file, tmp_path, monkeypatch, capsys):
+    out = tmp_path / "int.steer.safetensors"
+    calls = {"n": 0}
+    real = fitmod.solve
+
+    def interrupt(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(fitmod, "solve", interrupt)
+    rc = main(["fit", "--input", str(input_file), "--output", str(out), "--direction", "decrease", "--solver", "emd",
+               "--no-progress"])
+    assert rc == 130 and not out.exists()
+    assert not list(tmp_path.glob("*.tmp")) and not list(tmp_path.glob(".*tmp"))
+
+
+def test_convert_legacy_command(tmp_path, capsys):
+    from test_legacy import build_legacy_dict
+
+    obj = build_legacy_dict(small_data(seed=5, num_steps=1), numItermax=20)
+    src = tmp_path / "FM_steering_vecs_OT_speed.pt"
+    src.write_bytes(pickle.dumps(obj))
+    out = tmp_path / "legacy.steer.safetensors"
+    rc = main(["convert-legacy", str(src), "--direction", "decrease", "--output", str(out),
+               "--policy-id", "lerobot/smolvla_libero", "--policy-type", "smolvla", "--store-plan"])
+    assert rc == 0, capsys.readouterr().err
+    validate_deep(read_file(out))
+    rc = main(["convert-legacy", str(src), "--direction", "decrease", "--output", str(out)])
+    assert rc == 2 and "policy-id" in capsys.readouterr().err
