@@ -510,15 +510,19 @@ impl Pruner {
             -2.0f32,
             Par::Seq,
         );
-        for ((l, &pn), &rho) in self.bounds.iter_mut().zip(&self.proj_norms).zip(&self.resid) {
-            let dr = rho_h - rho;
-            *l += pn + ph2 + dr * dr;
-        }
         let mut best_i = 0usize;
         let mut best_l = f32::INFINITY;
-        for (i, &l) in self.bounds.iter().enumerate() {
-            if l < best_l {
-                best_l = l;
+        for (i, ((l, &pn), &rho)) in self
+            .bounds
+            .iter_mut()
+            .zip(&self.proj_norms)
+            .zip(&self.resid)
+            .enumerate()
+        {
+            let dr = rho_h - rho;
+            *l += pn + ph2 + dr * dr;
+            if *l < best_l {
+                best_l = *l;
                 best_i = i;
             }
         }
@@ -526,14 +530,13 @@ impl Pruner {
         let slack = self.slack_coef * scale2 + 1e-37;
         let mut best_d = sq_dist(h, rows.get(best_i * d..(best_i + 1) * d)?);
         let mut thr = (best_d * (1.0 + 1e-4) + slack) as f32;
-        let candidates = self.bounds.iter().filter(|&&l| l <= thr).count();
-        if candidates > max_evals {
-            return None;
-        }
         let mut evals = 1usize;
         for (i, (&l, x)) in self.bounds.iter().zip(rows.chunks_exact(d)).enumerate() {
             if l > thr || i == best_i {
                 continue;
+            }
+            if evals >= max_evals {
+                return None;
             }
             let dist = sq_dist(h, x);
             evals += 1;

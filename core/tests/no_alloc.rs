@@ -30,6 +30,7 @@ static GLOBAL: Counting = Counting;
 
 #[test]
 fn apply_does_not_allocate() {
+    apply_on_a_fresh_thread_does_not_allocate();
     let d = 96;
     let n = 300;
     let mut state = 11u64;
@@ -77,7 +78,8 @@ fn apply_does_not_allocate() {
     }
 }
 
-#[test]
+/// Called from the single test below (the allocation counter is global, so the checks must not
+/// run concurrently).
 fn apply_on_a_fresh_thread_does_not_allocate() {
     let d = 64;
     let n = 200;

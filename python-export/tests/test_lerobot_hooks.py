@@ -280,3 +280,24 @@ def test_pi05_steering_majority_and_alpha0(pi05, tmp_path):
     assert len(log1[1]) == policy.config.num_inference_steps
     with pytest.raises(HookPointError, match="out of range"):
         adapter.resolve_layer(policy, 3)
+
+
+def test_no_lerobot_file_is_modified():
+    """Every installed LeRobot .py file still matches its wheel RECORD hash."""
+    import base64
+    import hashlib
+    import importlib.metadata
+
+    dist = importlib.metadata.distribution("lerobot")
+    checked = 0
+    for f in dist.files or []:
+        if f.hash is None or not str(f).endswith(".py"):
+            continue
+        p = f.locate()
+        if not p.exists():
+            continue
+        digest = hashlib.new(f.hash.mode, p.read_bytes()).digest()
+        assert base64.urlsafe_b64encode(digest).rstrip(b"=").decode() == f.hash.value, str(f)
+        checked += 1
+    if checked == 0:
+        pytest.skip("LeRobot installed without a RECORD (editable install?)")

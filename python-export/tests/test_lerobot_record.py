@@ -175,3 +175,23 @@ def test_record_a_steered_run_logs_the_gate(smolvla, tmp_path):
     tokens = np.array([int(ds[i]["steermap.token"]) for i in range(ds.num_frames)])
     assert fired.shape == (12, policy.config.num_steps)
     assert fired[tokens < 2].all() and not fired[tokens >= 2].any()  # only the artifact's tokens
+
+
+def test_record_pi05_expert_rollout(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from steermap_export.lerobot.dataset_io import load_step_data
+    from steermap_export.lerobot.tiny import build_tiny_pi05_policy
+
+    policy = build_tiny_pi05_policy(hidden=32, layers=3, chunk_size=50, n_action_steps=10)
+    env = TabletopEnv("reach", max_episode_steps=12)
+    try:
+        record(policy, [(env, 1), (env, 2)], tmp_path / "pi", layers=[-2], policy_id="local/tiny_pi05", progress=False)
+    finally:
+        env.close()
+    ds = LeRobotDataset("local/steermap_rollouts", root=tmp_path / "pi")
+    assert tuple(ds[0][activation_key(1)].shape) == (10, 32)
+    assert [int(ds[i]["steermap.token"]) for i in range(12)] == list(range(10)) + [0, 1]
+    data = load_step_data(tmp_path / "pi")
+    assert data.meta["policy_type"] == "pi05" and data.meta["tokens"] == list(range(10))
+    assert data.meta["hook"] == "model.paligemma_with_expert.gemma_expert.model.layers.1"

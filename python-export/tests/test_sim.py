@@ -125,3 +125,17 @@ def test_lerobot_env_plugin():
             v.close()
     with pytest.raises(ValueError, match="unknown steermap_sim task"):
         make_env_config("steermap_sim", task="fly")
+
+
+def test_scripted_demos_dataset(tmp_path):
+    pytest.importorskip("lerobot")
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from steermap_export.sim.demos import collect
+
+    collect(tmp_path / "demos", ["reach", "lift"], episodes=1, progress=False)
+    ds = LeRobotDataset("local/steermap_demos", root=tmp_path / "demos")
+    assert ds.num_episodes == 2
+    ends = [int(ds.meta.episodes[i]["dataset_to_index"]) - 1 for i in range(2)]
+    assert all(bool(ds[e]["next.success"]) for e in ends)  # the scripted expert succeeds
+    assert ds[0]["action"].shape == (7,) and ds[0]["observation.images.image"].shape == (3, 64, 64)

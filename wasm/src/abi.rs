@@ -9,6 +9,7 @@
 //! 1. `steermap_alloc(len) -> ptr` (0 on failure) reserves `len` bytes owned by the module; the
 //!    host writes into `memory[ptr..ptr+len]`. Every pointer passed to the functions below must
 //!    be such a buffer (start address) and the length used must fit inside it: both are checked.
+//!    A length of 0 needs no buffer (any pointer, 0 included).
 //!    `steermap_free(ptr)` releases it.
 //! 2. `steermap_load(ptr, len, deep) -> handle` (0 on error) loads the artifact bytes (with the
 //!    §4.4 deep validation when `deep != 0`) and prepares a steerer.
@@ -62,8 +63,12 @@ impl State {
         self.error_code = "";
         self.error_message.clear();
     }
-    /// The `len` bytes of the buffer starting at `ptr` (which must be a buffer start).
+    /// The `len` bytes of the buffer starting at `ptr` (which must be a buffer start; any
+    /// `ptr`, 0 included, when `len` is 0).
     fn bytes(&self, ptr: usize, len: usize) -> Result<&[u8], String> {
+        if len == 0 {
+            return Ok(&[]);
+        }
         let buf = self
             .buffers
             .get(&ptr)
@@ -72,6 +77,9 @@ impl State {
             .ok_or_else(|| format!("buffer {ptr:#x} holds {} bytes, {len} used", buf.len()))
     }
     fn bytes_mut(&mut self, ptr: usize, len: usize) -> Result<&mut [u8], String> {
+        if len == 0 {
+            return Ok(&mut []);
+        }
         let buf = self
             .buffers
             .get_mut(&ptr)
@@ -266,14 +274,12 @@ fn apply_inner(
     let hidden_bytes = hidden_len
         .checked_mul(4)
         .ok_or_else(|| bad("hidden_len overflows".into()))?;
-    let mut hidden: Vec<f32> = if hidden_len == 0 {
-        Vec::new()
-    } else {
-        let b = s.bytes(hidden_ptr, hidden_bytes).map_err(bad)?;
-        b.chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect()
-    };
+    let mut hidden: Vec<f32> = s
+        .bytes(hidden_ptr, hidden_bytes)
+        .map_err(bad)?
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
     s.bytes_mut(steered_ptr, n_sel * 4).map_err(bad)?; // checked before any change is made
     let st = s
         .steerers
@@ -283,11 +289,9 @@ fn apply_inner(
         .apply(step, &mut hidden, n_tokens, crate::alpha_arg(alpha))
         .map_err(|e| (e.code().as_str(), e.to_string()))?
         .to_vec();
-    if hidden_len != 0 {
-        let out = s.bytes_mut(hidden_ptr, hidden_bytes).map_err(bad)?;
-        for (dst, v) in out.chunks_exact_mut(4).zip(&hidden) {
-            dst.copy_from_slice(&v.to_le_bytes());
-        }
+    let out = s.bytes_mut(hidden_ptr, hidden_bytes).map_err(bad)?;
+    for (dst, v) in out.chunks_exact_mut(4).zip(&hidden) {
+        dst.copy_from_slice(&v.to_le_bytes());
     }
     let out = s.bytes_mut(steered_ptr, n_sel * 4).map_err(bad)?;
     for (dst, &t) in out.chunks_exact_mut(4).zip(&steered) {

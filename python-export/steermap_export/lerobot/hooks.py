@@ -59,6 +59,7 @@ class ExpertHooks:
         self.last_chunk: dict[int, np.ndarray] = {}
         self.last_steer_log: dict[int, list] = {}
         self.history: list[dict[int, np.ndarray]] = []
+        self.observed_dtype: dict[int, torch.dtype] = {}  # layer -> dtype of the policy's activations
         self.steer_history: list[dict[int, list]] = []
         self._counter = 0
         self._chunk: _ChunkState | None = None
@@ -172,6 +173,7 @@ class ExpertHooks:
             step = self.step
             if step is None or self._chunk is None:
                 return None  # not inside denoising (training forward, prefix pass, ...)
+            self.observed_dtype[layer] = h.dtype
             out = None
             binding = self.steering.get(layer)
             if binding is not None and binding.enabled:
@@ -183,6 +185,11 @@ class ExpertHooks:
             return out
 
         return fn
+
+    def activation_dtype(self, layer: int) -> str:
+        """The spec's ``target.activation_dtype`` for what was seen at ``layer`` (f32 if nothing yet)."""
+        dt = self.observed_dtype.get(self.adapter.resolve_layer(self.policy, layer))
+        return {torch.bfloat16: "bf16", torch.float16: "f16"}.get(dt, "f32")
 
     @staticmethod
     def _apply_steer(binding: SteerBinding, step: int, h: torch.Tensor):

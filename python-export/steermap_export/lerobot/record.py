@@ -201,7 +201,8 @@ def record(
         "n_action_steps": adapter.n_action_steps(policy),
         "tokens": adapter.default_tokens(policy),
         "aggregation": adapter.default_aggregation,
-        "activation_dtype": "f32",
+        "activation_dtype": hooks.activation_dtype(layer_idx[0]) if layer_idx else "f32",
+        "stored_dtype": "f32",
         "pairing": "each frame: the token that produced its action, every flow-matching step",
         "task_suffix": task_suffix,
         "steering": None

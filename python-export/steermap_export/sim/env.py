@@ -1,6 +1,6 @@
 """A small, fast, offline MuJoCo tabletop task with a gymnasium interface.
 
-The scene (``assets/tabletop.xml``) holds a mocap end effector with a binary
+The scene (:data:`steermap_export.sim.scene.SCENE_XML`) holds a mocap end effector with a binary
 gripper, a 4 cm cube and a green target pad. Actions follow LIBERO's
 end-effector convention, 7 values in [-1, 1]:
 
@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from importlib import resources
 from typing import Any
 
 import numpy as np
@@ -75,7 +74,9 @@ def init_state(task: str, index: int) -> int:
 
 
 def _scene_xml() -> str:
-    return resources.files("steermap_export.sim").joinpath("assets/tabletop.xml").read_text()
+    from .scene import SCENE_XML
+
+    return SCENE_XML
 
 
 class TabletopEnv(gym.Env):

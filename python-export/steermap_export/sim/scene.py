@@ -1,3 +1,10 @@
+"""The tabletop scene (MJCF), kept as a Python string so that it ships in every wheel.
+
+``python -c "from steermap_export.sim.scene import SCENE_XML; print(SCENE_XML)" > tabletop.xml``
+writes it out (e.g. for ``python -m mujoco.viewer --mjcf tabletop.xml``).
+"""
+
+SCENE_XML = """\
 <!-- steermap tabletop: a mocap end effector, one cube, one target pad.
      Rendered by one 64x64 camera; shadows and offscreen multisampling are off
      (the default 4096^2 shadow map makes a 64x64 frame ~200x slower). -->
@@ -32,3 +39,4 @@
     </body>
   </worldbody>
 </mujoco>
+"""

@@ -1,0 +1,301 @@
+"""A small, fast, offline MuJoCo tabletop task with a gymnasium interface.
+
+The scene (``assets/tabletop.xml``) holds a mocap end effector with a binary
+gripper, a 4 cm cube and a green target pad. Actions follow LIBERO's
+end-effector convention, 7 values in [-1, 1]:
+
+    (dx, dy, dz, droll, dpitch, dyaw, gripper)
+
+``dx, dy, dz`` move the end effector by ``action * max_delta`` metres per
+control step (rotations are accepted and ignored: the end effector does not
+rotate), ``gripper > 0`` closes the gripper and ``gripper <= 0`` opens it
+(LIBERO: -1 open, +1 close). A closing gripper within ``grasp_radius`` of the
+cube grasps it; the grasped cube follows the end effector kinematically and is
+released to physics when the gripper opens.
+
+Observations (LeRobot's env conventions, so ``lerobot.envs.utils.preprocess_observation``
+maps them to ``observation.images.image`` and ``observation.state``):
+
+    {"pixels": {"image": uint8 (H, W, 3)}, "agent_pos": float32 (8,)}
+
+``agent_pos`` is LIBERO-shaped: end-effector xyz, axis-angle (always zero),
+two finger positions. ``info`` carries ``is_success`` (the success flag),
+``task`` and the object positions.
+
+Tasks (``TASKS``) share the scene: reach the cube, lift it, place it on the pad.
+Initial states are seeded: ``reset(seed=s)`` draws the cube, pad and end-effector
+positions from ``numpy.random.default_rng(s)``; ``init_state(task, i)`` gives the
+seed of the i-th fixed initial state of a task (LIBERO-style: 50 per task), so
+the paper's splits (train / held-out initial states, seen / held-out tasks)
+can be formed from (task, init-state) pairs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from importlib import resources
+from typing import Any
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium as gym  # noqa: E402
+import mujoco  # noqa: E402
+from gymnasium import spaces  # noqa: E402
+
+ACTION_DIM = 7
+STATE_DIM = 8
+N_INIT_STATES = 50
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    name: str
+    instruction: str
+    max_steps: int
+
+
+TASKS: dict[str, Task] = {
+    "reach": Task("reach", "reach the red cube", 60),
+    "lift": Task("lift", "pick up the red cube", 100),
+    "place": Task("place", "put the red cube on the green pad", 150),
+}
+TASK_NAMES = list(TASKS)
+
+
+def init_state(task: str, index: int) -> int:
+    """Seed of the ``index``-th fixed initial state of ``task`` (0 <= index < 50)."""
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; known: {TASK_NAMES}")
+    if not 0 <= index < N_INIT_STATES:
+        raise ValueError(f"init-state index {index} outside [0, {N_INIT_STATES})")
+    return 1000 * (TASK_NAMES.index(task) + 1) + index
+
+
+def _scene_xml() -> str:
+    return resources.files("steermap_export.sim").joinpath("assets/tabletop.xml").read_text()
+
+
+class TabletopEnv(gym.Env):
+    """Gymnasium env for one tabletop task (see the module docstring)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+
+    WORKSPACE_LOW = np.array([-0.25, -0.25, 0.015])
+    WORKSPACE_HIGH = np.array([0.25, 0.25, 0.35])
+    LIFT_HEIGHT = 0.10
+    CUBE_HALF = 0.02
+
+    def __init__(
+        self,
+        task: str = "lift",
+        image_size: int = 64,
+        max_delta: float = 0.02,
+        n_substeps: int = 10,
+        grasp_radius: float = 0.03,
+        max_episode_steps: int | None = None,
+        render_mode: str = "rgb_array",
+        obs_type: str = "pixels_agent_pos",
+    ):
+        if task not in TASKS:
+            raise ValueError(f"unknown task {task!r}; known: {TASK_NAMES}")
+        if obs_type not in ("pixels_agent_pos", "agent_pos"):
+            raise ValueError(f"obs_type must be 'pixels_agent_pos' or 'agent_pos', got {obs_type!r}")
+        self.task = task
+        self.task_description = TASKS[task].instruction
+        self.image_size = int(image_size)
+        self.max_delta = float(max_delta)
+        self.n_substeps = int(n_substeps)
+        self.grasp_radius = float(grasp_radius)
+        self.obs_type = obs_type
+        self.render_mode = render_mode
+        self._max_episode_steps = int(max_episode_steps or TASKS[task].max_steps)
+
+        xml = _scene_xml()
+        if self.image_size != 64:
+            xml = xml.replace('offwidth="64" offheight="64"', f'offwidth="{self.image_size}" offheight="{self.image_size}"')
+        self.model = mujoco.MjModel.from_xml_string(xml)
+        self.data = mujoco.MjData(self.model)
+        self._renderer: mujoco.Renderer | None = None
+        self._cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, "front")
+        self._cube_qadr = self.model.jnt_qposadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, "cube_joint")]
+        self._cube_vadr = self.model.jnt_dofadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, "cube_joint")]
+        self._pad_geom = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "pad")
+        self._finger_l = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "ee_finger_l")
+        self._finger_r = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "ee_finger_r")
+
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
+        obs = {"agent_pos": spaces.Box(-np.inf, np.inf, shape=(STATE_DIM,), dtype=np.float32)}
+        if obs_type == "pixels_agent_pos":
+            obs["pixels"] = spaces.Dict(
+                {"image": spaces.Box(0, 255, shape=(self.image_size, self.image_size, 3), dtype=np.uint8)}
+            )
+        self.observation_space = spaces.Dict(obs)
+
+        self._grasped = False
+        self._closed = False
+        self._grasp_offset = np.zeros(3)
+        self._steps = 0
+
+    # ----------------------------------------------------------------- state
+    @property
+    def ee_pos(self) -> np.ndarray:
+        return self.data.mocap_pos[0].copy()
+
+    @property
+    def cube_pos(self) -> np.ndarray:
+        return self.data.qpos[self._cube_qadr : self._cube_qadr + 3].copy()
+
+    @property
+    def pad_pos(self) -> np.ndarray:
+        return self.model.geom_pos[self._pad_geom].copy()
+
+    def _set_fingers(self) -> None:
+        half = 0.021 if self._closed else 0.03
+        self.model.geom_pos[self._finger_l][0] = -half
+        self.model.geom_pos[self._finger_r][0] = half
+
+    def _agent_pos(self) -> np.ndarray:
+        finger = 0.021 if self._closed else 0.03
+        return np.concatenate([self.ee_pos, np.zeros(3), [finger, -finger]]).astype(np.float32)
+
+    def _obs(self) -> dict[str, Any]:
+        obs: dict[str, Any] = {"agent_pos": self._agent_pos()}
+        if self.obs_type == "pixels_agent_pos":
+            obs["pixels"] = {"image": self.render()}
+        return obs
+
+    def _success(self) -> bool:
+        cube, ee = self.cube_pos, self.ee_pos
+        if self.task == "reach":
+            return bool(np.linalg.norm(cube - ee) < self.grasp_radius)
+        if self.task == "lift":
+            return bool(self._grasped and cube[2] > self.LIFT_HEIGHT)
+        # place: cube resting on the pad, released
+        return bool(
+            not self._grasped
+            and np.linalg.norm(cube[:2] - self.pad_pos[:2]) < 0.04
+            and cube[2] < self.CUBE_HALF + 0.01
+        )
+
+    def _info(self) -> dict[str, Any]:
+        return {
+            "is_success": self._success(),
+            "task": self.task_description,
+            "ee_pos": self.ee_pos,
+            "cube_pos": self.cube_pos,
+            "grasped": self._grasped,
+        }
+
+    # ------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = options or {}
+        if "init_state_id" in options:
+            seed = init_state(self.task, int(options["init_state_id"]))
+        rng = np.random.default_rng(seed) if seed is not None else self.np_random
+        mujoco.mj_resetData(self.model, self.data)
+        # cube and pad at least 12 cm apart, both inside the camera view
+        while True:
+            cube_xy = rng.uniform([-0.15, -0.05], [0.15, 0.15])
+            pad_xy = rng.uniform([-0.15, -0.05], [0.15, 0.15])
+            if np.linalg.norm(cube_xy - pad_xy) > 0.12:
+                break
+        ee = np.array([rng.uniform(-0.05, 0.05), rng.uniform(-0.1, 0.0), rng.uniform(0.18, 0.24)])
+        self.model.geom_pos[self._pad_geom][:2] = pad_xy
+        self.data.qpos[self._cube_qadr : self._cube_qadr + 3] = [cube_xy[0], cube_xy[1], self.CUBE_HALF]
+        self.data.qpos[self._cube_qadr + 3 : self._cube_qadr + 7] = [1, 0, 0, 0]
+        self.data.mocap_pos[0] = ee
+        self._grasped = False
+        self._closed = False
+        self._set_fingers()
+        self._steps = 0
+        mujoco.mj_forward(self.model, self.data)
+        return self._obs(), self._info()
+
+    def step(self, action):
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(-1), -1.0, 1.0)
+        if a.shape[0] != ACTION_DIM:
+            raise ValueError(f"action must have {ACTION_DIM} values, got {a.shape[0]}")
+        target = np.clip(self.ee_pos + a[:3] * self.max_delta, self.WORKSPACE_LOW, self.WORKSPACE_HIGH)
+        close = bool(a[6] > 0)
+        if close and not self._closed and not self._grasped:
+            if np.linalg.norm(self.cube_pos - self.ee_pos) < self.grasp_radius:
+                self._grasped = True
+                self._grasp_offset = self.cube_pos - self.ee_pos
+        if not close:
+            self._grasped = False
+        self._closed = close
+        self._set_fingers()
+        self.data.mocap_pos[0] = target
+        for _ in range(self.n_substeps):
+            if self._grasped:
+                pos = target + self._grasp_offset
+                pos[2] = max(pos[2], self.CUBE_HALF)
+                self.data.qpos[self._cube_qadr : self._cube_qadr + 3] = pos
+                self.data.qpos[self._cube_qadr + 3 : self._cube_qadr + 7] = [1, 0, 0, 0]
+                self.data.qvel[self._cube_vadr : self._cube_vadr + 6] = 0.0
+            mujoco.mj_step(self.model, self.data)
+        self._steps += 1
+        info = self._info()
+        terminated = bool(info["is_success"])
+        truncated = self._steps >= self._max_episode_steps and not terminated
+        return self._obs(), float(terminated), terminated, truncated, info
+
+    def render(self) -> np.ndarray:
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
+        self._renderer.update_scene(self.data, camera=self._cam)
+        return self._renderer.render().copy()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # ----------------------------------------------------------- scripted
+    def expert_action(self, speed: float = 1.0, height: float = 0.12) -> np.ndarray:
+        """A scripted solution of the current task (for tests, demos, and toy datasets).
+
+        ``speed`` in (0, 1] scales the translation; ``height`` is the carrying height
+        for place. Returns a 7-vector in [-1, 1].
+        """
+        ee, cube = self.ee_pos, self.cube_pos
+        a = np.zeros(ACTION_DIM)
+
+        def toward(goal: np.ndarray) -> np.ndarray:
+            return np.clip((goal - ee) / self.max_delta, -1.0, 1.0) * speed
+
+        if self.task == "reach":
+            a[:3] = toward(cube)
+            a[6] = -1.0
+            return a.astype(np.float32)
+        if not self._grasped:
+            above = cube + np.array([0.0, 0.0, 0.05])
+            if np.linalg.norm(ee[:2] - cube[:2]) > 0.01:
+                a[:3] = toward(np.array([cube[0], cube[1], max(ee[2], above[2])]))
+                a[6] = -1.0
+            elif np.linalg.norm(cube - ee) > 0.01:
+                a[:3] = toward(cube)
+                a[6] = -1.0
+            else:
+                a[6] = 1.0
+            return a.astype(np.float32)
+        # grasped
+        a[6] = 1.0
+        if self.task == "lift":
+            a[:3] = toward(np.array([ee[0], ee[1], self.LIFT_HEIGHT + 0.05]))
+            return a.astype(np.float32)
+        pad = self.pad_pos
+        if np.linalg.norm(ee[:2] - pad[:2]) > 0.01:
+            if ee[2] < height - 0.01:
+                a[:3] = toward(np.array([ee[0], ee[1], height]))
+            else:
+                a[:3] = toward(np.array([pad[0], pad[1], height]))
+        elif cube[2] > self.CUBE_HALF + 0.003:
+            a[:3] = toward(np.array([pad[0], pad[1], self.CUBE_HALF - self._grasp_offset[2]]))
+        else:
+            a[6] = -1.0
+        return a.astype(np.float32)
