@@ -86,14 +86,14 @@ pub fn inspect(file: &Path, as_json: bool) -> Result<ExitCode, Error> {
     println!("  steps:");
     for s in 0..artifact.num_steps() {
         let mut parts = Vec::new();
-        let prefix = format!("steps.{s}.");
         let mut n = None;
-        for (name, tensor) in artifact.tensors() {
-            if let Some(short) = name.strip_prefix(&prefix) {
-                if short == "source" {
+        for role in steermap::validate::roles(m) {
+            let name = steermap::validate::tensor_name(s, role);
+            if let Some(tensor) = artifact.tensor(&name) {
+                if role == steermap::validate::Role::Source {
                     n = tensor.shape().first().copied();
                 }
-                parts.push(format!("{short} {} {:?}", tensor.dtype(), tensor.shape()));
+                parts.push(format!("{} {} {:?}", role.suffix(), tensor.dtype(), tensor.shape()));
             }
         }
         let n = n.map_or_else(String::new, |n| format!(" n = {n}:"));

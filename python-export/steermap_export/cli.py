@@ -99,7 +99,28 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--episodes-per-task", type=int, default=6)
     s.add_argument("--frames", type=int, default=20)
     s.add_argument("--seed", type=int, default=0)
+    _register_lerobot(sub)
     return ap
+
+
+def _register_lerobot(sub) -> None:
+    """`record` and `eval` need the `lerobot` extra; without it they explain how to get it."""
+    try:
+        from .lerobot.cli import register
+    except ImportError as e:  # torch/lerobot/mujoco not installed, or an unsupported LeRobot
+        why = str(e)
+        for name, text in (("record", "record LeRobot rollouts with activations"),
+                           ("eval", "evaluate baseline vs steered rollouts")):
+            p = sub.add_parser(name, help=f"{text} (needs: pip install 'steermap-export[lerobot]')")
+            p.set_defaults(func=lambda _a, why=why: _missing_lerobot(why))
+        return
+    register(sub)
+
+
+def _missing_lerobot(why: str) -> int:
+    print(f"error [missing_dependency]: {why}\ninstall the extra: pip install 'steermap-export[lerobot]'",
+          file=sys.stderr)
+    return 2
 
 
 def _split_args(a) -> dict:
@@ -193,7 +214,8 @@ def main(argv=None) -> int:
     from .reference import SteermapError
 
     try:
-        return {"fit": _cmd_fit, "convert-legacy": _cmd_convert, "synth": _cmd_synth}[a.command](a)
+        commands = {"fit": _cmd_fit, "convert-legacy": _cmd_convert, "synth": _cmd_synth}
+        return commands[a.command](a) if a.command in commands else a.func(a)
     except ExportError as e:
         print(f"error [{e.code}]: {e.message}", file=sys.stderr)
         return 2

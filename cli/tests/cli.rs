@@ -1,0 +1,234 @@
+//! Integration tests of the `steermap` binary.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use steermap::manifest::Method;
+use steermap::ArtifactBuilder;
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_steermap"))
+}
+
+fn tmpdir() -> PathBuf {
+    static N: AtomicUsize = AtomicUsize::new(0);
+    let dir = std::env::temp_dir().join(format!(
+        "steermap-cli-test-{}-{}",
+        std::process::id(),
+        N.fetch_add(1, Ordering::SeqCst)
+    ));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn run(args: &[&str]) -> Output {
+    bin().args(args).output().unwrap()
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// The A.1 artifact with M = 2.
+fn write_a1(dir: &Path) -> PathBuf {
+    let mut b = ArtifactBuilder::new(Method::Dimas, 2, 2, &[0]);
+    for m in 0..2 {
+        b.gate(m, vec![1.0, 0.0], 0.0)
+            .dimas(m, vec![1.0, 0.0, 3.0, 0.0], vec![0.0, 1.0, 0.0, 3.0]);
+    }
+    let path = dir.join("a1.steer.safetensors");
+    std::fs::write(&path, b.build().unwrap().to_bytes().unwrap()).unwrap();
+    path
+}
+
+fn write_input(path: &Path, tensors: &[(&str, Vec<usize>, Vec<f32>)]) {
+    struct V(Vec<usize>, Vec<u8>);
+    impl safetensors::View for &V {
+        fn dtype(&self) -> safetensors::Dtype {
+            safetensors::Dtype::F32
+        }
+        fn shape(&self) -> &[usize] {
+            &self.0
+        }
+        fn data(&self) -> std::borrow::Cow<'_, [u8]> {
+            std::borrow::Cow::Borrowed(&self.1)
+        }
+        fn data_len(&self) -> usize {
+            self.1.len()
+        }
+    }
+    let views: Vec<(&str, V)> = tensors
+        .iter()
+        .map(|(n, s, v)| (*n, V(s.clone(), v.iter().flat_map(|x| x.to_le_bytes()).collect())))
+        .collect();
+    let bytes = safetensors::serialize(views.iter().map(|(n, v)| (*n, v)), None).unwrap();
+    std::fs::write(path, bytes).unwrap();
+}
+
+fn read_f32(st: &safetensors::SafeTensors<'_>, name: &str) -> Vec<f32> {
+    st.tensor(name)
+        .unwrap()
+        .data()
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+        .collect()
+}
+
+#[test]
+fn validate_valid_and_invalid() {
+    let dir = tmpdir();
+    let a1 = write_a1(&dir);
+    let o = run(&["validate", a1.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(stdout(&o).trim(), "valid");
+    let o = run(&["validate", "--deep", a1.to_str().unwrap()]);
+    assert!(o.status.success());
+
+    let bad = dir.join("bad.steer.safetensors");
+    let mut bytes = std::fs::read(&a1).unwrap();
+    bytes.truncate(20);
+    std::fs::write(&bad, &bytes).unwrap();
+    let o = run(&["validate", bad.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).starts_with("error[truncated]: "), "{}", stderr(&o));
+
+    let o = run(&["validate", dir.join("nope").to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).starts_with("error[io]: "));
+
+    // usage error
+    let o = run(&["validate"]);
+    assert_eq!(o.status.code(), Some(2));
+    let o = run(&["--help"]);
+    assert!(stdout(&o).contains("non_finite_input") && stdout(&o).contains("Exit status"));
+}
+
+#[test]
+fn inspect_human_and_json() {
+    let dir = tmpdir();
+    let a1 = write_a1(&dir);
+    let o = run(&["inspect", a1.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s = stdout(&o);
+    for needle in ["steermap 1.0", "dimas", "test/policy", "layer 14", "hidden size d   2", "steps M         2", "[0]", "speed", "per-token", "plan none", "source F32 [2, 2]", "provenance"] {
+        assert!(s.contains(needle), "missing {needle:?} in\n{s}");
+    }
+    let o = run(&["inspect", "--json", a1.to_str().unwrap()]);
+    assert!(o.status.success());
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["manifest"]["method"], "dimas");
+    assert_eq!(v["manifest"]["target"]["hidden_size"], 2);
+    assert_eq!(v["steps"][1]["tensors"]["source"]["shape"], serde_json::json!([2, 2]));
+    assert_eq!(v["steps"][0]["tensors"]["gate.weight"]["dtype"], "F32");
+    assert_eq!(v["steps"].as_array().unwrap().len(), 2);
+}
+
+#[test]
+fn apply_single_step_and_all_steps() {
+    let dir = tmpdir();
+    let a1 = write_a1(&dir);
+    let input = dir.join("in.safetensors");
+    let output = dir.join("out.safetensors");
+    // token 0 fires (A.1), token 1 is not selected
+    write_input(&input, &[("hidden", vec![2, 2], vec![2.9, 0.2, 7.0, 7.0])]);
+    let o = run(&["apply", a1.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", output.to_str().unwrap(), "--step", "1", "--alpha", "0.5"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let bytes = std::fs::read(&output).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let h = read_f32(&st, "hidden");
+    assert!((h[0] - 1.45).abs() < 1e-6 && (h[1] - 1.6).abs() < 1e-6);
+    assert_eq!(&h[2..], &[7.0, 7.0]);
+    assert_eq!(st.tensor("steered").unwrap().data(), &[1u8, 0]);
+
+    // all steps, custom tensor name, default alpha (0.5)
+    write_input(&input, &[("steps.0.act", vec![1, 2], vec![2.9, 0.2]), ("steps.1.act", vec![2], vec![-1.0, 0.0])]);
+    let o = run(&["apply", a1.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", output.to_str().unwrap(), "--tensor", "act"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let bytes = std::fs::read(&output).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let h0 = read_f32(&st, "steps.0.act");
+    assert!((h0[0] - 1.45).abs() < 1e-6);
+    assert_eq!(read_f32(&st, "steps.1.act"), vec![-1.0, 0.0]);
+    assert_eq!(st.tensor("steps.0.steered").unwrap().data(), &[1u8]);
+    assert_eq!(st.tensor("steps.1.steered").unwrap().data(), &[0u8]);
+    // no temp files left behind
+    let leftovers: Vec<_> = std::fs::read_dir(&dir).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().contains(".tmp-")).collect();
+    assert!(leftovers.is_empty());
+}
+
+#[test]
+fn apply_errors() {
+    let dir = tmpdir();
+    let a1 = write_a1(&dir);
+    let input = dir.join("in.safetensors");
+    let output = dir.join("out.safetensors");
+    write_input(&input, &[("hidden", vec![1, 2], vec![f32::NAN, 0.2])]);
+    let args = |extra: &[&str]| {
+        let mut v: Vec<String> = vec!["apply".into(), a1.to_str().unwrap().into(), "--input".into(), input.to_str().unwrap().into(), "--output".into(), output.to_str().unwrap().into()];
+        v.extend(extra.iter().map(|s| s.to_string()));
+        v
+    };
+    let o = bin().args(args(&["--step", "0"])).output().unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("error[non_finite_input]"), "{}", stderr(&o));
+    assert!(!output.exists());
+    let o = bin().args(args(&["--step", "5"])).output().unwrap();
+    assert!(stderr(&o).contains("error[step_out_of_range]"), "{}", stderr(&o));
+    let o = bin().args(args(&["--step", "0", "--alpha", "1.5"])).output().unwrap();
+    assert!(stderr(&o).contains("error[invalid_alpha]"), "{}", stderr(&o));
+    let o = bin().args(args(&["--step", "0", "--alpha", "-0.5"])).output().unwrap();
+    assert!(stderr(&o).contains("error[invalid_alpha]"), "{}", stderr(&o));
+    let o = bin().args(args(&[])).output().unwrap();
+    assert!(stderr(&o).contains("error[missing_tensor]") && stderr(&o).contains("--step"), "{}", stderr(&o));
+    write_input(&input, &[("hidden", vec![1, 3], vec![0.0; 3])]);
+    let o = bin().args(args(&["--step", "0"])).output().unwrap();
+    assert!(stderr(&o).contains("error[hidden_size_mismatch]"), "{}", stderr(&o));
+}
+
+#[test]
+fn bench_runs() {
+    let dir = tmpdir();
+    let a1 = write_a1(&dir);
+    let o = run(&["bench", a1.to_str().unwrap(), "--iters", "50", "--tokens", "3"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s = stdout(&o);
+    assert!(s.contains("mean") && s.contains("median") && s.contains("us"), "{s}");
+    let o = run(&["bench", a1.to_str().unwrap(), "--step", "9"]);
+    assert!(stderr(&o).contains("error[step_out_of_range]"));
+}
+
+#[test]
+fn conformance_dir() {
+    let vectors = Path::new(env!("CARGO_MANIFEST_DIR")).join("../spec/vectors");
+    if vectors.join("manifest.json").exists() {
+        let o = run(&["conformance", vectors.to_str().unwrap()]);
+        let s = stdout(&o);
+        let last = s.lines().last().unwrap_or_default();
+        assert!(last.ends_with(" passed, 0 failed"), "{s}");
+        assert!(o.status.success());
+    }
+    // a failing directory: one case expecting the wrong code
+    let dir = tmpdir();
+    let a1 = write_a1(&dir);
+    std::fs::copy(&a1, dir.join("a.steer.safetensors")).unwrap();
+    let manifest = serde_json::json!({
+        "format": "steermap-conformance", "spec_version": "1.0", "defaults": {"atol": 1e-5, "rtol": 1e-4},
+        "cases": [
+            {"id": "ok", "artifact": "a.steer.safetensors", "expect": "valid"},
+            {"id": "wrong", "artifact": "a.steer.safetensors", "expect": "invalid", "error": "truncated"}
+        ]
+    });
+    std::fs::write(dir.join("manifest.json"), manifest.to_string()).unwrap();
+    let o = run(&["conformance", dir.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    let s = stdout(&o);
+    let lines: Vec<&str> = s.lines().collect();
+    assert_eq!(lines.len(), 2, "{s}");
+    assert!(lines[0].contains("wrong"));
+    assert_eq!(lines[1], "1 passed, 1 failed");
+}
