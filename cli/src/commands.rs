@@ -6,9 +6,9 @@ use std::path::Path;
 use std::process::ExitCode;
 use std::time::Instant;
 
-use serde_json::{json, Map, Value};
+use serde_json::{Map, Value, json};
 use steermap::manifest::Method;
-use steermap::{conformance, Artifact, Error, Limits, Tensor};
+use steermap::{Artifact, Error, Limits, Tensor, conformance};
 
 use crate::{load_artifact, prepare, read_file};
 
@@ -36,7 +36,11 @@ pub fn inspect(file: &Path, as_json: bool) -> Result<ExitCode, Error> {
             "{} {} (requires: {})",
             m.format,
             m.format_version,
-            if m.requires.is_empty() { "none".to_owned() } else { m.requires.join(", ") }
+            if m.requires.is_empty() {
+                "none".to_owned()
+            } else {
+                m.requires.join(", ")
+            }
         ),
     );
     line("method", m.method.to_string());
@@ -50,7 +54,10 @@ pub fn inspect(file: &Path, as_json: bool) -> Result<ExitCode, Error> {
     );
     line("hidden size d", t.hidden_size.to_string());
     line("steps M", t.num_steps.to_string());
-    line("tokens T", format!("{:?} (|T| = {})", t.tokens, t.tokens.len()));
+    line(
+        "tokens T",
+        format!("{:?} (|T| = {})", t.tokens, t.tokens.len()),
+    );
     line("activations", t.activation_dtype.to_string());
     line(
         "feature",
@@ -61,7 +68,10 @@ pub fn inspect(file: &Path, as_json: bool) -> Result<ExitCode, Error> {
             f.tau,
             f.q_low,
             f.q_high,
-            f.definition.as_deref().map(|d| format!(", phi = {d}")).unwrap_or_default()
+            f.definition
+                .as_deref()
+                .map(|d| format!(", phi = {d}"))
+                .unwrap_or_default()
         ),
     );
     line("alpha", m.alpha.to_string());
@@ -78,7 +88,11 @@ pub fn inspect(file: &Path, as_json: bool) -> Result<ExitCode, Error> {
             format!(
                 "plan {}, target samples {}",
                 map.plan,
-                if map.target_samples { "stored" } else { "not stored" }
+                if map.target_samples {
+                    "stored"
+                } else {
+                    "not stored"
+                }
             ),
         );
     }
@@ -93,7 +107,12 @@ pub fn inspect(file: &Path, as_json: bool) -> Result<ExitCode, Error> {
                 if role == steermap::validate::Role::Source {
                     n = tensor.shape().first().copied();
                 }
-                parts.push(format!("{} {} {:?}", role.suffix(), tensor.dtype(), tensor.shape()));
+                parts.push(format!(
+                    "{} {} {:?}",
+                    role.suffix(),
+                    tensor.dtype(),
+                    tensor.shape()
+                ));
             }
         }
         let n = n.map_or_else(String::new, |n| format!(" n = {n}:"));
@@ -157,10 +176,15 @@ impl safetensors::View for &OutTensor {
     }
 }
 
-fn read_block(st: &safetensors::SafeTensors<'_>, name: &str, d: usize, input: &Path) -> Result<(Vec<f32>, usize), Error> {
-    let view = st.tensor(name).map_err(|_| {
-        Error::missing_tensor(format!("{}: no tensor {name:?}", input.display()))
-    })?;
+fn read_block(
+    st: &safetensors::SafeTensors<'_>,
+    name: &str,
+    d: usize,
+    input: &Path,
+) -> Result<(Vec<f32>, usize), Error> {
+    let view = st
+        .tensor(name)
+        .map_err(|_| Error::missing_tensor(format!("{}: no tensor {name:?}", input.display())))?;
     let shape = view.shape();
     let n_tokens = match shape {
         [n, dd] if *dd == d => *n,
@@ -222,16 +246,25 @@ pub fn apply(
                 )));
             }
             (0..steerer.num_steps())
-                .map(|m| (m, format!("steps.{m}.{tensor}"), format!("steps.{m}.steered")))
+                .map(|m| {
+                    (
+                        m,
+                        format!("steps.{m}.{tensor}"),
+                        format!("steps.{m}.steered"),
+                    )
+                })
                 .collect()
         }
     };
     let mut out: Vec<(String, OutTensor)> = Vec::new();
     for (m, name, mask_name) in jobs {
         let (mut block, n_tokens) = read_block(&st, &name, d, input)?;
-        let steered = steerer
-            .apply(m, &mut block, n_tokens, alpha)
-            .map_err(|e| Error::new(e.code(), format!("step {m}, tensor {name:?}: {}", e.message())))?;
+        let steered = steerer.apply(m, &mut block, n_tokens, alpha).map_err(|e| {
+            Error::new(
+                e.code(),
+                format!("step {m}, tensor {name:?}: {}", e.message()),
+            )
+        })?;
         let mut mask = vec![0u8; n_tokens];
         for &p in steered {
             if let Some(v) = mask.get_mut(p) {
@@ -264,11 +297,18 @@ pub fn apply(
 
 /// Writes `bytes` to a temporary file next to `path`, syncs it and renames it over `path`.
 fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), Error> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
     let name = path
         .file_name()
         .ok_or_else(|| Error::io(format!("{}: not a file path", path.display())))?;
-    let tmp = dir.join(format!(".{}.tmp-{}", name.to_string_lossy(), std::process::id()));
+    let tmp = dir.join(format!(
+        ".{}.tmp-{}",
+        name.to_string_lossy(),
+        std::process::id()
+    ));
     let io = |e: std::io::Error| Error::io(format!("{}: {e}", path.display()));
     let result = (|| {
         let mut f = std::fs::File::create(&tmp)?;
@@ -294,13 +334,20 @@ pub fn conformance(dir: &Path) -> Result<ExitCode, Error> {
         println!("FAIL {}: {}", f.id, f.message);
     }
     println!("{}", report.summary());
-    Ok(if report.failed() == 0 { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+    Ok(if report.failed() == 0 {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    })
 }
 
 struct Rng(u64);
 impl Rng {
     fn u(&mut self) -> f64 {
-        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         (self.0 >> 11) as f64 / (1u64 << 53) as f64
     }
     fn normal(&mut self) -> f32 {
@@ -351,7 +398,10 @@ pub fn bench(
                     let rows = src.len() / d.max(1);
                     for (ti, &p) in steerer.tokens().iter().enumerate() {
                         let i = (b * 7919 + ti * 104_729) % rows.max(1);
-                        if let (Some(dst), Some(row)) = (block.get_mut(p * d..(p + 1) * d), src.get(i * d..(i + 1) * d)) {
+                        if let (Some(dst), Some(row)) = (
+                            block.get_mut(p * d..(p + 1) * d),
+                            src.get(i * d..(i + 1) * d),
+                        ) {
                             let scale = (row.iter().map(|v| v * v).sum::<f32>() / d as f32).sqrt();
                             for (o, &v) in dst.iter_mut().zip(row) {
                                 *o = v + 0.01 * scale * rng.normal();
@@ -377,7 +427,10 @@ pub fn bench(
     for it in 0..iters {
         let si = it % steps.len();
         let m = steps.get(si).copied().unwrap_or(0);
-        if let Some(b) = blocks.get(si).and_then(|p| p.get((it / steps.len()) % BLOCKS)) {
+        if let Some(b) = blocks
+            .get(si)
+            .and_then(|p| p.get((it / steps.len()) % BLOCKS))
+        {
             buf.copy_from_slice(b);
         }
         let t = Instant::now();
@@ -387,7 +440,12 @@ pub fn bench(
     }
     times.sort_by(f64::total_cmp);
     let mean = times.iter().sum::<f64>() / times.len().max(1) as f64;
-    let pct = |p: f64| times.get(((times.len() as f64 - 1.0) * p).round() as usize).copied().unwrap_or(0.0);
+    let pct = |p: f64| {
+        times
+            .get(((times.len() as f64 - 1.0) * p).round() as usize)
+            .copied()
+            .unwrap_or(0.0)
+    };
     println!(
         "{}: method {}, d = {d}, M = {}, |T| = {}, n_tokens = {n_tokens}, alpha = {alpha}",
         file.display(),

@@ -154,8 +154,8 @@ fn main() -> ExitCode {
 
 /// Reads a file, enforcing `max_file_bytes` before reading (§7).
 pub(crate) fn read_file(path: &Path, limits: &Limits) -> Result<Vec<u8>, Error> {
-    let meta = std::fs::metadata(path)
-        .map_err(|e| Error::io(format!("{}: {e}", path.display())))?;
+    let meta =
+        std::fs::metadata(path).map_err(|e| Error::io(format!("{}: {e}", path.display())))?;
     if meta.len() > limits.max_file_bytes {
         return Err(Error::limit_exceeded(format!(
             "{}: file is {} bytes, max_file_bytes is {}",

@@ -1,11 +1,12 @@
 //! Integration tests of the `steermap` binary.
+#![allow(clippy::unwrap_used, clippy::panic, clippy::expect_used)]
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use steermap::manifest::Method;
 use steermap::ArtifactBuilder;
+use steermap::manifest::Method;
 
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_steermap"))
@@ -64,7 +65,12 @@ fn write_input(path: &Path, tensors: &[(&str, Vec<usize>, Vec<f32>)]) {
     }
     let views: Vec<(&str, V)> = tensors
         .iter()
-        .map(|(n, s, v)| (*n, V(s.clone(), v.iter().flat_map(|x| x.to_le_bytes()).collect())))
+        .map(|(n, s, v)| {
+            (
+                *n,
+                V(s.clone(), v.iter().flat_map(|x| x.to_le_bytes()).collect()),
+            )
+        })
         .collect();
     let bytes = safetensors::serialize(views.iter().map(|(n, v)| (*n, v)), None).unwrap();
     std::fs::write(path, bytes).unwrap();
@@ -95,7 +101,11 @@ fn validate_valid_and_invalid() {
     std::fs::write(&bad, &bytes).unwrap();
     let o = run(&["validate", bad.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(1));
-    assert!(stderr(&o).starts_with("error[truncated]: "), "{}", stderr(&o));
+    assert!(
+        stderr(&o).starts_with("error[truncated]: "),
+        "{}",
+        stderr(&o)
+    );
 
     let o = run(&["validate", dir.join("nope").to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(1));
@@ -115,7 +125,20 @@ fn inspect_human_and_json() {
     let o = run(&["inspect", a1.to_str().unwrap()]);
     assert!(o.status.success(), "{}", stderr(&o));
     let s = stdout(&o);
-    for needle in ["steermap 1.0", "dimas", "test/policy", "layer 14", "hidden size d   2", "steps M         2", "[0]", "speed", "per-token", "plan none", "source F32 [2, 2]", "provenance"] {
+    for needle in [
+        "steermap 1.0",
+        "dimas",
+        "test/policy",
+        "layer 14",
+        "hidden size d   2",
+        "steps M         2",
+        "[0]",
+        "speed",
+        "per-token",
+        "plan none",
+        "source F32 [2, 2]",
+        "provenance",
+    ] {
         assert!(s.contains(needle), "missing {needle:?} in\n{s}");
     }
     let o = run(&["inspect", "--json", a1.to_str().unwrap()]);
@@ -123,7 +146,10 @@ fn inspect_human_and_json() {
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v["manifest"]["method"], "dimas");
     assert_eq!(v["manifest"]["target"]["hidden_size"], 2);
-    assert_eq!(v["steps"][1]["tensors"]["source"]["shape"], serde_json::json!([2, 2]));
+    assert_eq!(
+        v["steps"][1]["tensors"]["source"]["shape"],
+        serde_json::json!([2, 2])
+    );
     assert_eq!(v["steps"][0]["tensors"]["gate.weight"]["dtype"], "F32");
     assert_eq!(v["steps"].as_array().unwrap().len(), 2);
 }
@@ -136,7 +162,18 @@ fn apply_single_step_and_all_steps() {
     let output = dir.join("out.safetensors");
     // token 0 fires (A.1), token 1 is not selected
     write_input(&input, &[("hidden", vec![2, 2], vec![2.9, 0.2, 7.0, 7.0])]);
-    let o = run(&["apply", a1.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", output.to_str().unwrap(), "--step", "1", "--alpha", "0.5"]);
+    let o = run(&[
+        "apply",
+        a1.to_str().unwrap(),
+        "--input",
+        input.to_str().unwrap(),
+        "--output",
+        output.to_str().unwrap(),
+        "--step",
+        "1",
+        "--alpha",
+        "0.5",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let bytes = std::fs::read(&output).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
@@ -146,8 +183,23 @@ fn apply_single_step_and_all_steps() {
     assert_eq!(st.tensor("steered").unwrap().data(), &[1u8, 0]);
 
     // all steps, custom tensor name, default alpha (0.5)
-    write_input(&input, &[("steps.0.act", vec![1, 2], vec![2.9, 0.2]), ("steps.1.act", vec![2], vec![-1.0, 0.0])]);
-    let o = run(&["apply", a1.to_str().unwrap(), "--input", input.to_str().unwrap(), "--output", output.to_str().unwrap(), "--tensor", "act"]);
+    write_input(
+        &input,
+        &[
+            ("steps.0.act", vec![1, 2], vec![2.9, 0.2]),
+            ("steps.1.act", vec![2], vec![-1.0, 0.0]),
+        ],
+    );
+    let o = run(&[
+        "apply",
+        a1.to_str().unwrap(),
+        "--input",
+        input.to_str().unwrap(),
+        "--output",
+        output.to_str().unwrap(),
+        "--tensor",
+        "act",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let bytes = std::fs::read(&output).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
@@ -157,7 +209,11 @@ fn apply_single_step_and_all_steps() {
     assert_eq!(st.tensor("steps.0.steered").unwrap().data(), &[1u8]);
     assert_eq!(st.tensor("steps.1.steered").unwrap().data(), &[0u8]);
     // no temp files left behind
-    let leftovers: Vec<_> = std::fs::read_dir(&dir).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().contains(".tmp-")).collect();
+    let leftovers: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().contains(".tmp-"))
+        .collect();
     assert!(leftovers.is_empty());
 }
 
@@ -169,35 +225,82 @@ fn apply_errors() {
     let output = dir.join("out.safetensors");
     write_input(&input, &[("hidden", vec![1, 2], vec![f32::NAN, 0.2])]);
     let args = |extra: &[&str]| {
-        let mut v: Vec<String> = vec!["apply".into(), a1.to_str().unwrap().into(), "--input".into(), input.to_str().unwrap().into(), "--output".into(), output.to_str().unwrap().into()];
+        let mut v: Vec<String> = vec![
+            "apply".into(),
+            a1.to_str().unwrap().into(),
+            "--input".into(),
+            input.to_str().unwrap().into(),
+            "--output".into(),
+            output.to_str().unwrap().into(),
+        ];
         v.extend(extra.iter().map(|s| s.to_string()));
         v
     };
     let o = bin().args(args(&["--step", "0"])).output().unwrap();
     assert_eq!(o.status.code(), Some(1));
-    assert!(stderr(&o).contains("error[non_finite_input]"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("error[non_finite_input]"),
+        "{}",
+        stderr(&o)
+    );
     assert!(!output.exists());
     let o = bin().args(args(&["--step", "5"])).output().unwrap();
-    assert!(stderr(&o).contains("error[step_out_of_range]"), "{}", stderr(&o));
-    let o = bin().args(args(&["--step", "0", "--alpha", "1.5"])).output().unwrap();
-    assert!(stderr(&o).contains("error[invalid_alpha]"), "{}", stderr(&o));
-    let o = bin().args(args(&["--step", "0", "--alpha", "-0.5"])).output().unwrap();
-    assert!(stderr(&o).contains("error[invalid_alpha]"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("error[step_out_of_range]"),
+        "{}",
+        stderr(&o)
+    );
+    let o = bin()
+        .args(args(&["--step", "0", "--alpha", "1.5"]))
+        .output()
+        .unwrap();
+    assert!(
+        stderr(&o).contains("error[invalid_alpha]"),
+        "{}",
+        stderr(&o)
+    );
+    let o = bin()
+        .args(args(&["--step", "0", "--alpha", "-0.5"]))
+        .output()
+        .unwrap();
+    assert!(
+        stderr(&o).contains("error[invalid_alpha]"),
+        "{}",
+        stderr(&o)
+    );
     let o = bin().args(args(&[])).output().unwrap();
-    assert!(stderr(&o).contains("error[missing_tensor]") && stderr(&o).contains("--step"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("error[missing_tensor]") && stderr(&o).contains("--step"),
+        "{}",
+        stderr(&o)
+    );
     write_input(&input, &[("hidden", vec![1, 3], vec![0.0; 3])]);
     let o = bin().args(args(&["--step", "0"])).output().unwrap();
-    assert!(stderr(&o).contains("error[hidden_size_mismatch]"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("error[hidden_size_mismatch]"),
+        "{}",
+        stderr(&o)
+    );
 }
 
 #[test]
 fn bench_runs() {
     let dir = tmpdir();
     let a1 = write_a1(&dir);
-    let o = run(&["bench", a1.to_str().unwrap(), "--iters", "50", "--tokens", "3"]);
+    let o = run(&[
+        "bench",
+        a1.to_str().unwrap(),
+        "--iters",
+        "50",
+        "--tokens",
+        "3",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let s = stdout(&o);
-    assert!(s.contains("mean") && s.contains("median") && s.contains("us"), "{s}");
+    assert!(
+        s.contains("mean") && s.contains("median") && s.contains("us"),
+        "{s}"
+    );
     let o = run(&["bench", a1.to_str().unwrap(), "--step", "9"]);
     assert!(stderr(&o).contains("error[step_out_of_range]"));
 }

@@ -9,15 +9,16 @@
 //!   from the same distribution (not copies of source rows).
 //! * `isotropic`: i.i.d. N(0, 1) rows and queries — the worst case for pruning.
 //!
-//! With `STEERMAP_BENCH_ARTIFACT=path` the given artifact is benchmarked instead; queries are
+//! With `STEERMAP_BENCH_ARTIFACT=path` (absolute, or relative to the workspace root) the given artifact is benchmarked instead; queries are
 //! source rows of each step plus 1 % noise (so the data is the artifact's own), and the gate is
 //! the artifact's (the fraction of firing calls is printed).
 //!
 //! Run: `cargo bench -p steermap --bench apply`.
+#![allow(clippy::unwrap_used, clippy::panic, clippy::expect_used)]
 
 use std::hint::black_box;
 
-use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
+use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 use steermap::manifest::Method;
 use steermap::nn::Strategy;
 use steermap::{Artifact, ArtifactBuilder, Steerer};
@@ -30,7 +31,10 @@ const QUERIES: usize = 64;
 struct Rng(u64);
 impl Rng {
     fn u(&mut self) -> f64 {
-        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         (self.0 >> 11) as f64 / (1u64 << 53) as f64
     }
     fn normal(&mut self) -> f32 {
@@ -48,7 +52,9 @@ struct LowRank {
 impl LowRank {
     fn new(rng: &mut Rng, rank: usize) -> Self {
         LowRank {
-            basis: (0..rank * D).map(|_| rng.normal() / (D as f32).sqrt()).collect(),
+            basis: (0..rank * D)
+                .map(|_| rng.normal() / (D as f32).sqrt())
+                .collect(),
             offset: (0..D).map(|_| rng.normal()).collect(),
             rank,
         }
@@ -94,7 +100,13 @@ fn synthetic(structured: bool) -> (Artifact, Vec<Vec<Vec<f32>>>) {
 }
 
 fn from_file(path: &str) -> (Artifact, Vec<Vec<Vec<f32>>>) {
-    let bytes = std::fs::read(path).expect("read STEERMAP_BENCH_ARTIFACT");
+    // `cargo bench` runs in core/: resolve relative paths against the workspace root too.
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("..")
+        .join(path);
+    let bytes = std::fs::read(path)
+        .or_else(|_| std::fs::read(&root))
+        .expect("read STEERMAP_BENCH_ARTIFACT");
     let artifact = Artifact::from_bytes(&bytes).expect("valid artifact");
     let d = artifact.hidden_size();
     let n_tokens = artifact.tokens().iter().max().map_or(1, |t| t + 1);
@@ -112,7 +124,9 @@ fn from_file(path: &str) -> (Artifact, Vec<Vec<Vec<f32>>>) {
                     let i = (qi * 7919 + p * 104729) % rows;
                     chunk.copy_from_slice(&src[i * d..(i + 1) * d]);
                     let scale = chunk.iter().map(|v| v * v).sum::<f32>().sqrt() / (d as f32).sqrt();
-                    chunk.iter_mut().for_each(|v| *v += 0.01 * scale * rng.normal());
+                    chunk
+                        .iter_mut()
+                        .for_each(|v| *v += 0.01 * scale * rng.normal());
                 } else {
                     chunk.iter_mut().for_each(|v| *v = rng.normal());
                 }
@@ -142,9 +156,14 @@ fn bench_set(c: &mut Criterion, label: &str, artifact: &Artifact, queries: &[Vec
             for q in qs {
                 let mut h = q.clone();
                 let n_tokens = h.len() / d;
-                let steered = steerer.apply(m, &mut h, n_tokens, alpha).expect("apply").len();
+                let steered = steerer
+                    .apply(m, &mut h, n_tokens, alpha)
+                    .expect("apply")
+                    .len();
                 fired += usize::from(steered > 0);
-                evals += steerer.last_search_stats(m).map_or(0, |s| s.exact_evaluations);
+                evals += steerer
+                    .last_search_stats(m)
+                    .map_or(0, |s| s.exact_evaluations);
                 calls += 1;
             }
         }
@@ -163,7 +182,9 @@ fn bench_set(c: &mut Criterion, label: &str, artifact: &Artifact, queries: &[Vec
                 i += 1;
                 buf.copy_from_slice(q);
                 let n_tokens = buf.len() / d;
-                let r = steerer.apply(m, black_box(&mut buf), n_tokens, alpha).map(<[usize]>::len);
+                let r = steerer
+                    .apply(m, black_box(&mut buf), n_tokens, alpha)
+                    .map(<[usize]>::len);
                 black_box(r.ok());
             })
         });
@@ -195,11 +216,24 @@ fn benches(c: &mut Criterion) {
         let _ = Steerer::new(&artifact).expect("prepare");
         eprintln!(
             "{}: build {:.2}s, Steerer::new (prepare, {STEPS} steps) {:.3}s",
-            if structured { "structured" } else { "isotropic" },
+            if structured {
+                "structured"
+            } else {
+                "isotropic"
+            },
             (t1 - t0).as_secs_f64(),
             t1.elapsed().as_secs_f64()
         );
-        bench_set(c, if structured { "structured" } else { "isotropic" }, &artifact, &queries);
+        bench_set(
+            c,
+            if structured {
+                "structured"
+            } else {
+                "isotropic"
+            },
+            &artifact,
+            &queries,
+        );
     }
 }
 

@@ -23,21 +23,21 @@ pub struct Artifact {
 /// Borrowed view of one step's tensors.
 #[derive(Debug, Clone, Copy)]
 pub struct StepRef<'a> {
-    /// `gate.weight` [d].
+    /// `gate.weight` `[d]`.
     pub gate_weight: &'a [f32],
     /// `gate.bias`.
     pub gate_bias: f32,
     /// `gate.platt` (A, B), when calibrated.
     pub gate_platt: Option<(f32, f32)>,
-    /// `source` [n, d] (DiMaS).
+    /// `source` `[n, d]` (DiMaS).
     pub source: Option<&'a Tensor>,
-    /// `image` [n, d] (DiMaS).
+    /// `image` `[n, d]` (DiMaS).
     pub image: Option<&'a Tensor>,
-    /// `target` [k, d] (DiMaS with target samples).
+    /// `target` `[k, d]` (DiMaS with target samples).
     pub target: Option<&'a Tensor>,
-    /// `shift` [d] (mean-difference).
+    /// `shift` `[d]` (mean-difference).
     pub shift: Option<&'a [f32]>,
-    /// `regression.weight` [d], `regression.bias`, `regression.target` (regression).
+    /// `regression.weight` `[d]`, `regression.bias`, `regression.target` (regression).
     pub regression: Option<(&'a [f32], f32, f32)>,
 }
 

@@ -8,11 +8,11 @@ use crate::artifact::Artifact;
 use crate::container;
 use crate::error::Error;
 use crate::manifest::{
-    ActivationDtype, Aggregation, Calibration, Direction, Feature, Gate, GateKind, Manifest,
-    MapConfig, Method, Plan, Target, FORMAT, FORMAT_VERSION,
+    ActivationDtype, Aggregation, Calibration, Direction, FORMAT, FORMAT_VERSION, Feature, Gate,
+    GateKind, Manifest, MapConfig, Method, Plan, Target,
 };
 use crate::tensor::{Dtype, Tensor};
-use crate::validate::{tensor_name, Role};
+use crate::validate::{Role, tensor_name};
 
 /// Builds an artifact step by step. [`ArtifactBuilder::build`] validates it exactly as a reader
 /// would; [`ArtifactBuilder::to_bytes_unchecked`] writes whatever was put in (for producing
@@ -117,13 +117,19 @@ impl ArtifactBuilder {
         self.put(step, Role::GatePlatt, Tensor::f32(vec![2], vec![a, b]))
     }
 
-    /// DiMaS `source` and `image` ([n, d] row-major, F32).
+    /// DiMaS `source` and `image` (`[n, d]` row-major, F32).
     pub fn dimas(&mut self, step: usize, source: Vec<f32>, image: Vec<f32>) -> &mut Self {
         self.dimas_dtype(step, Dtype::F32, source, image)
     }
 
     /// DiMaS `source` and `image` stored as `dtype` (F16/BF16 need `half-precision`).
-    pub fn dimas_dtype(&mut self, step: usize, dtype: Dtype, source: Vec<f32>, image: Vec<f32>) -> &mut Self {
+    pub fn dimas_dtype(
+        &mut self,
+        step: usize,
+        dtype: Dtype,
+        source: Vec<f32>,
+        image: Vec<f32>,
+    ) -> &mut Self {
         let d = self.d();
         let n = source.len().checked_div(d).unwrap_or(0);
         let ni = image.len().checked_div(d).unwrap_or(0);
@@ -131,20 +137,28 @@ impl ArtifactBuilder {
         self.put(step, Role::Image, Tensor::float(dtype, vec![ni, d], image))
     }
 
-    /// DiMaS `target` ([k, d] row-major).
+    /// DiMaS `target` (`[k, d]` row-major).
     pub fn target_samples(&mut self, step: usize, dtype: Dtype, target: Vec<f32>) -> &mut Self {
         let d = self.d();
         let k = target.len().checked_div(d).unwrap_or(0);
         self.put(step, Role::Target, Tensor::float(dtype, vec![k, d], target))
     }
 
-    /// Dense plan [n, k].
+    /// Dense plan `[n, k]`.
     pub fn plan_dense(&mut self, step: usize, n: usize, k: usize, p: Vec<f32>) -> &mut Self {
         self.put(step, Role::PlanDense, Tensor::f32(vec![n, k], p))
     }
 
     /// Low-rank plan P = Q diag(1/g) Rᵀ.
-    pub fn plan_low_rank(&mut self, step: usize, n: usize, k: usize, q: Vec<f32>, r: Vec<f32>, g: Vec<f32>) -> &mut Self {
+    pub fn plan_low_rank(
+        &mut self,
+        step: usize,
+        n: usize,
+        k: usize,
+        q: Vec<f32>,
+        r: Vec<f32>,
+        g: Vec<f32>,
+    ) -> &mut Self {
         let rank = g.len();
         self.put(step, Role::PlanQ, Tensor::f32(vec![n, rank], q));
         self.put(step, Role::PlanR, Tensor::f32(vec![k, rank], r));
@@ -152,25 +166,41 @@ impl ArtifactBuilder {
     }
 
     /// Sparse plan triples.
-    pub fn plan_sparse(&mut self, step: usize, rows: Vec<i64>, cols: Vec<i64>, values: Vec<f32>) -> &mut Self {
+    pub fn plan_sparse(
+        &mut self,
+        step: usize,
+        rows: Vec<i64>,
+        cols: Vec<i64>,
+        values: Vec<f32>,
+    ) -> &mut Self {
         let (zr, zc, zv) = (rows.len(), cols.len(), values.len());
         self.put(step, Role::PlanRows, Tensor::i64(vec![zr], rows));
         self.put(step, Role::PlanCols, Tensor::i64(vec![zc], cols));
         self.put(step, Role::PlanValues, Tensor::f32(vec![zv], values))
     }
 
-    /// Mean-difference `shift` [d].
+    /// Mean-difference `shift` `[d]`.
     pub fn shift(&mut self, step: usize, delta: Vec<f32>) -> &mut Self {
         let d = delta.len();
         self.put(step, Role::Shift, Tensor::f32(vec![d], delta))
     }
 
-    /// Regression `weight` [d], `bias`, `target` s*.
-    pub fn regression(&mut self, step: usize, weight: Vec<f32>, bias: f32, s_star: f32) -> &mut Self {
+    /// Regression `weight` `[d]`, `bias`, `target` s*.
+    pub fn regression(
+        &mut self,
+        step: usize,
+        weight: Vec<f32>,
+        bias: f32,
+        s_star: f32,
+    ) -> &mut Self {
         let d = weight.len();
         self.put(step, Role::RegressionWeight, Tensor::f32(vec![d], weight));
         self.put(step, Role::RegressionBias, Tensor::f32(vec![1], vec![bias]));
-        self.put(step, Role::RegressionTarget, Tensor::f32(vec![1], vec![s_star]))
+        self.put(
+            step,
+            Role::RegressionTarget,
+            Tensor::f32(vec![1], vec![s_star]),
+        )
     }
 
     fn d(&self) -> usize {

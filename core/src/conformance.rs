@@ -262,6 +262,8 @@ fn decode_f32(bytes: &[u8]) -> Vec<f32> {
 }
 
 /// Runs one call and compares it with the record (§10.2, §10.3).
+// The negated comparison is deliberate: a NaN output must not match.
+#[allow(clippy::neg_cmp_op_on_partial_ord)]
 pub fn check_call(steerer: &mut Steerer, call: &Call, tol: Tolerances) -> Result<(), String> {
     let mut hidden = decode_f32(&call.hidden);
     if call.hidden.len() % 4 != 0 {

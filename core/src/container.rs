@@ -122,7 +122,7 @@ impl<'a> Container<'a> {
         }
 
         // 6.
-        let mut order: Vec<(&String, &(Dtype, Vec<u64>, u64, u64))> = tensors.iter().collect();
+        let mut order: Vec<(&String, &RawEntry)> = tensors.iter().collect();
         order.sort_by_key(|(_, e)| (e.2, e.3));
         let mut pos = 0u64;
         for (name, (dtype, shape, begin, end)) in &order {
@@ -216,7 +216,10 @@ impl<'a> Container<'a> {
     }
 }
 
-fn parse_entry(name: &str, entry: &Value) -> Result<(Dtype, Vec<u64>, u64, u64), Error> {
+/// (dtype, shape, begin, end) as declared.
+type RawEntry = (Dtype, Vec<u64>, u64, u64);
+
+fn parse_entry(name: &str, entry: &Value) -> Result<RawEntry, Error> {
     let Value::Object(obj) = entry else {
         return Err(Error::invalid_header(format!(
             "tensor {name:?}: entry is not an object"
@@ -439,10 +442,16 @@ mod tests {
     fn missing_manifest() {
         let f1 = file("{}", b"");
         let c = Container::parse(&f1, &Limits::default()).unwrap();
-        assert_eq!(c.manifest_str().unwrap_err().code(), ErrorCode::MissingManifest);
+        assert_eq!(
+            c.manifest_str().unwrap_err().code(),
+            ErrorCode::MissingManifest
+        );
         let f2 = file("{\"__metadata__\":{\"x\":\"y\"}}", b"");
         let c = Container::parse(&f2, &Limits::default()).unwrap();
-        assert_eq!(c.manifest_str().unwrap_err().code(), ErrorCode::MissingManifest);
+        assert_eq!(
+            c.manifest_str().unwrap_err().code(),
+            ErrorCode::MissingManifest
+        );
     }
 
     #[test]

@@ -479,6 +479,8 @@ impl Manifest {
     }
 
     /// The §3.4 value rules (and the §4.1 plan/target-samples rule), in table order.
+    // Negated comparisons are deliberate: NaN (possible in a hand-built manifest) must fail.
+    #[allow(clippy::neg_cmp_op_on_partial_ord)]
     pub fn check_values(&self) -> Result<(), Error> {
         let t = &self.target;
         if t.hidden_size < 1 {

@@ -127,7 +127,8 @@ struct Pruner {
     mean: Vec<f64>,
     /// d × kp, row-major: basis[l·kp + j] = U_lj.
     basis: Vec<f64>,
-    /// n × kp, row-major projections p_i (f32).
+    /// n × kp, column-major projections p_i (f32): proj[j·n + i] = (p_i)_j, so the bound GEMV
+    /// is kp contiguous axpy passes.
     proj: Vec<f32>,
     /// ‖p_i‖² of the stored f32 projections.
     proj_norms: Vec<f32>,
@@ -144,13 +145,13 @@ struct Pruner {
     bounds: Vec<f32>,
 }
 
-/// Rows that must be exactly evaluated, above which the pruned scan hands over to the GEMV filter.
-const PRUNE_FRACTION: usize = 8;
+/// When more than n / PRUNE_FRACTION rows pass the PCA bound, the GEMV filter is used instead.
+const PRUNE_FRACTION: usize = 32;
 
 impl NnIndex {
     /// Prepares the index; `rows` is n × d row-major.
     pub fn new(rows: Vec<f32>, d: usize) -> NnIndex {
-        let n = if d == 0 { 0 } else { rows.len() / d };
+        let n = rows.len().checked_div(d).unwrap_or(0);
         let pruner = if n >= MIN_ROWS && d >= MIN_DIM {
             Pruner::build(&rows, n, d)
         } else {
@@ -210,14 +211,20 @@ impl NnIndex {
         if self.strategy == Strategy::Auto {
             if let Some(p) = self.pruner.as_mut() {
                 if let Some((i, evals)) = p.search(&self.rows, self.d, h, self.n / PRUNE_FRACTION) {
-                    self.last = SearchStats { exact_evaluations: evals, strategy: Strategy::Auto };
+                    self.last = SearchStats {
+                        exact_evaluations: evals,
+                        strategy: Strategy::Auto,
+                    };
                     return Some(i);
                 }
             }
         }
         if self.strategy != Strategy::BruteForce {
             if let Some((i, evals)) = self.gemv_filter(h) {
-                self.last = SearchStats { exact_evaluations: evals, strategy: Strategy::GemvFilter };
+                self.last = SearchStats {
+                    exact_evaluations: evals,
+                    strategy: Strategy::GemvFilter,
+                };
                 return Some(i);
             }
         }
@@ -225,7 +232,10 @@ impl NnIndex {
     }
 
     fn brute(&mut self, h: &[f32]) -> Option<usize> {
-        self.last = SearchStats { exact_evaluations: self.n, strategy: Strategy::BruteForce };
+        self.last = SearchStats {
+            exact_evaluations: self.n,
+            strategy: Strategy::BruteForce,
+        };
         brute_force(&self.rows, self.d, h)
     }
 
@@ -236,6 +246,8 @@ impl NnIndex {
         let (n, d) = (self.n, self.d);
         let h2: f64 = h.iter().map(|&v| f64::from(v) * f64::from(v)).sum();
         let scale = self.max_row_norm.sqrt() + h2.sqrt();
+        // Also rejects NaN.
+        #[allow(clippy::neg_cmp_op_on_partial_ord)]
         if !(scale * scale < 1e34) {
             return None;
         }
@@ -352,7 +364,7 @@ impl Pruner {
         }
         let k = MAX_K.min(d).min(s);
         let mut z = vec![0.0f64; d * k]; // column-major d × k
-        let mut state = 0x5EED_0F_57EE_u64 ^ (n as u64) << 32 ^ d as u64;
+        let mut state = 0x005E_ED0F_57EE_u64 ^ ((n as u64) << 32) ^ d as u64;
         z.iter_mut().for_each(|v| *v = splitmix(&mut state));
         let mut y = vec![0.0f64; s * k]; // column-major s × k
         let mut k_eff = orthonormalise(&mut z, d, k);
@@ -401,6 +413,7 @@ impl Pruner {
 
         // Project every row: P = (X − μ) U, in f64 blocks.
         let mut proj = vec![0.0f32; n * kp];
+        let mut proj_norms = vec![0.0f32; n];
         let mut resid = vec![0.0f32; n];
         let mut r_max = 0.0f64;
         let block = PROJECT_BLOCK.min(n);
@@ -437,8 +450,16 @@ impl Pruner {
                 if let Some(rho) = resid.get_mut(i) {
                     *rho = (c2 - p2).max(0.0).sqrt() as f32;
                 }
-                if let Some(dst) = proj.get_mut(i * kp..(i + 1) * kp) {
-                    dst.iter_mut().zip(pr).for_each(|(o, &v)| *o = v as f32);
+                let mut pn = 0.0f64;
+                for (j, &v) in pr.iter().enumerate() {
+                    let v32 = v as f32;
+                    pn += f64::from(v32) * f64::from(v32);
+                    if let Some(o) = proj.get_mut(j * n + i) {
+                        *o = v32;
+                    }
+                }
+                if let Some(o) = proj_norms.get_mut(i) {
+                    *o = pn as f32;
                 }
             }
             start += b;
@@ -451,10 +472,6 @@ impl Pruner {
         // cancellation in ρ² (≈ 8·sqrt(4(d + k)·ε₆₄)).
         let eta = 4.0 * (d + kp + 16) as f64 * f64::EPSILON;
         let slack_coef = 2e-5 + 8.0 * eta.sqrt();
-        let proj_norms = proj
-            .chunks_exact(kp)
-            .map(|p| p.iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>() as f32)
-            .collect();
         Some(Pruner {
             kp,
             centred: vec![0.0; d],
@@ -474,7 +491,13 @@ impl Pruner {
     /// Pruned search; `None` when the query's scale is unsafe for the f32 bounds or more than
     /// `max_evals` rows would need an exact distance (the caller then uses the GEMV filter).
     /// Returns (index, exact evaluations).
-    fn search(&mut self, rows: &[f32], d: usize, h: &[f32], max_evals: usize) -> Option<(usize, usize)> {
+    fn search(
+        &mut self,
+        rows: &[f32],
+        d: usize,
+        h: &[f32],
+        max_evals: usize,
+    ) -> Option<(usize, usize)> {
         let kp = self.kp;
         let n = self.resid.len();
         // c = h − μ, ‖c‖², p_h = Uᵀc (f64).
@@ -498,14 +521,17 @@ impl Pruner {
         if !(scale2 < 1e34 && scale2 > 1e-28) {
             return None;
         }
-        self.ph32.iter_mut().zip(&self.ph).for_each(|(o, &v)| *o = v as f32);
+        self.ph32
+            .iter_mut()
+            .zip(&self.ph)
+            .for_each(|(o, &v)| *o = v as f32);
         let ph2 = self.ph32.iter().map(|&v| v * v).sum::<f32>();
 
         // L_i = ‖p_i‖² + ‖p_h‖² − 2 p_i·p_h + (ρ_h − ρ_i)², one f32 GEMV.
         faer::linalg::matmul::matmul(
             MatMut::from_column_major_slice_mut(&mut self.bounds, n, 1),
             Accum::Replace,
-            MatRef::from_row_major_slice(&self.proj, n, kp),
+            MatRef::from_column_major_slice(&self.proj, n, kp),
             MatRef::from_column_major_slice(&self.ph32, kp, 1),
             -2.0f32,
             Par::Seq,
@@ -530,13 +556,14 @@ impl Pruner {
         let slack = self.slack_coef * scale2 + 1e-37;
         let mut best_d = sq_dist(h, rows.get(best_i * d..(best_i + 1) * d)?);
         let mut thr = (best_d * (1.0 + 1e-4) + slack) as f32;
+        // Give up early (before any further exact distance) when the bound cannot prune.
+        if self.bounds.iter().filter(|&&l| l <= thr).count() > max_evals {
+            return None;
+        }
         let mut evals = 1usize;
         for (i, (&l, x)) in self.bounds.iter().zip(rows.chunks_exact(d)).enumerate() {
             if l > thr || i == best_i {
                 continue;
-            }
-            if evals >= max_evals {
-                return None;
             }
             let dist = sq_dist(h, x);
             evals += 1;
@@ -598,5 +625,85 @@ mod tests {
         assert_eq!(k, 2);
         let dot: f64 = z[..4].iter().zip(&z[4..8]).map(|(a, b)| a * b).sum();
         assert!(dot.abs() < 1e-12);
+    }
+}
+
+#[cfg(test)]
+mod timing {
+    use super::*;
+
+    /// `cargo test --release -p steermap --lib timing -- --ignored --nocapture`
+    #[test]
+    #[ignore]
+    fn phases() {
+        let (n, d) = (3500usize, 720usize);
+        let mut s = 1u64;
+        let mut rnd = || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        };
+        let basis: Vec<f32> = (0..24 * d).map(|_| rnd() * 0.1).collect();
+        let mut rows = vec![0.0f32; n * d];
+        for r in rows.chunks_exact_mut(d) {
+            for j in 0..24 {
+                let c = rnd() * 8.0;
+                for (o, b) in r.iter_mut().zip(&basis[j * d..(j + 1) * d]) {
+                    *o += c * b;
+                }
+            }
+            r.iter_mut().for_each(|v| *v += 0.05 * rnd());
+        }
+        let h = rows[17 * d..18 * d].to_vec();
+        let mut idx = NnIndex::new(rows.clone(), d);
+        let p = idx.pruner.as_mut().unwrap();
+        let iters = 2000;
+        let t = std::time::Instant::now();
+        for _ in 0..iters {
+            faer::linalg::matmul::matmul(
+                MatMut::from_column_major_slice_mut(&mut p.ph, p.kp, 1),
+                Accum::Replace,
+                MatRef::from_row_major_slice(&p.basis, d, p.kp).transpose(),
+                MatRef::from_column_major_slice(&p.centred, d, 1),
+                1.0f64,
+                Par::Seq,
+            );
+        }
+        eprintln!(
+            "ph gemv f64: {:.2} us",
+            t.elapsed().as_secs_f64() * 1e6 / iters as f64
+        );
+        let t = std::time::Instant::now();
+        for _ in 0..iters {
+            faer::linalg::matmul::matmul(
+                MatMut::from_column_major_slice_mut(&mut p.bounds, n, 1),
+                Accum::Replace,
+                MatRef::from_column_major_slice(&p.proj, n, p.kp),
+                MatRef::from_column_major_slice(&p.ph32, p.kp, 1),
+                -2.0f32,
+                Par::Seq,
+            );
+        }
+        eprintln!(
+            "bounds gemv f32: {:.2} us",
+            t.elapsed().as_secs_f64() * 1e6 / iters as f64
+        );
+        let t = std::time::Instant::now();
+        for _ in 0..iters {
+            std::hint::black_box(p.search(&rows, d, &h, n / 32));
+        }
+        eprintln!(
+            "pruner search: {:.2} us",
+            t.elapsed().as_secs_f64() * 1e6 / iters as f64
+        );
+        let t = std::time::Instant::now();
+        for _ in 0..iters {
+            std::hint::black_box(sq_dist(&h, &rows[..d]));
+        }
+        eprintln!(
+            "sq_dist: {:.3} us",
+            t.elapsed().as_secs_f64() * 1e6 / iters as f64
+        );
     }
 }

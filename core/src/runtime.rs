@@ -45,6 +45,7 @@ struct StepState {
 }
 
 #[derive(Debug, Clone)]
+#[allow(clippy::large_enum_variant)] // one per step, never moved on the hot path
 enum StepMap {
     Dimas {
         index: NnIndex,

@@ -14,39 +14,39 @@ use crate::tensor::{Dtype, Tensor};
 /// A tensor role of the §4.1 table, in table order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Role {
-    /// `gate.weight` [d]
+    /// `gate.weight` `[d]`
     GateWeight,
-    /// `gate.bias` [1]
+    /// `gate.bias` `[1]`
     GateBias,
-    /// `gate.platt` [2]
+    /// `gate.platt` `[2]`
     GatePlatt,
-    /// `source` [n, d]
+    /// `source` `[n, d]`
     Source,
-    /// `image` [n, d]
+    /// `image` `[n, d]`
     Image,
-    /// `target` [k, d]
+    /// `target` `[k, d]`
     Target,
-    /// `plan.dense` [n, k]
+    /// `plan.dense` `[n, k]`
     PlanDense,
-    /// `plan.q` [n, r]
+    /// `plan.q` `[n, r]`
     PlanQ,
-    /// `plan.r` [k, r]
+    /// `plan.r` `[k, r]`
     PlanR,
-    /// `plan.g` [r]
+    /// `plan.g` `[r]`
     PlanG,
-    /// `plan.rows` [z]
+    /// `plan.rows` `[z]`
     PlanRows,
-    /// `plan.cols` [z]
+    /// `plan.cols` `[z]`
     PlanCols,
-    /// `plan.values` [z]
+    /// `plan.values` `[z]`
     PlanValues,
-    /// `shift` [d]
+    /// `shift` `[d]`
     Shift,
-    /// `regression.weight` [d]
+    /// `regression.weight` `[d]`
     RegressionWeight,
-    /// `regression.bias` [1]
+    /// `regression.bias` `[1]`
     RegressionBias,
-    /// `regression.target` [1]
+    /// `regression.target` `[1]`
     RegressionTarget,
 }
 
@@ -330,22 +330,14 @@ fn describe_index(shape: &[usize], flat: usize) -> String {
     }
 }
 
-fn get<'t>(
-    tensors: &'t BTreeMap<String, Tensor>,
-    m: usize,
-    role: Role,
-) -> Result<&'t Tensor, Error> {
+fn get(tensors: &BTreeMap<String, Tensor>, m: usize, role: Role) -> Result<&Tensor, Error> {
     let name = tensor_name(m, role);
     tensors
         .get(&name)
         .ok_or_else(|| Error::missing_tensor(format!("tensor {name:?} is missing")))
 }
 
-fn f32s<'t>(
-    tensors: &'t BTreeMap<String, Tensor>,
-    m: usize,
-    role: Role,
-) -> Result<&'t [f32], Error> {
+fn f32s(tensors: &BTreeMap<String, Tensor>, m: usize, role: Role) -> Result<&[f32], Error> {
     get(tensors, m, role)?.as_f32().ok_or_else(|| {
         Error::dtype_mismatch(format!(
             "tensor {:?} is not floating point",
@@ -354,11 +346,7 @@ fn f32s<'t>(
     })
 }
 
-fn i64s<'t>(
-    tensors: &'t BTreeMap<String, Tensor>,
-    m: usize,
-    role: Role,
-) -> Result<&'t [i64], Error> {
+fn i64s(tensors: &BTreeMap<String, Tensor>, m: usize, role: Role) -> Result<&[i64], Error> {
     get(tensors, m, role)?.as_i64().ok_or_else(|| {
         Error::dtype_mismatch(format!("tensor {:?} is not I64", tensor_name(m, role)))
     })
@@ -572,9 +560,14 @@ pub fn check_deep(manifest: &Manifest, tensors: &BTreeMap<String, Tensor>) -> Re
                 let mut start = 0;
                 while start < n {
                     let rows = BLOCK.min(n - start);
-                    let out = MatMut::from_row_major_slice_mut(&mut bary[..rows * d], rows, d);
+                    let bad =
+                        || Error::shape_mismatch(format!("step {m}: plan shape inconsistent"));
+                    let out_slice = bary.get_mut(..rows * d).ok_or_else(bad)?;
+                    let out = MatMut::from_row_major_slice_mut(out_slice, rows, d);
                     if let Some((q, rank, w)) = &low_rank {
-                        let qb: Vec<f64> = q[start * rank..(start + rows) * rank]
+                        let qb: Vec<f64> = q
+                            .get(start * rank..(start + rows) * rank)
+                            .ok_or_else(bad)?
                             .iter()
                             .map(|&v| f64::from(v))
                             .collect();
@@ -587,7 +580,9 @@ pub fn check_deep(manifest: &Manifest, tensors: &BTreeMap<String, Tensor>) -> Re
                             Par::Seq,
                         );
                     } else if let Some(p) = dense {
-                        let pb: Vec<f64> = p[start * k..(start + rows) * k]
+                        let pb: Vec<f64> = p
+                            .get(start * k..(start + rows) * k)
+                            .ok_or_else(bad)?
                             .iter()
                             .map(|&v| f64::from(v))
                             .collect();
@@ -631,7 +626,8 @@ pub fn check_deep(manifest: &Manifest, tensors: &BTreeMap<String, Tensor>) -> Re
     Ok(())
 }
 
-#[allow(clippy::too_many_arguments)]
+// The negated comparison is deliberate: NaN must fail.
+#[allow(clippy::too_many_arguments, clippy::neg_cmp_op_on_partial_ord)]
 fn compare_block(
     m: usize,
     start: usize,

@@ -1,11 +1,15 @@
 //! The pruned nearest-neighbour search equals brute force exactly.
+#![allow(clippy::unwrap_used, clippy::panic, clippy::expect_used)]
 
-use steermap::nn::{brute_force, NnIndex, Strategy};
+use steermap::nn::{NnIndex, Strategy, brute_force};
 
 struct Rng(u64);
 impl Rng {
     fn u(&mut self) -> f64 {
-        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         (self.0 >> 11) as f64 / (1u64 << 53) as f64
     }
     fn normal(&mut self) -> f32 {
@@ -16,7 +20,9 @@ impl Rng {
 
 /// Low-rank (rank r, decaying spectrum) plus isotropic noise, with an offset mean.
 fn structured(rng: &mut Rng, n: usize, d: usize, r: usize, noise: f32) -> Vec<f32> {
-    let basis: Vec<f32> = (0..r * d).map(|_| rng.normal() / (d as f32).sqrt()).collect();
+    let basis: Vec<f32> = (0..r * d)
+        .map(|_| rng.normal() / (d as f32).sqrt())
+        .collect();
     let offset: Vec<f32> = (0..d).map(|_| rng.normal() * 3.0).collect();
     let mut out = vec![0.0f32; n * d];
     for row in out.chunks_exact_mut(d) {
@@ -53,7 +59,9 @@ fn isotropic_random() {
     let mut rng = Rng(1);
     for (n, d) in [(64, 48), (500, 64), (1500, 200)] {
         let rows: Vec<f32> = (0..n * d).map(|_| rng.normal()).collect();
-        let queries: Vec<Vec<f32>> = (0..40).map(|_| (0..d).map(|_| rng.normal()).collect()).collect();
+        let queries: Vec<Vec<f32>> = (0..40)
+            .map(|_| (0..d).map(|_| rng.normal()).collect())
+            .collect();
         check(&rows, d, &queries);
     }
 }
@@ -95,7 +103,9 @@ fn ties_duplicates_and_exact_copies() {
     q[0] += 1e-3;
     queries.push(q);
     // a query equidistant to two rows: midpoint of rows 5 and 6
-    let mid: Vec<f32> = (0..d).map(|j| 0.5 * (rows[5 * d + j] + rows[6 * d + j])).collect();
+    let mid: Vec<f32> = (0..d)
+        .map(|j| 0.5 * (rows[5 * d + j] + rows[6 * d + j]))
+        .collect();
     queries.push(mid);
     for i in 0..n {
         if i % 37 == 0 {
@@ -113,17 +123,23 @@ fn degenerate_data() {
     // all rows identical
     let rows = vec![1.5f32; 100 * d];
     let q = vec![0.0f32; d];
-    check(&rows, d, &[q.clone()]);
+    check(&rows, d, std::slice::from_ref(&q));
     assert_eq!(NnIndex::new(rows, d).search(&q), Some(0));
     // exactly rank-1 data with integer coordinates (many exact ties)
-    let rows: Vec<f32> = (0..200).flat_map(|i| (0..d).map(move |j| ((i % 7) * (j % 3)) as f32)).collect();
-    let queries: Vec<Vec<f32>> = (0..10).map(|t| (0..d).map(|j| ((t % 7) * (j % 3)) as f32 + 0.5).collect()).collect();
+    let rows: Vec<f32> = (0..200)
+        .flat_map(|i| (0..d).map(move |j| ((i % 7) * (j % 3)) as f32))
+        .collect();
+    let queries: Vec<Vec<f32>> = (0..10)
+        .map(|t| (0..d).map(|j| ((t % 7) * (j % 3)) as f32 + 0.5).collect())
+        .collect();
     check(&rows, d, &queries);
     // huge and tiny scales fall back to or stay exact
     let mut rng = Rng(4);
     for scale in [1e-20f32, 1e-3, 1e15, 1e18] {
         let rows: Vec<f32> = (0..100 * d).map(|_| rng.normal() * scale).collect();
-        let queries: Vec<Vec<f32>> = (0..5).map(|_| (0..d).map(|_| rng.normal() * scale).collect()).collect();
+        let queries: Vec<Vec<f32>> = (0..5)
+            .map(|_| (0..d).map(|_| rng.normal() * scale).collect())
+            .collect();
         check(&rows, d, &queries);
     }
 }
@@ -133,7 +149,13 @@ fn far_queries_and_small_sets() {
     let mut rng = Rng(5);
     for (n, d) in [(1, 64), (2, 64), (63, 64), (64, 47), (80, 1), (100, 3)] {
         let rows: Vec<f32> = (0..n * d).map(|_| rng.normal()).collect();
-        let queries: Vec<Vec<f32>> = (0..10).map(|t| (0..d).map(|_| rng.normal() * (1.0 + 100.0 * t as f32)).collect()).collect();
+        let queries: Vec<Vec<f32>> = (0..10)
+            .map(|t| {
+                (0..d)
+                    .map(|_| rng.normal() * (1.0 + 100.0 * t as f32))
+                    .collect()
+            })
+            .collect();
         check(&rows, d, &queries);
     }
 }

@@ -1,4 +1,5 @@
 //! `Steerer::apply` allocates nothing on success (after `Steerer::new`).
+#![allow(clippy::unwrap_used, clippy::panic, clippy::expect_used)]
 #![allow(unsafe_code)]
 
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -35,7 +36,9 @@ fn apply_does_not_allocate() {
     let n = 300;
     let mut state = 11u64;
     let mut rnd = move || {
-        state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         ((state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
     };
     for (method, agg) in [
@@ -73,7 +76,11 @@ fn apply_does_not_allocate() {
                 assert_eq!(steered.len(), 3);
                 let _ = s.apply(m, &mut h, 5, 1.0).unwrap();
             }
-            assert_eq!(ALLOCS.load(Ordering::SeqCst) - before, 0, "{method:?} {agg:?} {strategy:?} allocated");
+            assert_eq!(
+                ALLOCS.load(Ordering::SeqCst) - before,
+                0,
+                "{method:?} {agg:?} {strategy:?} allocated"
+            );
         }
     }
 }
@@ -83,7 +90,9 @@ fn apply_does_not_allocate() {
 fn apply_on_a_fresh_thread_does_not_allocate() {
     let d = 64;
     let n = 200;
-    let rows: Vec<f32> = (0..n * d).map(|i| ((i * 7919) % 1000) as f32 / 1000.0).collect();
+    let rows: Vec<f32> = (0..n * d)
+        .map(|i| ((i * 7919) % 1000) as f32 / 1000.0)
+        .collect();
     let mut b = ArtifactBuilder::new(Method::Dimas, d, 1, &[0]);
     b.gate(0, vec![0.0; d], 1.0).dimas(0, rows.clone(), rows);
     let mut s = Steerer::new(&b.build().unwrap()).unwrap();

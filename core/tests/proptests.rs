@@ -1,4 +1,5 @@
 //! Property tests: write → read round trips; random mutations never panic.
+#![allow(clippy::unwrap_used, clippy::panic, clippy::expect_used)]
 
 use proptest::prelude::*;
 use steermap::manifest::{Aggregation, Calibration, Method, Plan};
@@ -21,37 +22,55 @@ struct Spec {
 
 fn spec() -> impl Strategy<Value = Spec> {
     (
-        prop_oneof![Just(Method::Dimas), Just(Method::MeanDifference), Just(Method::Regression)],
+        prop_oneof![
+            Just(Method::Dimas),
+            Just(Method::MeanDifference),
+            Just(Method::Regression)
+        ],
         1usize..6,
         1usize..4,
         proptest::collection::btree_set(0usize..6, 1..4),
         proptest::collection::vec(1usize..5, 3),
         prop_oneof![Just(Dtype::F32), Just(Dtype::F16), Just(Dtype::BF16)],
         any::<bool>(),
-        prop_oneof![Just(Aggregation::PerToken), Just(Aggregation::Majority), Just(Aggregation::TokenMean)],
-        prop_oneof![Just(Plan::None), Just(Plan::Dense), Just(Plan::LowRank), Just(Plan::Sparse)],
+        prop_oneof![
+            Just(Aggregation::PerToken),
+            Just(Aggregation::Majority),
+            Just(Aggregation::TokenMean)
+        ],
+        prop_oneof![
+            Just(Plan::None),
+            Just(Plan::Dense),
+            Just(Plan::LowRank),
+            Just(Plan::Sparse)
+        ],
         any::<u64>(),
         0.0f64..=1.0,
     )
-        .prop_map(|(method, d, m, tokens, n, dtype, platt, agg, plan, seed, alpha)| Spec {
-            method,
-            d,
-            m,
-            tokens: tokens.into_iter().collect(),
-            n,
-            dtype,
-            platt,
-            agg,
-            plan,
-            seed,
-            alpha,
-        })
+        .prop_map(
+            |(method, d, m, tokens, n, dtype, platt, agg, plan, seed, alpha)| Spec {
+                method,
+                d,
+                m,
+                tokens: tokens.into_iter().collect(),
+                n,
+                dtype,
+                platt,
+                agg,
+                plan,
+                seed,
+                alpha,
+            },
+        )
 }
 
 struct Rng(u64);
 impl Rng {
     fn f(&mut self) -> f32 {
-        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         ((self.0 >> 40) as f32 / (1u64 << 24) as f32) * 4.0 - 2.0
     }
     fn pos(&mut self) -> f32 {
@@ -80,7 +99,8 @@ fn build(s: &Spec) -> ArtifactBuilder {
             map.plan = s.plan;
             map.target_samples = s.plan != Plan::None || s.seed % 2 == 0;
         }
-        man.provenance.insert("seed".into(), serde_json::json!(s.seed));
+        man.provenance
+            .insert("seed".into(), serde_json::json!(s.seed));
     }
     let target_samples = b.manifest().map.as_ref().is_some_and(|m| m.target_samples);
     for m in 0..s.m {
@@ -136,7 +156,7 @@ fn build(s: &Spec) -> ArtifactBuilder {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 96, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
 
     #[test]
     fn round_trip(s in spec()) {

@@ -1,10 +1,13 @@
 //! §6.1 edge cases (order, codes, block unchanged), §6.3 aggregation, §6.5 α = 0 / α = 1.
+#![allow(clippy::unwrap_used, clippy::panic, clippy::expect_used)]
 
 use steermap::manifest::{Aggregation, Calibration, Method};
 use steermap::{ArtifactBuilder, ErrorCode, Steerer};
 
 fn lcg(state: &mut u64) -> f32 {
-    *state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    *state = state
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
     ((*state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
 }
 
@@ -33,11 +36,21 @@ fn steerer(method: Method) -> Steerer {
     Steerer::new(&b.build().unwrap()).unwrap()
 }
 
-fn check_err(s: &mut Steerer, step: usize, block: &[f32], n_tokens: usize, alpha: f32, want: ErrorCode) {
+fn check_err(
+    s: &mut Steerer,
+    step: usize,
+    block: &[f32],
+    n_tokens: usize,
+    alpha: f32,
+    want: ErrorCode,
+) {
     let mut h = block.to_vec();
     let err = s.apply(step, &mut h, n_tokens, alpha).unwrap_err();
     assert_eq!(err.code(), want, "{err}");
-    assert!(h.iter().zip(block).all(|(a, b)| a.to_bits() == b.to_bits()), "block modified on {want}");
+    assert!(
+        h.iter().zip(block).all(|(a, b)| a.to_bits() == b.to_bits()),
+        "block modified on {want}"
+    );
 }
 
 #[test]
@@ -53,15 +66,43 @@ fn apply_errors_in_spec_order_and_block_unchanged() {
         check_err(&mut s, 99, &[f32::NAN], 0, 2.0, ErrorCode::InvalidAlpha);
         // 2. step
         check_err(&mut s, 2, &good, 3, 0.5, ErrorCode::StepOutOfRange);
-        check_err(&mut s, usize::MAX, &[f32::NAN], 1, 0.5, ErrorCode::StepOutOfRange);
+        check_err(
+            &mut s,
+            usize::MAX,
+            &[f32::NAN],
+            1,
+            0.5,
+            ErrorCode::StepOutOfRange,
+        );
         // 3. length (incl. overflow)
         check_err(&mut s, 0, &good, 4, 0.5, ErrorCode::HiddenSizeMismatch);
         check_err(&mut s, 0, &good[..8], 3, 0.5, ErrorCode::HiddenSizeMismatch);
-        check_err(&mut s, 0, &good, usize::MAX, 0.5, ErrorCode::HiddenSizeMismatch);
-        check_err(&mut s, 0, &[f32::NAN; 3], 2, 0.5, ErrorCode::HiddenSizeMismatch);
+        check_err(
+            &mut s,
+            0,
+            &good,
+            usize::MAX,
+            0.5,
+            ErrorCode::HiddenSizeMismatch,
+        );
+        check_err(
+            &mut s,
+            0,
+            &[f32::NAN; 3],
+            2,
+            0.5,
+            ErrorCode::HiddenSizeMismatch,
+        );
         // 4. tokens: max(T) = 2 needs n_tokens ≥ 3
         check_err(&mut s, 0, &good[..6], 2, 0.5, ErrorCode::TokenOutOfRange);
-        check_err(&mut s, 0, &[f32::NAN; 6], 2, 0.5, ErrorCode::TokenOutOfRange);
+        check_err(
+            &mut s,
+            0,
+            &[f32::NAN; 6],
+            2,
+            0.5,
+            ErrorCode::TokenOutOfRange,
+        );
         check_err(&mut s, 0, &[], 0, 0.5, ErrorCode::TokenOutOfRange);
         // 5. non-finite anywhere, even in unselected token 0
         for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
@@ -85,10 +126,19 @@ fn alpha_zero_is_bit_exact_and_reports_steered() {
         let block = vec![-0.0f32, 1e-40, -3.5, 0.1, -0.0, 7.0, 1e30, -1e-45, 0.3];
         let mut h = block.clone();
         assert_eq!(s.apply(0, &mut h, 3, 0.0).unwrap(), &[1, 2]);
-        assert!(h.iter().zip(&block).all(|(a, b)| a.to_bits() == b.to_bits()), "{method:?}");
+        assert!(
+            h.iter()
+                .zip(&block)
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "{method:?}"
+        );
         let mut h = block.clone();
         assert_eq!(s.apply(0, &mut h, 3, -0.0).unwrap(), &[1, 2]);
-        assert!(h.iter().zip(&block).all(|(a, b)| a.to_bits() == b.to_bits()));
+        assert!(
+            h.iter()
+                .zip(&block)
+                .all(|(a, b)| a.to_bits() == b.to_bits())
+        );
     }
 }
 
@@ -183,7 +233,9 @@ fn platt_threshold_boundary() {
     let mut b = ArtifactBuilder::new(Method::MeanDifference, 1, 1, &[0]);
     b.manifest_mut().gate.calibration = Calibration::Platt;
     b.manifest_mut().gate.threshold = 0.8;
-    b.gate(0, vec![1.0], 0.0).platt(0, -1.0, 0.0).shift(0, vec![1.0]);
+    b.gate(0, vec![1.0], 0.0)
+        .platt(0, -1.0, 0.0)
+        .shift(0, vec![1.0]);
     let mut s = Steerer::new(&b.build().unwrap()).unwrap();
     let mut h = vec![1.3f32];
     assert!(s.apply(0, &mut h, 1, 1.0).unwrap().is_empty());

@@ -1,4 +1,5 @@
 //! The worked examples of spec Appendix A.
+#![allow(clippy::unwrap_used, clippy::panic, clippy::expect_used)]
 
 use steermap::manifest::{Aggregation, Calibration, Method};
 use steermap::{ArtifactBuilder, Steerer};
@@ -14,7 +15,10 @@ fn a1_dimas_nearest_neighbour_and_interpolation() {
     let mut h = vec![2.9f32, 0.2];
     let steered = s.apply(0, &mut h, 1, 0.5).unwrap().to_vec();
     assert_eq!(steered, vec![0]);
-    assert!((h[0] - 1.45).abs() < 1e-6 && (h[1] - 1.6).abs() < 1e-6, "{h:?}");
+    assert!(
+        (h[0] - 1.45).abs() < 1e-6 && (h[1] - 1.6).abs() < 1e-6,
+        "{h:?}"
+    );
 
     let mut h = vec![-1.0f32, 0.0];
     let steered = s.apply(0, &mut h, 1, 0.5).unwrap().to_vec();
@@ -46,7 +50,8 @@ fn a2_majority() {
 fn a3_regression() {
     let mut b = ArtifactBuilder::new(Method::Regression, 2, 1, &[0]);
     // gate always fires: w = 0, b = 1
-    b.gate(0, vec![0.0, 0.0], 1.0).regression(0, vec![0.0, 2.0], 1.0, 0.0);
+    b.gate(0, vec![0.0, 0.0], 1.0)
+        .regression(0, vec![0.0, 2.0], 1.0, 0.0);
     let mut s = Steerer::new(&b.build().unwrap()).unwrap();
     let mut h = vec![5.0f32, 1.0];
     assert_eq!(s.apply(0, &mut h, 1, 1.0).unwrap(), &[0]);
@@ -61,7 +66,9 @@ fn a4_platt() {
     let mut b = ArtifactBuilder::new(Method::MeanDifference, 1, 1, &[0]);
     b.manifest_mut().gate.calibration = Calibration::Platt;
     b.manifest_mut().gate.threshold = 0.5;
-    b.gate(0, vec![1.0], 0.0).platt(0, -2.0, 0.5).shift(0, vec![1.0]);
+    b.gate(0, vec![1.0], 0.0)
+        .platt(0, -2.0, 0.5)
+        .shift(0, vec![1.0]);
     let mut s = Steerer::new(&b.build().unwrap()).unwrap();
     let mut h = vec![0.3f32];
     assert_eq!(s.apply(0, &mut h, 1, 1.0).unwrap(), &[0]);

@@ -3,6 +3,7 @@
 //! The vectors are produced by the Python reference implementation
 //! (`python -m steermap_export.reference.vectors spec/vectors`). When the directory is absent this
 //! test FAILS (it must not pass vacuously); set `STEERMAP_SKIP_VECTORS=1` to skip it explicitly.
+#![allow(clippy::unwrap_used, clippy::panic, clippy::expect_used)]
 
 use std::path::PathBuf;
 
@@ -14,7 +15,10 @@ fn spec_vectors() {
     let manifest = dir.join("manifest.json");
     let Ok(bytes) = std::fs::read(&manifest) else {
         if std::env::var_os("STEERMAP_SKIP_VECTORS").is_some() {
-            eprintln!("skipping: {} not found and STEERMAP_SKIP_VECTORS is set", manifest.display());
+            eprintln!(
+                "skipping: {} not found and STEERMAP_SKIP_VECTORS is set",
+                manifest.display()
+            );
             return;
         }
         panic!(

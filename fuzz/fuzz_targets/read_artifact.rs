@@ -10,7 +10,9 @@ fuzz_target!(|data: &[u8]| {
         return;
     };
     let _ = artifact.validate_deep();
-    let bytes = artifact.to_bytes().expect("a valid artifact can be written");
+    let bytes = artifact
+        .to_bytes()
+        .expect("a valid artifact can be written");
     let again = Artifact::from_bytes(&bytes).expect("written artifacts read back");
     assert_eq!(again.manifest(), artifact.manifest());
     let Ok(mut steerer) = Steerer::new(&artifact) else {
@@ -41,7 +43,11 @@ fuzz_target!(|data: &[u8]| {
     }
     // Errors leave the block unchanged.
     let before = block.clone();
-    assert!(steerer.apply(steerer.num_steps(), &mut block, n_tokens, alpha).is_err());
+    assert!(
+        steerer
+            .apply(steerer.num_steps(), &mut block, n_tokens, alpha)
+            .is_err()
+    );
     assert!(steerer.apply(0, &mut block, n_tokens, 2.0).is_err());
     assert_eq!(block, before);
 });

@@ -68,16 +68,20 @@ def _ridge_probe(h: np.ndarray, y: np.ndarray, lam: float = 1.0):
 
 
 def _apply_with_cli(steermap: str, artifact: Path, step: int, hidden: np.ndarray, alpha: float, tmp: Path):
-    """Applies one step to each row (one token per call) with the Rust CLI; returns (out, steered mask)."""
+    """Applies one step to each row (one call per row, one token) with the Rust CLI.
+
+    Returns the steered rows and the per-row steered mask."""
     from safetensors.numpy import load_file, save_file
 
     src = tmp / f"in-{step}.safetensors"
     dst = tmp / f"out-{step}.safetensors"
-    save_file({"hidden": np.ascontiguousarray(hidden, dtype=np.float32)}, str(src))
+    # [calls, n_tokens = 1, d]: every leading index is one independent apply call.
+    block = np.ascontiguousarray(hidden[:, None, :], dtype=np.float32)
+    save_file({"hidden": block}, str(src))
     _run([steermap, "apply", str(artifact), "--input", str(src), "--output", str(dst),
-          "--step", str(step), "--alpha", str(alpha), "--rows-as-calls"])
+          "--step", str(step), "--alpha", repr(float(alpha))])
     out = load_file(str(dst))
-    return out["hidden"], out["steered"].astype(bool).reshape(-1)
+    return out["hidden"][:, 0, :], out["steered"].astype(bool).reshape(-1)
 
 
 def main(argv: list[str] | None = None) -> int:

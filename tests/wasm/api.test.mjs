@@ -116,6 +116,13 @@ test('argument conversion keeps invalid values invalid (spec §6.1 codes)', () =
   a.free();
 });
 
+test('buildInfo: SIMD build, gemm simd128 kernels enabled', () => {
+  const info = api.buildInfo();
+  assert.equal(typeof info.version, 'string');
+  assert.equal(info.simd128, true, 'module not built with +simd128 (scripts/build-wasm.sh does)');
+  assert.equal(info.gemmSimd128, true, "gemm's wasm-simd128-enable feature is off");
+});
+
 test('TypeScript declarations (wasm-bindgen typescript output)', () => {
   for (const target of ['node', 'web']) {
     const dts = readFileSync(path.join(pkgDir, target, 'steermap_wasm.d.ts'), 'utf8');
@@ -134,6 +141,7 @@ test('TypeScript declarations (wasm-bindgen typescript output)', () => {
       'export interface SteermapError extends Error',
       'code: SteermapErrorCode;',
       'export interface ApplyResult',
+      'export function buildInfo(): BuildInfo;',
     ]) {
       assert.ok(dts.includes(decl), `${target} d.ts lacks ${JSON.stringify(decl)}`);
     }

@@ -1,7 +1,8 @@
 // Headless Chromium: serves a page on 127.0.0.1 (random port) that loads the `--target web`
 // ES module, runs every conformance vector in the browser and POSTs the results back; one Node
 // subtest per case. Chromium missing → FAIL, unless STEERMAP_SKIP_BROWSER=1 (then skipped).
-// Chromium binary: $STEERMAP_CHROMIUM, else /usr/bin/chromium, else `chromium` on PATH.
+// Chromium binary: $STEERMAP_CHROMIUM (must exist when set), else /usr/bin/chromium, else
+// `chromium` on PATH.
 import assert from 'node:assert/strict';
 import { spawn, spawnSync } from 'node:child_process';
 import { existsSync, mkdtempSync, readFileSync, rmSync, statSync } from 'node:fs';
@@ -16,8 +17,10 @@ const TIMEOUT_MS = Number(process.env.STEERMAP_BROWSER_TIMEOUT_MS ?? 240_000);
 const skip = process.env.STEERMAP_SKIP_BROWSER === '1';
 
 function findChromium() {
-  for (const c of [process.env.STEERMAP_CHROMIUM, '/usr/bin/chromium', '/usr/bin/chromium-browser']) {
-    if (c && existsSync(c)) return c;
+  const env = process.env.STEERMAP_CHROMIUM;
+  if (env) return existsSync(env) ? env : null;
+  for (const c of ['/usr/bin/chromium', '/usr/bin/chromium-browser']) {
+    if (existsSync(c)) return c;
   }
   const w = spawnSync('sh', ['-c', 'command -v chromium || command -v chromium-browser'], { encoding: 'utf8' });
   return w.status === 0 ? w.stdout.trim() : null;
@@ -103,7 +106,7 @@ test('conformance vectors in headless Chromium (--target web)', { skip: skip && 
   }
   assert.equal(typeof report, 'object', `${report}\nchromium stderr (tail):\n${stderr}`);
   assert.ok(!report.fatal, `page error: ${report.fatal}`);
-  t.diagnostic(`${report.userAgent}; wasm SIMD validates: ${report.simd}; ${report.results.length} cases in ${report.ms.toFixed(0)} ms`);
+  t.diagnostic(`${report.userAgent}; wasm SIMD validates: ${report.simd}; buildInfo ${JSON.stringify(report.build)}; ${report.results.length} cases in ${report.ms.toFixed(0)} ms`);
   assert.equal(report.results.length, manifest.cases.length);
   for (const r of report.results) {
     await t.test(`browser: ${r.id} [§${r.clause}]`, () => {

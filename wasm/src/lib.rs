@@ -50,6 +50,16 @@ export interface ApplyResult {
   steered: Uint32Array;
 }
 
+/** `buildInfo()`: how this module was built. */
+export interface BuildInfo {
+  /** steermap-wasm crate version. */
+  version: string;
+  /** Compiled with the wasm `simd128` target feature (auto-vectorised and SIMD code paths). */
+  simd128: boolean;
+  /** gemm (faer's matrix-multiply backend) dispatches to its simd128 kernels. */
+  gemmSimd128: boolean;
+}
+
 /** The artifact manifest (spec §3), as parsed JSON. Unknown fields are kept. */
 export interface Manifest {
   format: "steermap";
@@ -118,6 +128,37 @@ pub fn alpha_arg(alpha: f64) -> f32 {
         alpha as f32
     }
 }
+
+/// How this module was built: `{version, simd128, gemmSimd128}` (see `BuildInfo`).
+#[wasm_bindgen(js_name = buildInfo, unchecked_return_type = "BuildInfo")]
+pub fn build_info() -> Result<JsValue, JsValue> {
+    let o = Object::new();
+    Reflect::set(&o, &"version".into(), &env!("CARGO_PKG_VERSION").into())?;
+    Reflect::set(
+        &o,
+        &"simd128".into(),
+        &cfg!(target_feature = "simd128").into(),
+    )?;
+    Reflect::set(&o, &"gemmSimd128".into(), &gemm_simd128().into())?;
+    Ok(o.into())
+}
+
+#[cfg(target_arch = "wasm32")]
+fn gemm_simd128() -> bool {
+    gemm::get_wasm_simd128()
+}
+
+#[cfg(not(target_arch = "wasm32"))]
+fn gemm_simd128() -> bool {
+    false
+}
+
+// The wasm build must turn on gemm's simd128 kernels (see Cargo.toml).
+#[cfg(target_arch = "wasm32")]
+const _: () = assert!(
+    gemm::DEFAULT_WASM_SIMD128,
+    "gemm's wasm-simd128-enable feature is off"
+);
 
 /// Loads and validates (spec §2–§4.3) a steering artifact from the bytes of a
 /// `.steer.safetensors` file. Throws a `SteermapError` on any failure.

@@ -24,7 +24,7 @@ try {
   const t0 = performance.now();
   const results = await runAll(api, manifest, readBytes, decode);
   document.getElementById('status').textContent = 'done';
-  await post({ userAgent: navigator.userAgent, simd: WebAssembly.validate(simdProbe), ms: performance.now() - t0, results });
+  await post({ userAgent: navigator.userAgent, simd: WebAssembly.validate(simdProbe), build: api.buildInfo(), ms: performance.now() - t0, results });
 } catch (e) {
   await post({ fatal: String(e?.stack ?? e) });
 }
