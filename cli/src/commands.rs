@@ -181,20 +181,26 @@ fn read_block(
     name: &str,
     d: usize,
     input: &Path,
-) -> Result<(Vec<f32>, usize), Error> {
+) -> Result<(Vec<f32>, Block), Error> {
     let view = st
         .tensor(name)
         .map_err(|_| Error::missing_tensor(format!("{}: no tensor {name:?}", input.display())))?;
     let shape = view.shape();
-    let n_tokens = match shape {
-        [n, dd] if *dd == d => *n,
-        [dd] if *dd == d => 1,
+    let (calls, n_tokens) = match shape {
+        [b, n, dd] if *dd == d => (*b, *n),
+        [n, dd] if *dd == d => (1, *n),
+        [dd] if *dd == d => (1, 1),
         _ => {
             return Err(Error::hidden_size_mismatch(format!(
-                "{}: tensor {name:?} has shape {shape:?}, expected [n_tokens, {d}] or [{d}]",
+                "{}: tensor {name:?} has shape {shape:?}, expected [calls, n_tokens, {d}], [n_tokens, {d}] or [{d}]",
                 input.display()
             )));
         }
+    };
+    let block = Block {
+        shape: shape.to_vec(),
+        calls,
+        n_tokens,
     };
     let data = view.data();
     let values: Vec<f32> = match view.dtype() {
@@ -217,7 +223,16 @@ fn read_block(
             )));
         }
     };
-    Ok((values, n_tokens))
+    Ok((values, block))
+}
+
+/// How an input tensor splits into independent apply calls.
+struct Block {
+    /// The input's shape, kept for the output.
+    shape: Vec<usize>,
+    /// `[calls, n_tokens, d]` inputs hold one call per leading index (like a policy batch).
+    calls: usize,
+    n_tokens: usize,
 }
 
 /// `apply FILE --input IN --output OUT [--step M] [--alpha A] [--tensor NAME]`.
@@ -258,33 +273,52 @@ pub fn apply(
     };
     let mut out: Vec<(String, OutTensor)> = Vec::new();
     for (m, name, mask_name) in jobs {
-        let (mut block, n_tokens) = read_block(&st, &name, d, input)?;
-        let steered = steerer.apply(m, &mut block, n_tokens, alpha).map_err(|e| {
-            Error::new(
-                e.code(),
-                format!("step {m}, tensor {name:?}: {}", e.message()),
-            )
-        })?;
-        let mut mask = vec![0u8; n_tokens];
-        for &p in steered {
-            if let Some(v) = mask.get_mut(p) {
-                *v = 1;
+        let (mut values, block) = read_block(&st, &name, d, input)?;
+        let call_len = block.n_tokens.saturating_mul(d);
+        let mut mask = vec![0u8; block.calls.saturating_mul(block.n_tokens)];
+        let mut steered_calls = 0usize;
+        for c in 0..block.calls {
+            let start = c * call_len;
+            let call = values.get_mut(start..start + call_len).ok_or_else(|| {
+                Error::hidden_size_mismatch(format!("{}: tensor {name:?} is too short", input.display()))
+            })?;
+            let steered = steerer.apply(m, call, block.n_tokens, alpha).map_err(|e| {
+                Error::new(
+                    e.code(),
+                    format!("step {m}, tensor {name:?}, call {c}: {}", e.message()),
+                )
+            })?;
+            if block.calls == 1 {
+                eprintln!("step {m}: steered tokens {steered:?}");
+            }
+            steered_calls += usize::from(!steered.is_empty());
+            for &p in steered {
+                if let Some(v) = mask.get_mut(c * block.n_tokens + p) {
+                    *v = 1;
+                }
             }
         }
-        eprintln!("step {m}: steered tokens {steered:?}");
+        if block.calls > 1 {
+            eprintln!("step {m}: {steered_calls} of {} calls steered", block.calls);
+        }
+        // One mask entry per token: the input's shape without its last (d) axis.
+        let mask_shape = match block.shape.split_last() {
+            Some((_, rest)) if !rest.is_empty() => rest.to_vec(),
+            _ => vec![1],
+        };
         out.push((
             name,
             OutTensor {
                 dtype: safetensors::Dtype::F32,
-                shape: vec![n_tokens, d],
-                bytes: block.iter().flat_map(|v| v.to_le_bytes()).collect(),
+                shape: block.shape,
+                bytes: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
             },
         ));
         out.push((
             mask_name,
             OutTensor {
                 dtype: safetensors::Dtype::U8,
-                shape: vec![n_tokens],
+                shape: mask_shape,
                 bytes: mask,
             },
         ));

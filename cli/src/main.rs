@@ -69,9 +69,10 @@ enum Command {
     },
     /// Steer activations stored in a safetensors file.
     ///
-    /// With --step M the input tensor NAME (default `hidden`) of shape [n_tokens, d] (or [d]) is
-    /// steered at step M; the output holds NAME (steered, F32) and `steered` (U8 [n_tokens],
-    /// 1 where the token was steered). Without --step every step m in 0..M is applied to its own
+    /// With --step M the input tensor NAME (default `hidden`) of shape [n_tokens, d] (or [d])
+    /// is steered at step M; a [calls, n_tokens, d] tensor is a batch of independent calls (one
+    /// per leading index, like a policy batch). The output holds NAME (steered, F32, the input's
+    /// shape) and `steered` (U8, the input's shape without d: 1 where the token was steered). Without --step every step m in 0..M is applied to its own
     /// input tensor `steps.{m}.NAME`; the output holds `steps.{m}.NAME` and `steps.{m}.steered`.
     /// Input tensors may be F32, F16 or BF16. The output is written atomically.
     #[command(after_help = EXIT_HELP)]
