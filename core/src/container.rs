@@ -181,6 +181,18 @@ impl<'a> Container<'a> {
         }
 
         // Cross-check with the safetensors crate; everything it checks we have checked above.
+        // The crate reads dimensions as usize, so on 32-bit targets (wasm32) it rejects a
+        // spec-valid zero-size tensor with a dimension ≥ 2³²: skip the cross-check there.
+        let dims_fit_usize = checked
+            .values()
+            .all(|t| t.shape.iter().all(|&dim| usize::try_from(dim).is_ok()));
+        if !dims_fit_usize {
+            return Ok(Container {
+                metadata,
+                tensors: checked,
+                buffer,
+            });
+        }
         if let Err(e) = safetensors::SafeTensors::deserialize(bytes) {
             return Err(match e {
                 safetensors::SafeTensorError::HeaderTooLarge => {
