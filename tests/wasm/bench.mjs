@@ -15,7 +15,13 @@ import { loadNodeModule, nearSourceInputs, rng, runNative, targetDir } from './h
 const args = process.argv.slice(2);
 const opt = (name, def) => { const i = args.indexOf(name); return i < 0 ? def : Number(args.splice(i, 2)[1]); };
 let iters = opt('--iters', 0);
-const blocks = opt('--blocks', 16);
+let blocks = opt('--blocks', 20);
+// --fresh: apply each input at the step after the one whose source row it was made from, so the
+// query is not near any source sample of the step it is applied at (nearest-neighbour pruning
+// cannot help: the memory-bound worst case). Default: near-source queries.
+const freshIdx = args.indexOf('--fresh');
+const fresh = freshIdx >= 0;
+if (fresh) args.splice(freshIdx, 1);
 const dir = mkdtempSync(path.join(os.tmpdir(), 'steermap-bench-'));
 try {
   let art = args[0];
@@ -36,11 +42,13 @@ try {
     const r = rng(3); // non-F32 source tensors: random inputs
     all = Float32Array.from({ length: blocks * nTokens * d }, () => r());
   }
+  blocks = Math.ceil(blocks / M) * M; // block b was made from step b % M's source rows
   const len = nTokens * d;
   const block = (i) => all.subarray((i % blocks) * len, (i % blocks + 1) * len);
+  const stepOf = (i) => (fresh ? (i + 1) % M : i % M);
   // warm-up + iteration count for ~2 s
   let t0 = process.hrtime.bigint();
-  for (let i = 0; i < M; i++) st.apply(i % M, block(i), nTokens, alpha);
+  for (let i = 0; i < M; i++) st.apply(stepOf(i), block(i), nTokens, alpha);
   const warm = Number(process.hrtime.bigint() - t0) / 1e9 / M;
   if (!iters) iters = Math.max(20, Math.min(20000, Math.round(2 / warm)));
 
@@ -50,13 +58,13 @@ try {
     for (let i = 0; i < iters; i++) fired += fn(i);
     return { us: Number(process.hrtime.bigint() - t) / 1e3 / iters, fired };
   };
-  const wasm = time((i) => st.apply(i % M, block(i), nTokens, alpha).steered.length);
+  const wasm = time((i) => st.apply(stepOf(i), block(i), nTokens, alpha).steered.length);
   const scratch = new Float32Array(len);
-  const wasmIP = time((i) => { scratch.set(block(i)); return st.applyInPlace(i % M, scratch, nTokens, alpha).length; });
+  const wasmIP = time((i) => { scratch.set(block(i)); return st.applyInPlace(stepOf(i), scratch, nTokens, alpha).length; });
 
   const inputs = path.join(dir, 'inputs.f32');
   writeFileSync(inputs, all);
-  const native = JSON.parse(runNative('native_apply', ['bench', art, inputs, String(nTokens), String(alpha), String(iters)]));
+  const native = JSON.parse(runNative('native_apply', ['bench', art, inputs, String(nTokens), String(alpha), String(iters)], { STEERMAP_BENCH_STEP_OFFSET: fresh ? '1' : '0' }));
 
   console.log(`artifact: ${args[0] ?? 'generated paper-sized (n=3500, d=720, M=10, T=[0], gate always)'}`);
   console.log(`  method ${m.method}, d=${d}, M=${M}, T=[${Array.from(st.tokens)}], alpha=${alpha}, ${iters} applies, ${blocks} input blocks`);

@@ -68,9 +68,9 @@ export function rng(seed) {
 }
 
 /** Runs a native example; throws with its stderr on failure. Returns stdout. */
-export function runNative(name, args) {
+export function runNative(name, args, env = {}) {
   const exe = requireFile(nativeExample(name), `native example ${name}`);
-  const r = spawnSync(exe, args, { encoding: 'utf8', maxBuffer: 1 << 28 });
+  const r = spawnSync(exe, args, { encoding: 'utf8', maxBuffer: 1 << 28, env: { ...process.env, ...env } });
   if (r.status !== 0) throw new Error(`${name} ${args.join(' ')} failed (${r.status ?? r.signal}):\n${r.stderr}`);
   return r.stdout;
 }

@@ -50,17 +50,25 @@ fn main() {
         }
         "bench" => {
             let iters: usize = a[6].parse().unwrap();
+            // Input block i is applied at step (i + offset) mod M (bench.mjs --fresh uses 1).
+            let offset: usize = std::env::var("STEERMAP_BENCH_STEP_OFFSET")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(0);
             let mut h = vec![0f32; len];
             // Warm-up: one pass over all steps.
             for i in 0..m {
                 h.copy_from_slice(blocks[i % blocks.len()]);
-                st.apply(i % m, &mut h, n_tokens, alpha).unwrap();
+                st.apply((i + offset) % m, &mut h, n_tokens, alpha).unwrap();
             }
             let mut fired = 0usize;
             let t0 = Instant::now();
             for i in 0..iters {
                 h.copy_from_slice(blocks[i % blocks.len()]);
-                fired += st.apply(i % m, &mut h, n_tokens, alpha).unwrap().len();
+                fired += st
+                    .apply((i + offset) % m, &mut h, n_tokens, alpha)
+                    .unwrap()
+                    .len();
             }
             let dt = t0.elapsed().as_secs_f64();
             println!(
