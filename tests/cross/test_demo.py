@@ -2,7 +2,6 @@
 output and the steering must move the probed feature the intended way."""
 
 import json
-import sys
 from pathlib import Path
 
 from steermap_export import demo
