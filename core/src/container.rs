@@ -92,6 +92,12 @@ impl<'a> Container<'a> {
         }
         let value: Value = serde_json::from_str(text)
             .map_err(|e| Error::invalid_header(format!("header is not valid JSON: {e}")))?;
+        if crate::limits::json_too_deep(&value) {
+            return Err(Error::invalid_header(format!(
+                "header JSON is nested deeper than {} levels",
+                crate::limits::MAX_JSON_DEPTH
+            )));
+        }
         let Value::Object(entries) = value else {
             return Err(Error::invalid_header("header is not a JSON object"));
         };

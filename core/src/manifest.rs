@@ -195,6 +195,12 @@ impl Manifest {
         }
         let value: Value = serde_json::from_str(text)
             .map_err(|e| Error::invalid_manifest(format!("manifest is not strict JSON: {e}")))?;
+        if crate::limits::json_too_deep(&value) {
+            return Err(Error::invalid_manifest(format!(
+                "manifest JSON is nested deeper than {} levels",
+                crate::limits::MAX_JSON_DEPTH
+            )));
+        }
         Manifest::from_value(&value, limits)
     }
 

@@ -141,7 +141,23 @@ def strict_json_loads(text: str):
         text, parse_constant=_reject_constant, parse_float=_parse_float, parse_int=_parse_int
     )
     _check_strings(value)
+    _check_depth(value)
     return value
+
+
+MAX_JSON_DEPTH = 64  # §2.2.4 / §3.1: objects and arrays nested deeper are rejected
+
+
+def _check_depth(value) -> None:
+    """Reject JSON nested more than MAX_JSON_DEPTH levels (the outermost value is level 1)."""
+    stack = [(value, 1)]
+    while stack:
+        v, depth = stack.pop()
+        if isinstance(v, (dict, list)):
+            if depth > MAX_JSON_DEPTH:
+                raise _Reject(f"JSON nested deeper than {MAX_JSON_DEPTH} levels")
+            children = v.values() if isinstance(v, dict) else v
+            stack.extend((x, depth + 1) for x in children)
 
 
 def _check_strings(value) -> None:

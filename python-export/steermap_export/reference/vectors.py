@@ -470,6 +470,14 @@ def valid_cases() -> list[Case]:
     c.standard()
     add("unknown-fields-and-tensors", "3.5", "unknown manifest fields at every level, negative target.layer, rich provenance, and unknown tensors (incl. NaN/Inf values, a zero-size tensor, steps.{M}.*, F16 under an unknown name): all ignored.", a, c)
 
+    rng = rng_for("json-depth-64")
+    a = synth.dimas_artifact(rng, d=4, ns=[5], tokens=[0])
+    deep = 1
+    for _ in range(62):  # manifest (1) > provenance (2) > 62 arrays = depth 64, the limit
+        deep = [deep]
+    a.manifest["provenance"]["x_deep"] = deep
+    add("json-depth-64", "3.1", "manifest nested exactly 64 levels deep (the limit): accepted.", a, None)
+
     rng = rng_for("all-dtypes-unknown-tensors")
     a = synth.dimas_artifact(rng, d=4, ns=[5], tokens=[0])
     for i, dt in enumerate(["bool", "uint8", "int8", "uint16", "int16", "float16", "uint32", "int32", "float32", "uint64", "int64", "float64"]):
@@ -630,6 +638,9 @@ def invalid_cases() -> list[Case]:
     bad("bad-header-trailing-garbage", "2.2.4", "header JSON object followed by a non-space character.", build_raw(text + "x", buf), E.INVALID_HEADER)
     bad("bad-header-nan-literal", "2.2.4", "a tensor entry has an extra field with the non-JSON literal NaN.", build_raw(text.replace('"dtype":"F32"', '"x":NaN,"dtype":"F32"', 1), buf), E.INVALID_HEADER)
 
+    too_deep = "[" * 63 + "1" + "]" * 63  # inside a tensor entry (level 2): depth 65
+    bad("bad-header-too-deep", "2.2.4", "a tensor entry has an extra field nested so that the header is 65 levels deep (limit 64).", build_raw(text.replace('"dtype":"F32"', '"x":' + too_deep + ',"dtype":"F32"', 1), buf), E.INVALID_HEADER)
+
     def hedit(edit) -> bytes:
         h = copy.deepcopy(hdr)
         b2 = edit(h)
@@ -686,6 +697,7 @@ def invalid_cases() -> list[Case]:
     bad("bad-manifest-not-json", "3.1", "manifest string is not JSON.", encode_unchecked("{format: steermap}", base.tensors), E.INVALID_MANIFEST)
     bad("bad-manifest-nan", "3.1", "manifest has alpha: NaN (not RFC 8259 JSON).", manifest_text_edit(base, '"alpha":0.5', '"alpha":NaN'), E.INVALID_MANIFEST)
     bad("bad-manifest-infinity", "3.1", "manifest has q_high: Infinity.", manifest_text_edit(base, '"q_high":0.35', '"q_high":Infinity'), E.INVALID_MANIFEST)
+    bad("bad-manifest-too-deep", "3.1", "a top-level field holds 64 nested arrays, so the manifest is 65 levels deep (limit 64).", manifest_text_edit(base, '"alpha":0.5', '"x_deep":' + "[" * 64 + "1" + "]" * 64 + ',"alpha":0.5'), E.INVALID_MANIFEST)
     bad("bad-manifest-not-object", "3.1", "manifest is a JSON array.", encode_unchecked("[1, 2]", base.tensors), E.INVALID_MANIFEST)
     bad("bad-manifest-empty-string", "3.1", "manifest is the empty string.", encode_unchecked("", base.tensors), E.INVALID_MANIFEST)
     bad("bad-manifest-trailing-comma", "3.1", "manifest object with a trailing comma.", manifest_text_edit(base, '"alpha":0.5,', '"alpha":0.5,,'), E.INVALID_MANIFEST)
