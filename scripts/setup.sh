@@ -2,7 +2,8 @@
 # Sets up everything steermap needs on a fresh machine, idempotently:
 #   - Rust release build of the workspace (core, CLI, wasm crate),
 #   - the wasm32 target, the pinned wasm-bindgen-cli (cached under $STEERMAP_CACHE) and the wasm build,
-#   - a project-local Python 3.12 virtual environment (.venv) with steermap-export and its test deps,
+#   - a project-local Python 3.12 virtual environment (.venv) with steermap-export, its test deps
+#     (incl. wasmtime) and, unless STEERMAP_NO_LEROBOT=1, LeRobot + MuJoCo,
 #   - Debian's chromium for the browser conformance run.
 # Environment knobs:
 #   STEERMAP_CACHE        where tools are cached (default: ~/.cache/steermap)
@@ -31,7 +32,6 @@ extras="test"
 if [ "${STEERMAP_NO_LEROBOT:-0}" != 1 ]; then extras="test,lerobot"; fi
 # pip is quick when everything is already satisfied; the pip cache makes a fresh install fast.
 .venv/bin/python -m pip install -q -e "python-export[$extras]"
-.venv/bin/python -m pip install -q wasmtime
 
 step "Rust workspace (release)"
 cargo build --release --workspace --quiet
