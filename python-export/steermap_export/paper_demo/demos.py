@@ -1,0 +1,55 @@
+"""Scripted demonstrations for the demo policy (speed and carrying height vary per episode).
+
+The sim's scripted expert (``TabletopEnv.expert_action``) with a per-episode speed in
+``speed`` and carrying height in ``height``; observations as in :mod:`.envs`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..sim.demos import features
+from .envs import DEMO_STATE_DIM, N_TRAIN_INIT, TASKS, DemoEnv, seed_of
+
+
+def collect(root, tasks=TASKS, episodes: int = N_TRAIN_INIT, speed=(0.3, 1.0), height=(0.06, 0.18),
+            seed: int = 0, repeats: int = 1, repo_id: str = "local/paper_demo_demos", progress: bool = True):
+    """``repeats`` x ``episodes`` demos per task on init states 0..episodes-1 (training split)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from tqdm.auto import tqdm
+
+    feats = features(64, False)
+    feats["observation.state"] = {"dtype": "float32", "shape": (DEMO_STATE_DIM,), "names": None}
+    rng = np.random.default_rng(seed)
+    ds = LeRobotDataset.create(repo_id=repo_id, fps=20, features=feats, root=root, use_videos=False)
+    todo = [(t, i) for _ in range(repeats) for t in tasks for i in range(episodes)]
+    n_ok = 0
+    for task, i in tqdm(todo, desc="demos", disable=not progress):
+        env = DemoEnv(task)
+        try:
+            obs, _ = env.reset(seed=seed_of(task, i % 50))
+            sp, h = float(rng.uniform(*speed)), float(rng.uniform(*height))
+            base = env.unwrapped
+            for _ in range(env._max_episode_steps):
+                a = base.expert_action(speed=sp, height=h)
+                nxt, r, term, trunc, info = env.step(a)
+                ds.add_frame({
+                    "task": env.task_description,
+                    "observation.images.image": obs["pixels"]["image"],
+                    "observation.state": obs["agent_pos"],
+                    "action": a.astype(np.float32),
+                    "next.reward": np.array([r], dtype=np.float32),
+                    "next.success": np.array([info["is_success"]], dtype=bool),
+                    "next.done": np.array([term or trunc], dtype=bool),
+                })
+                obs = nxt
+                if term or trunc:
+                    n_ok += int(bool(info["is_success"]))
+                    break
+            ds.save_episode()
+        finally:
+            env.close()
+    ds.finalize()
+    return ds, n_ok / max(1, len(todo))

@@ -1,0 +1,59 @@
+"""The demo's observation: the shipped ``steermap_sim`` task with the object positions in the state.
+
+To make a 1 M-parameter policy trainable in minutes on 2 CPU cores, the demo's policy
+also gets the cube and pad positions in ``observation.state`` (privileged state, as many sim
+benchmarks do; an image-only policy was not tried). The
+image is still observed. State (14 values): end-effector xyz, 3 zeros (axis-angle), the
+two finger positions (the env's ``agent_pos``), then cube xyz, pad xy and a grasped flag.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from ..sim.env import STATE_DIM, TabletopEnv, init_state
+
+DEMO_STATE_DIM = STATE_DIM + 6
+TASKS = ("lift", "place")          # the demo's tasks (both lift the cube; place also carries it)
+N_TRAIN_INIT = 40                  # init states 0..39 are for demonstrations, 40..49 are held out
+HELD_OUT = tuple(range(40, 50))
+
+
+def privileged_state(env: TabletopEnv) -> np.ndarray:
+    return np.concatenate([
+        env._agent_pos(), env.cube_pos, env.pad_pos[:2], [1.0 if env._grasped else 0.0],
+    ]).astype(np.float32)
+
+
+class DemoEnv(gym.Wrapper):
+    """``TabletopEnv`` whose ``agent_pos`` is :func:`privileged_state` (14 values)."""
+
+    def __init__(self, task: str, image_size: int = 64):
+        env = TabletopEnv(task, image_size=image_size)
+        super().__init__(env)
+        self.observation_space = spaces.Dict({
+            "agent_pos": spaces.Box(-np.inf, np.inf, shape=(DEMO_STATE_DIM,), dtype=np.float32),
+            "pixels": env.observation_space["pixels"],
+        })
+        self.task_description = env.task_description
+        self._max_episode_steps = env._max_episode_steps
+        self.metadata = env.metadata
+
+    def _fix(self, obs):
+        obs = dict(obs)
+        obs["agent_pos"] = privileged_state(self.env.unwrapped)
+        return obs
+
+    def reset(self, **kw):
+        obs, info = self.env.reset(**kw)
+        return self._fix(obs), info
+
+    def step(self, action):
+        obs, r, term, trunc, info = self.env.step(action)
+        return self._fix(obs), r, term, trunc, info
+
+
+def seed_of(task: str, index: int) -> int:
+    return init_state(task, index)

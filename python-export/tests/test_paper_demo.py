@@ -1,0 +1,103 @@
+"""The paper demo (``python -m steermap_export.paper_demo --quick``): every stage produces valid output.
+
+Reduced version of the README's main job: the shipped checkpoint, few episodes, sweep (0, 0.5, 1).
+Checks the recorded LeRobotDataset, the 12 artifacts (reference reader, Rust CLI ``validate --deep``,
+wasm in Node), native-vs-reference agreement on every steered call, the report and its plots.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+torch = pytest.importorskip("torch")
+pytest.importorskip("lerobot")
+pytest.importorskip("mujoco")
+pytest.importorskip("matplotlib")
+
+from steermap_export.paper_demo import pipeline  # noqa: E402
+from steermap_export.paper_demo.policy import CHECKPOINT  # noqa: E402
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    if pipeline.find_cli() is None:
+        pytest.skip("steermap CLI not built (scripts/setup.sh)")
+    if not (CHECKPOINT / "model.safetensors").exists():
+        pytest.fail(f"the shipped checkpoint is missing at {CHECKPOINT}")
+    out = tmp_path_factory.mktemp("paper_demo") / "out"
+    res = pipeline.run(out, quick=True, sweep_alphas=(0.0, 0.5, 1.0))
+    return out, res
+
+
+def test_checkpoint_is_small_and_complete():
+    files = {p.name for p in CHECKPOINT.iterdir()}
+    assert {"config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json",
+            "training.json"} <= files
+    assert (CHECKPOINT / "vlm" / "tokenizer.json").exists()
+    size = sum(p.stat().st_size for p in CHECKPOINT.rglob("*") if p.is_file())
+    assert size < 8 * 2**20, size
+
+
+def test_baseline_recording_is_a_lerobot_dataset(run):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    out, res = run
+    ds = LeRobotDataset("local/steermap_rollouts", root=out / "rollouts")
+    assert ds.num_episodes == res["n_fit_episodes"] == 2 * 3
+    assert "steermap.activations.layer_" in " ".join(ds.features)
+    meta = json.loads((out / "rollouts" / "meta" / "steermap.json").read_text())
+    assert meta["policy_type"] == "smolvla" and meta["num_steps"] == 10
+
+
+def test_every_artifact_fits_and_validates_natively_and_in_wasm(run):
+    from steermap_export.reference import read_file
+
+    out, res = run
+    arts = sorted((out / "artifacts").glob("*.steer.safetensors"))
+    assert len(arts) == 12
+    for p in arts:
+        man = read_file(p).manifest
+        assert man["feature"]["name"] in pipeline.FEATURES
+        assert res["validate_native"][p.name]["ok"], res["validate_native"][p.name]
+        if shutil.which("node") and (pipeline.REPO / "wasm" / "pkg" / "node" / "steermap_wasm.js").exists():
+            assert res["validate_wasm"][p.name]["ok"], res["validate_wasm"][p.name]
+
+
+def test_native_runtime_agrees_with_reference_on_every_steered_call(run):
+    _, res = run
+    ag = res["agreement"]
+    assert len(ag) == 12 + 4  # every artifact at 0.5, the DiMaS ones at 1.0
+    assert all(a["calls"] > 0 for a in ag.values())
+    assert sum(a["calls_with_steering"] for a in ag.values()) > 0
+    for name, a in ag.items():
+        assert a["agree"], (name, a)
+
+
+def test_report_table_plots_and_sweep(run):
+    out, res = run
+    assert len(res["rows"]) == 12
+    for r in res["rows"]:
+        assert 0.0 <= r["success_rate"] <= 1.0 and math.isfinite(r["mean"])
+        assert r["p_value"] is None or 0.0 <= r["p_value"] <= 1.0
+    assert set(res["sweep"]) == {f"{f}|{d}" for f in pipeline.FEATURES for d in pipeline.DIRECTIONS}
+    assert all([p["alpha"] for p in pts] == [0.0, 0.5, 1.0] for pts in res["sweep"].values())
+    rep = (out / "report.md").read_text()
+    lines = rep.splitlines()
+    for f in pipeline.FEATURES:
+        for m in pipeline.METHODS:
+            for d in pipeline.DIRECTIONS:
+                assert sum(ln.startswith(f"| {f} | {m} | {d} | 0.5 |") for ln in lines) == 1, (f, m, d)
+    assert "Verdict" in rep and "How this differs from the paper" in rep
+    for png in ("speed.png", "z-displacement.png", "alpha-sweep.png"):
+        assert (out / png).read_bytes()[:8] == PNG_MAGIC
+        assert png in rep
+    assert json.loads((out / "results.json").read_text())["quick"] is True
