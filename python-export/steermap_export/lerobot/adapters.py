@@ -21,6 +21,7 @@ policy (hidden size, number of flow-matching steps, tokens).
 
 from __future__ import annotations
 
+import abc
 from typing import Any, Callable
 
 import torch
@@ -55,7 +56,7 @@ def policy_type_of(policy: Any) -> str:
     return t or getattr(policy, "name", None) or type(policy).__name__
 
 
-class PolicyAdapter:
+class PolicyAdapter(abc.ABC):
     """Base class; subclasses set the paths and how hooks read/edit the residual."""
 
     policy_type: str = ""
@@ -88,11 +89,13 @@ class PolicyAdapter:
         """The module path recorded as ``target.hook`` (the layer whose output is steered)."""
         return f"{self.layers_path}.{self.resolve_layer(policy, layer)}"
 
+    @abc.abstractmethod
     def hidden_size(self, policy) -> int:
-        raise NotImplementedError
+        """Per policy type."""
 
+    @abc.abstractmethod
     def num_steps(self, policy) -> int:
-        raise NotImplementedError
+        """Per policy type."""
 
     def chunk_size(self, policy) -> int:
         return int(policy.config.chunk_size)
@@ -108,10 +111,10 @@ class PolicyAdapter:
         return list(range(min(self.n_action_steps(policy), self.chunk_size(policy))))
 
     # ----------------------------------------------------------------- hooks
+    @abc.abstractmethod
     def register(self, policy, layer: int, fn: HiddenFn):
         """Call ``fn(hidden)`` with the residual (batch, tokens, d) leaving ``layer``; a returned
         tensor replaces it in the real forward. Returns a removable handle."""
-        raise NotImplementedError
 
     def describe(self, policy) -> dict:
         return {
