@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..sim.demos import features
+from ..sim.demos import features, record_episode
 from .envs import DEMO_STATE_DIM, N_TRAIN_INIT, TASKS, DemoEnv, seed_of
 
 
@@ -31,24 +31,7 @@ def collect(root, tasks=TASKS, episodes: int = N_TRAIN_INIT, speed=(0.3, 1.0), h
         try:
             obs, _ = env.reset(seed=seed_of(task, i % 50))
             sp, h = float(rng.uniform(*speed)), float(rng.uniform(*height))
-            base = env.unwrapped
-            for _ in range(env._max_episode_steps):
-                a = base.expert_action(speed=sp, height=h)
-                nxt, r, term, trunc, info = env.step(a)
-                ds.add_frame({
-                    "task": env.task_description,
-                    "observation.images.image": obs["pixels"]["image"],
-                    "observation.state": obs["agent_pos"],
-                    "action": a.astype(np.float32),
-                    "next.reward": np.array([r], dtype=np.float32),
-                    "next.success": np.array([info["is_success"]], dtype=bool),
-                    "next.done": np.array([term or trunc], dtype=bool),
-                })
-                obs = nxt
-                if term or trunc:
-                    n_ok += int(bool(info["is_success"]))
-                    break
-            ds.save_episode()
+            n_ok += int(record_episode(ds, env, obs, speed=sp, height=h))
         finally:
             env.close()
     ds.finalize()

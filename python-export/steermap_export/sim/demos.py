@@ -36,6 +36,32 @@ def features(image_size: int = 64, use_videos: bool = False) -> dict:
     }
 
 
+def record_episode(ds, env, obs, *, speed: float, height: float) -> bool:
+    """Runs the scripted expert from ``obs`` (just reset) to the episode's end, adding every frame
+    to the LeRobotDataset ``ds`` and saving the episode; returns whether it succeeded. ``env`` may
+    be a wrapper of :class:`TabletopEnv` (its observations are what gets recorded)."""
+    base = env.unwrapped
+    success = False
+    for _ in range(env._max_episode_steps):
+        a = base.expert_action(speed=speed, height=height)
+        nxt, r, term, trunc, info = env.step(a)
+        ds.add_frame({
+            "task": env.task_description,
+            "observation.images.image": obs["pixels"]["image"],
+            "observation.state": obs["agent_pos"],
+            "action": a.astype(np.float32),
+            "next.reward": np.array([r], dtype=np.float32),
+            "next.success": np.array([info["is_success"]], dtype=bool),
+            "next.done": np.array([term or trunc], dtype=bool),
+        })
+        obs = nxt
+        if term or trunc:
+            success = bool(info["is_success"])
+            break
+    ds.save_episode()
+    return success
+
+
 def collect(
     root: str | Path,
     tasks: list[str],
@@ -62,22 +88,7 @@ def collect(
         try:
             obs, _ = env.reset(seed=init_state(task, (first_init_state + i) % 50))
             sp, h = float(rng.uniform(*speed)), float(rng.uniform(*height))
-            for _ in range(env._max_episode_steps):
-                a = env.expert_action(speed=sp, height=h)
-                nxt, r, term, trunc, info = env.step(a)
-                ds.add_frame({
-                    "task": env.task_description,
-                    "observation.images.image": obs["pixels"]["image"],
-                    "observation.state": obs["agent_pos"],
-                    "action": a.astype(np.float32),
-                    "next.reward": np.array([r], dtype=np.float32),
-                    "next.success": np.array([info["is_success"]], dtype=bool),
-                    "next.done": np.array([term or trunc], dtype=bool),
-                })
-                obs = nxt
-                if term or trunc:
-                    break
-            ds.save_episode()
+            record_episode(ds, env, obs, speed=sp, height=h)
         finally:
             env.close()
     ds.finalize()
