@@ -7,6 +7,7 @@
 #   - Debian's chromium for the browser conformance run.
 # Environment knobs:
 #   STEERMAP_CACHE        where tools are cached (default: ~/.cache/steermap)
+#   STEERMAP_PYTHON       the Python >= 3.12 to create .venv with (default: found on PATH or via pyenv)
 #   STEERMAP_NO_LEROBOT=1 skip the (large, ~5.6 GB) LeRobot/torch/MuJoCo install
 #   STEERMAP_SKIP_BROWSER=1 skip installing chromium
 set -euo pipefail
@@ -17,14 +18,26 @@ mkdir -p "$STEERMAP_CACHE"
 step() { printf '\n==> %s\n' "$*"; }
 
 step "Python virtual environment (.venv, Python >= 3.12)"
-if [ ! -x .venv/bin/python ]; then
-  PY=""
-  for cand in python3.12 python3.13 /root/.pyenv/versions/3.12.1/bin/python3.12; do
-    if command -v "$cand" >/dev/null 2>&1 && "$cand" -c 'import sys; sys.exit(sys.version_info < (3, 12))'; then
-      PY="$cand"; break
-    fi
+# Python >= 3.12 (LeRobot >= 0.5 needs it): $STEERMAP_PYTHON, then python3.12/3.13 on PATH, then
+# any 3.12+ that pyenv knows (its shims print "command not found" for versions not selected, so
+# every probe is silent).
+py_ok() { "$1" -c 'import sys; sys.exit(sys.version_info < (3, 12))' >/dev/null 2>&1; }
+find_python() {
+  local cand v
+  for cand in "${STEERMAP_PYTHON:-}" python3.12 python3.13 python3; do
+    [ -n "$cand" ] && py_ok "$cand" && { command -v "$cand"; return; }
   done
-  [ -n "$PY" ] || { echo "error: Python >= 3.12 not found (LeRobot >= 0.5 needs it)" >&2; exit 1; }
+  if command -v pyenv >/dev/null 2>&1; then
+    for v in $(pyenv versions --bare 2>/dev/null | grep -E '^3\.(1[2-9])(\.|$)' | sort -V); do
+      cand="$(pyenv root)/versions/$v/bin/python3"
+      py_ok "$cand" && { echo "$cand"; return; }
+    done
+  fi
+  return 1
+}
+if [ ! -x .venv/bin/python ]; then
+  PY="$(find_python)" || { echo "error: Python >= 3.12 not found (LeRobot >= 0.5 needs it); set STEERMAP_PYTHON" >&2; exit 1; }
+  echo "using $PY"
   "$PY" -m venv .venv
   .venv/bin/python -m pip install -q --upgrade pip
 fi
