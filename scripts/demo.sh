@@ -12,4 +12,4 @@ cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 out="out/paper-demo"
 if [ $# -gt 0 ] && [ "${1#--}" = "$1" ]; then out="$1"; shift; fi
-exec .venv/bin/python -m steermap_export.paper_demo --out "$out" "$@"
+exec .venv/bin/python examples/paper_demo/run.py --out "$out" "$@"

@@ -1,94 +1,172 @@
-"""``steermap-export``: fit, convert and synthesise steering artifacts.
+"""``steermap-export``: fit, convert and synthesise steering artifacts; record and evaluate rollouts.
 
-    steermap-export fit --input data.npz --feature speed --direction decrease \\
-        --method dimas --solver pot-lowrank --output speed-down.steer.safetensors
+    steermap-export fit --input data.npz --output speed-down.steer.safetensors \\
+        --feature speed --direction decrease --method dimas --solver.name pot-lowrank --gate.C 0.1
     steermap-export convert-legacy FM_steering_vecs_OT_speed.pt --direction decrease \\
-        --policy-id lerobot/smolvla_libero --policy-type smolvla --output speed-down.steer.safetensors
+        --target.policy_id lerobot/smolvla_libero --target.policy_type smolvla --output speed-down.steer.safetensors
     steermap-export synth --output synth.npz
+    steermap-export record ... / eval ...      (the ``lerobot`` extra; steermap_export.lerobot.cli)
 
-Exit status: 0 ok, 2 bad input/option (message ``error [code]: ...``), 1 other failure.
+The ``fit`` and ``convert-legacy`` options are generated from the config dataclasses of
+:mod:`steermap_export.fit.config` in LeRobot's dotted style: a top-level field is ``--name``, a
+section's field is ``--section.name`` (``--gate.C``, ``--solver.params``, ``--target.tokens``,
+``--storage.plan``, ``--split.setting``). Booleans take ``true``/``false`` (a bare flag means
+true). The 0.1 spellings (``--gate-c``, ``--solver``, ``--policy-id``, ``--store-plan``, ...) are
+accepted as hidden aliases for one release.
+
+Errors: ``error[<code>]: <message>`` on stderr and exit status 1 for an exporter
+(:class:`~steermap_export.errors.ExportError`) or format
+(:class:`~steermap_export.reference.SteermapError`) error; exit status 2 for a usage error.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
 
+from ._util import argtype, parse_bool, parse_ints
 from .errors import ExportError
 
-__all__ = ["main", "build_parser"]
+__all__ = ["build_parser", "main"]
 
 
-def _int_list(s: str) -> list[int]:
+# ------------------------------------------------------------------ options from the config dataclasses
+def _json_object(s: str) -> dict:
     try:
-        return [int(x) for x in s.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}") from None
+        v = json.loads(s)
+    except ValueError as e:
+        raise ExportError("invalid_argument", f"--solver.params is not JSON: {e}") from None
+    if not isinstance(v, dict):
+        raise ExportError("invalid_argument", "--solver.params must be a JSON object")
+    return v
 
 
-def _target_args(p):
-    g = p.add_argument_group("target (default: the input's meta)")
-    g.add_argument("--policy-id")
-    g.add_argument("--policy-type")
-    g.add_argument("--hook", help="module path of the steered residual stream")
-    g.add_argument("--layer", type=int)
-    g.add_argument("--tokens", type=_int_list, help="selected token positions, e.g. 0 or 0,1,2")
-    g.add_argument("--aggregation", choices=["per-token", "majority", "token-mean"])
-    g.add_argument("--activation-dtype", choices=["f32", "f16", "bf16"])
-    g.add_argument("--storage-dtype", choices=["f32", "f16", "bf16"], default="f32",
-                   help="dtype of source/image/target samples (f16/bf16 set requires=[half-precision])")
-    g.add_argument("--created-at", default=os.environ.get("STEERMAP_CREATED_AT"),
-                   help="RFC 3339 time for provenance (never taken from the clock)")
+def _count_or_fraction(s: str):
+    v = float(s)
+    return int(v) if v >= 1 else v
 
 
+def _train_tasks(s: str):
+    return parse_ints(s) if "," in s else _count_or_fraction(s)
+
+
+#: special parsers by dotted name; otherwise the annotation decides (str / int / float / bool)
+_PARSERS = {"target.tokens": parse_ints, "split.train_episodes": _count_or_fraction,
+            "split.train_tasks": _train_tasks}
+_DEFERRED = {"solver.params": _json_object}  # parsed after argparse: their errors are ExportErrors
+
+
+def _parser_for(name: str, annotation: str):
+    if name in _PARSERS:
+        return argtype(_PARSERS[name])
+    base = annotation.split("|")[0].strip()
+    return {"int": int, "float": float, "bool": argtype(parse_bool)}.get(base, str)
+
+
+def _add_fields(group, cls, prefix: str, skip=()) -> None:
+    for f in dataclasses.fields(cls):
+        name = f"{prefix}{f.name}"
+        if name in skip or "help" not in f.metadata:
+            continue
+        md = f.metadata
+        default = f.default if f.default is not dataclasses.MISSING else None
+        shown = "" if default is None or "default" in md["help"] else f" (default: {default})"
+        kw = dict(dest=name, default=argparse.SUPPRESS, help=md["help"] + shown, metavar=f.name.upper())
+        if md.get("choices"):
+            kw["choices"] = md["choices"]
+            del kw["metavar"]
+        if md.get("required"):
+            kw.update(required=True, help=md["help"])
+        if str(f.type).startswith("bool"):
+            kw.update(nargs="?", const=True, metavar="BOOL")
+        if name not in _DEFERRED:
+            kw["type"] = _parser_for(name, str(f.type))
+        group.add_argument(f"--{name}", **kw)
+
+
+def _add_config_args(p, sections: dict, top: type | None = None, skip=()) -> None:
+    """``--field`` for ``top``'s scalar fields, ``--section.field`` for each section dataclass."""
+    if top is not None:
+        _add_fields(p.add_argument_group("fit"), top, "", skip)
+    for section, cls in sections.items():
+        _add_fields(p.add_argument_group(section, (cls.__doc__ or "").split("\n\n")[0]), cls, f"{section}.", skip)
+
+
+def _alias(p, flag: str, dest: str, **kw) -> None:
+    """A hidden 0.1 spelling of ``--dest``."""
+    p.add_argument(flag, dest=dest, default=argparse.SUPPRESS, help=argparse.SUPPRESS, **kw)
+
+
+_TARGET_ALIASES = {"--policy-id": "target.policy_id", "--policy-type": "target.policy_type",
+                   "--hook": "target.hook", "--layer": "target.layer", "--tokens": "target.tokens",
+                   "--aggregation": "target.aggregation", "--activation-dtype": "target.activation_dtype",
+                   "--storage-dtype": "storage.dtype", "--created-at": "storage.created_at"}
+_FIT_ALIASES = {"--solver": "solver.name", "--solver-params": "solver.params", "--tau": "tails.tau",
+                "--low-rule": "tails.low_rule", "--max-tail-samples": "tails.max_samples",
+                "--min-tail-samples": "tails.min_samples", "--split": "split.setting", "--task": "split.task",
+                "--suite": "split.suite", "--train-suite": "split.train_suite", "--test-suite": "split.test_suite",
+                "--train-episodes": "split.train_episodes", "--train-tasks": "split.train_tasks",
+                "--gate-c": "gate.C", "--gate-threshold": "gate.threshold", "--ridge-alpha": "ridge.alpha"}
+#: flag -> (dest, value) for the 0.1 switches
+_FIT_SWITCHES = {"--store-plan": ("storage.plan", True), "--include-failed": ("split.success_only", False),
+                 "--no-gate-cv": ("gate.oof_accuracy", False), "--ridge-standardize": ("ridge.standardize", True)}
+
+
+def _add_aliases(p, aliases: dict, switches: dict) -> None:
+    types = {a.dest: a.type for a in p._actions}
+    for flag, dest in aliases.items():
+        _alias(p, flag, dest, type=types.get(dest))
+    for flag, (dest, value) in switches.items():
+        _alias(p, flag, dest, action="store_const", const=value)
+
+
+def _config_parts(ns: argparse.Namespace) -> dict:
+    """The given options as ``{field: value, section: {field: value}}`` (unset ones left out)."""
+    parts: dict = {}
+    for key, value in vars(ns).items():
+        if key in _DEFERRED:
+            value = _DEFERRED[key](value)
+        if "." in key:
+            section, name = key.split(".", 1)
+            parts.setdefault(section, {})[name] = value
+        elif key not in ("command", "func", "input", "output", "legacy", "progress"):
+            parts[key] = value
+    storage = parts.setdefault("storage", {})
+    if "created_at" not in storage and os.environ.get("STEERMAP_CREATED_AT"):
+        storage["created_at"] = os.environ["STEERMAP_CREATED_AT"]
+    return parts
+
+
+# ------------------------------------------------------------------ the parser
 def build_parser() -> argparse.ArgumentParser:
+    from .fit.config import FitConfig, StorageConfig, TargetBinding
+    from .fit.config import SECTIONS as FIT_SECTIONS
+
     ap = argparse.ArgumentParser(prog="steermap-export", description="Fit and export steermap steering artifacts.")
     sub = ap.add_subparsers(dest="command", required=True)
 
-    f = sub.add_parser("fit", help="fit DiMaS or a linear baseline from an input file")
+    f = sub.add_parser("fit", help="fit DiMaS or a linear baseline from an input file",
+                       description="Fit one artifact. Options: steermap_export.fit.config (docs/exporter.md).")
     f.add_argument("--input", required=True, help=".npz, directory of .npy, or .safetensors (docs/exporter.md)")
     f.add_argument("--output", required=True)
-    f.add_argument("--feature", default="speed", help="speed | z-displacement")
-    f.add_argument("--direction", required=True, choices=["decrease", "increase"])
-    f.add_argument("--method", default="dimas", help="dimas | mean-difference | regression")
-    f.add_argument("--solver", default="pot-lowrank", help="pot-lowrank | emd | sinkhorn")
-    f.add_argument("--solver-params", default=None, help='JSON object, e.g. \'{"numItermax": 1000}\'')
-    f.add_argument("--steps", default="all", help="all | comma-separated steps (others never fire)")
-    f.add_argument("--tau", type=float, default=0.25)
-    f.add_argument("--low-rule", choices=["lt", "le"], default="lt",
-                   help="low tail phi < q_low (authors' code, default) or phi <= q_low (paper's equation)")
-    f.add_argument("--alpha", type=float, default=None, help="default: 0.5 dimas, 1.0 baselines")
-    f.add_argument("--store-plan", action="store_true", help="store plan + target samples (enables validate --deep)")
-    f.add_argument("--max-tail-samples", type=int, default=None, help="subsample each tail for the OT")
-    f.add_argument("--min-tail-samples", type=int, default=10)
-    f.add_argument("--include-failed", action="store_true", help="keep rows of failed episodes")
-    f.add_argument("--split", default="all",
-                   help="all | episodes-one-task | episodes-suite | tasks-suite | cross-suite (or 1-4)")
-    f.add_argument("--task", type=int)
-    f.add_argument("--suite")
-    f.add_argument("--train-suite")
-    f.add_argument("--test-suite")
-    f.add_argument("--train-episodes", type=float, default=0.8, help="per task: count (>=1) or fraction")
-    f.add_argument("--train-tasks", default="0.5", help="count, fraction, or comma-separated task ids")
-    f.add_argument("--gate-c", type=float, default=0.1)
-    f.add_argument("--gate-threshold", type=float, default=0.5)
-    f.add_argument("--no-gate-cv", action="store_true", help="skip the out-of-fold gate accuracy (saves SVM fits)")
-    f.add_argument("--ridge-alpha", type=float, default=1.0)
-    f.add_argument("--ridge-standardize", action="store_true")
-    f.add_argument("--seed", type=int, default=0)
-    f.add_argument("--no-progress", action="store_true")
-    _target_args(f)
+    f.add_argument("--progress", type=argtype(parse_bool), nargs="?", const=True, default=True, metavar="BOOL")
+    _add_config_args(f, FIT_SECTIONS, FitConfig)
+    _add_aliases(f, {**_FIT_ALIASES, **_TARGET_ALIASES}, _FIT_SWITCHES)
+    _alias(f, "--no-progress", "progress", action="store_const", const=False)
+    f.set_defaults(func=_cmd_fit)
 
     c = sub.add_parser("convert-legacy", help="convert an authors' FM_steering_vecs_OT_*.pt file")
     c.add_argument("legacy", metavar="IN.pt")
     c.add_argument("--direction", required=True, choices=["decrease", "increase"])
     c.add_argument("--output", required=True)
-    c.add_argument("--feature", default=None, help="default: inferred from the file name")
-    c.add_argument("--alpha", type=float, default=0.5)
-    c.add_argument("--store-plan", action="store_true")
-    _target_args(c)
+    c.add_argument("--feature", default=argparse.SUPPRESS, help="default: inferred from the file name")
+    c.add_argument("--alpha", type=float, default=argparse.SUPPRESS, help="default artifact alpha (default: 0.5)")
+    _add_config_args(c, {"target": TargetBinding, "storage": StorageConfig}, skip=("storage.targets",))
+    _add_aliases(c, _TARGET_ALIASES, {"--store-plan": ("storage.plan", True)})
+    c.set_defaults(func=_cmd_convert)
 
     s = sub.add_parser("synth", help="write synthetic input data with known structure")
     s.add_argument("--output", required=True, help="path ending in .npz, or a directory")
@@ -99,6 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--episodes-per-task", type=int, default=6)
     s.add_argument("--frames", type=int, default=20)
     s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(func=_cmd_synth)
     _register_lerobot(sub)
     return ap
 
@@ -118,30 +197,10 @@ def _register_lerobot(sub) -> None:
 
 
 def _missing_lerobot(why: str) -> int:
-    print(f"error [missing_dependency]: {why}\ninstall the extra: pip install 'steermap-export[lerobot]'",
-          file=sys.stderr)
-    return 2
+    raise ExportError("missing_dependency", f"{why}\ninstall the extra: pip install 'steermap-export[lerobot]'")
 
 
-def _split_args(a) -> dict:
-    out = {}
-    if a.task is not None:
-        out["task"] = a.task
-    for k in ("suite", "train_suite", "test_suite"):
-        v = getattr(a, k)
-        if v is not None:
-            out[k] = v
-    te = a.train_episodes
-    out["train_episodes"] = int(te) if te >= 1 else te
-    tt = a.train_tasks
-    if "," in tt:
-        out["train_tasks"] = [int(x) for x in tt.split(",") if x.strip()]
-    else:
-        v = float(tt)
-        out["train_tasks"] = int(v) if v >= 1 else v
-    return out
-
-
+# ------------------------------------------------------------------ commands
 def _summary(art, path) -> str:
     man = art.manifest
     prov = man["provenance"]
@@ -152,55 +211,38 @@ def _summary(art, path) -> str:
         s += f", gate accuracy ({prov.get('gate_accuracy_kind')}) mean {sum(acc) / len(acc):.3f}"
     sol = prov.get("solver") or {}
     if man["method"] == "dimas" and sol.get("converged") is not None:
-        s += f", solver {sol.get('name')} converged={sol.get('converged')} marginal_error={sol.get('marginal_error'):.2e}"
+        s += (f", solver {sol.get('name')} converged={sol.get('converged')} "
+              f"marginal_error={sol.get('marginal_error'):.2e}")
     return s
 
 
 def _cmd_fit(a) -> int:
     from .fit import fit_artifact, write_artifact
+    from .fit.config import FitConfig, build
 
-    params = None
-    if a.solver_params:
-        try:
-            params = json.loads(a.solver_params)
-        except ValueError as e:
-            raise ExportError("invalid_argument", f"--solver-params is not JSON: {e}") from None
-        if not isinstance(params, dict):
-            raise ExportError("invalid_argument", "--solver-params must be a JSON object")
-    art = fit_artifact(
-        a.input, feature=a.feature, direction=a.direction, method=a.method, solver=a.solver, solver_params=params,
-        steps=a.steps, tau=a.tau, low_rule=a.low_rule, alpha=a.alpha, split=a.split, split_args=_split_args(a),
-        success_only=not a.include_failed, store_plan=a.store_plan, storage_dtype=a.storage_dtype,
-        max_tail_samples=a.max_tail_samples, min_tail_samples=a.min_tail_samples, gate_C=a.gate_c,
-        gate_threshold=a.gate_threshold, gate_oof_accuracy=not a.no_gate_cv,
-        aggregation=a.aggregation or "per-token", ridge_alpha=a.ridge_alpha, ridge_standardize=a.ridge_standardize,
-        policy_id=a.policy_id, policy_type=a.policy_type, hook=a.hook, layer=a.layer, tokens=a.tokens,
-        activation_dtype=a.activation_dtype, created_at=a.created_at, seed=a.seed, progress=not a.no_progress,
-    )
+    cfg = build(FitConfig, _config_parts(a))
+    art = fit_artifact(a.input, cfg, progress=a.progress)
     back = write_artifact(a.output, art)
     print(_summary(back, a.output))
     return 0
 
 
 def _cmd_convert(a) -> int:
-    from .fit import write_artifact
-    from .legacy import convert_legacy
+    from .fit import StorageConfig, TargetBinding, convert_legacy, write_artifact
 
-    if not a.policy_id or not a.policy_type:
-        raise ExportError("invalid_argument", "convert-legacy needs --policy-id and --policy-type")
-    art = convert_legacy(
-        a.legacy, a.direction, policy_id=a.policy_id, policy_type=a.policy_type, hook=a.hook, layer=a.layer,
-        tokens=a.tokens, aggregation=a.aggregation, feature=a.feature, alpha=a.alpha, store_plan=a.store_plan,
-        storage_dtype=a.storage_dtype, activation_dtype=a.activation_dtype or "f32", created_at=a.created_at,
-    )
+    parts = _config_parts(a)
+    target, storage = TargetBinding(**parts.get("target", {})), StorageConfig(**parts["storage"])
+    if not target.policy_id or not target.policy_type:
+        raise ExportError("invalid_argument", "convert-legacy needs --target.policy_id and --target.policy_type")
+    art = convert_legacy(a.legacy, a.direction, target=target, storage=storage, feature=parts.get("feature"),
+                         alpha=parts.get("alpha", 0.5))
     back = write_artifact(a.output, art)
     print(_summary(back, a.output))
     return 0
 
 
 def _cmd_synth(a) -> int:
-    from .dataset import save_input
-    from .synth import make_synthetic
+    from .data import make_synthetic, save_input
 
     data = make_synthetic(d=a.d, num_steps=a.num_steps, n_suites=a.suites, tasks_per_suite=a.tasks_per_suite,
                           episodes_per_task=a.episodes_per_task, frames=a.frames, seed=a.seed)
@@ -209,19 +251,20 @@ def _cmd_synth(a) -> int:
     return 0
 
 
+def report_error(e) -> int:
+    """Print ``error[<code>]: <message>`` (the convention of both CLIs) and return exit status 1."""
+    print(f"error[{e.code}]: {e.message}", file=sys.stderr)
+    return 1
+
+
 def main(argv=None) -> int:
     a = build_parser().parse_args(argv)
     from .reference import SteermapError
 
     try:
-        commands = {"fit": _cmd_fit, "convert-legacy": _cmd_convert, "synth": _cmd_synth}
-        return commands[a.command](a) if a.command in commands else a.func(a)
-    except ExportError as e:
-        print(f"error [{e.code}]: {e.message}", file=sys.stderr)
-        return 2
-    except SteermapError as e:
-        print(f"error [{e.code}]: {e.message}", file=sys.stderr)
-        return 1
+        return int(a.func(a) or 0)
+    except (ExportError, SteermapError) as e:
+        return report_error(e)
     except KeyboardInterrupt:
         print("interrupted; no artifact written", file=sys.stderr)
         return 130

@@ -3,7 +3,12 @@
 Every error carries a stable snake_case ``code`` so that scripts and tests can
 match on it; the message says what was wrong and how to fix it. Errors about
 the artifact format itself come from :mod:`steermap_export.reference`
-(``SteermapError``, codes of spec §8).
+(``SteermapError``, the codes of spec §8). The two sets of codes are disjoint:
+an exporter code never reuses a spec code with another meaning (problems with
+the *inputs* of a fit are ``input_*``).
+
+``str(ExportError)`` is ``"<code>: <message>"``, like ``str(SteermapError)``; the
+command line prints ``error[<code>]: <message>`` for both and exits 1.
 """
 
 from __future__ import annotations
@@ -12,11 +17,11 @@ __all__ = ["ExportError", "EXPORT_ERROR_CODES"]
 
 #: code -> meaning. Stable: tests and tools match on these strings.
 EXPORT_ERROR_CODES = {
-    "io": "an input/output file could not be read or written",
+    "input_io": "an input/output file could not be read or written",
     "invalid_input": "the input data is malformed (missing key, wrong dtype, inconsistent labels)",
-    "shape_mismatch": "arrays disagree in shape (rows, hidden size, action width)",
+    "input_shape": "input arrays disagree in shape (rows, hidden size, action width)",
     "step_mismatch": "flow-matching steps are missing, not contiguous, or a requested step is absent",
-    "non_finite_input": "NaN or Inf in activations, actions or feature values",
+    "input_non_finite": "NaN or Inf in activations, actions or feature values",
     "too_few_samples": "a tail (or the training set) has fewer samples than required",
     "single_class": "the gate training set has only one class",
     "unknown_feature": "the feature name is not known",
@@ -37,6 +42,9 @@ class ExportError(ValueError):
     def __init__(self, code: str, message: str):
         if code not in EXPORT_ERROR_CODES:  # pragma: no cover - programming error
             raise AssertionError(f"unknown export error code {code!r}")
-        super().__init__(f"[{code}] {message}")
+        super().__init__(f"{code}: {message}")
         self.code = code
         self.message = message
+
+    def __repr__(self) -> str:
+        return f"ExportError({self.code!r}, {self.message!r})"

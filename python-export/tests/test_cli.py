@@ -7,10 +7,10 @@ import pickle
 import numpy as np
 import pytest
 
-import steermap_export.fit as fitmod
-from _export_helpers import save_artifact, small_data
+import steermap_export.fit.methods as fitmod
+from helpers.export import save_artifact, small_data
 from steermap_export.cli import main
-from steermap_export.dataset import save_input
+from steermap_export.data import save_input
 from steermap_export.reference import read_file, validate_deep
 
 
@@ -50,12 +50,12 @@ def test_fit_bad_input_exit_code_and_message(input_file, tmp_path, capsys):
     out = tmp_path / "bad.steer.safetensors"
     rc = main(["fit", "--input", str(input_file), "--output", str(out), "--direction", "decrease",
                "--solver", "simplex"])
-    assert rc == 2 and "error [unknown_solver]" in capsys.readouterr().err and not out.exists()
+    assert rc == 1 and "error[unknown_solver]: " in capsys.readouterr().err and not out.exists()
     d = small_data()
     d.hidden[0][3, 1] = np.nan
     bad_in = save_input(tmp_path / "nan.npz", d)
     rc = main(["fit", "--input", str(bad_in), "--output", str(out), "--direction", "decrease"])
-    assert rc == 2 and "error [non_finite_input]" in capsys.readouterr().err and not out.exists()
+    assert rc == 1 and "error[input_non_finite]: " in capsys.readouterr().err and not out.exists()
 
 
 def test_interrupted_fit_leaves_no_artifact(input_file, tmp_path, monkeypatch, capsys):
@@ -88,4 +88,30 @@ def test_convert_legacy_command(tmp_path, capsys):
     assert rc == 0, capsys.readouterr().err
     validate_deep(read_file(out))
     rc = main(["convert-legacy", str(src), "--direction", "decrease", "--output", str(out)])
-    assert rc == 2 and "policy-id" in capsys.readouterr().err
+    assert rc == 1 and "error[invalid_argument]: " in capsys.readouterr().err
+
+
+def test_error_convention_usage_errors_exit_2(input_file, tmp_path, capsys):
+    """error[<code>]: <message> and exit 1 for exporter errors (above); argparse's exit 2 for usage."""
+    with pytest.raises(SystemExit) as e:
+        main(["fit", "--input", str(input_file), "--output", str(tmp_path / "x"), "--direction", "sideways"])
+    assert e.value.code == 2
+    with pytest.raises(SystemExit) as e:
+        main(["fit", "--input", str(input_file), "--output", str(tmp_path / "x"), "--direction", "decrease",
+              "--target.tokens", "zero"])
+    assert e.value.code == 2 and "comma-separated integers" in capsys.readouterr().err
+
+
+def test_dotted_flags_and_old_spellings_fit_the_same_bytes(input_file, tmp_path):
+    """The dotted options (generated from FitConfig) and the 0.1 spellings are the same fit."""
+    common = ["--input", str(input_file), "--progress=false", "--direction", "increase", "--method", "dimas"]
+    new = ["--solver.name", "emd", "--storage.plan", "--gate.C", "0.2", "--gate.oof_accuracy", "false",
+           "--target.policy_id", "test/policy", "--target.tokens", "0", "--tails.min_samples", "5",
+           "--split.setting", "2", "--split.train_episodes", "3", "--storage.created_at", "2025-01-01T00:00:00Z"]
+    old = ["--solver", "emd", "--store-plan", "--gate-c", "0.2", "--no-gate-cv", "--policy-id", "test/policy",
+           "--tokens", "0", "--min-tail-samples", "5", "--split", "2", "--train-episodes", "3",
+           "--created-at", "2025-01-01T00:00:00Z"]
+    a, b = tmp_path / "new.steer.safetensors", tmp_path / "old.steer.safetensors"
+    assert main(["fit", *common, "--output", str(a), *new]) == 0
+    assert main(["fit", *common, "--output", str(b), *old]) == 0
+    assert a.read_bytes() == b.read_bytes()

@@ -5,11 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from _export_helpers import save_artifact, small_data, train_tails
+from helpers.export import save_artifact, small_data, train_tails
 from steermap_export.fit import fit_artifact, write_artifact
-from steermap_export.gate import fit_gate
+from steermap_export.fit.gate import fit_gate
 from steermap_export.reference import Steerer, read_file, validate_deep
-from steermap_export.splits import compute_tails, make_split
+from steermap_export.fit.splits import make_split
+from steermap_export.fit.tails import compute_tails
 
 LOWRANK_FAST = {"numItermax": 30}  # fewer Dykstra iterations than the paper's 5000: same code path, faster
 
@@ -69,7 +70,7 @@ def test_tails_sizes_and_rules():
 def test_fit_tails_use_training_rows_only(data):
     sp = make_split(data, "tasks-suite", suite=0, train_tasks=1)
     art = fit_artifact(data, split=sp, method="mean-difference", gate_oof_accuracy=False, min_tail_samples=5)
-    from steermap_export.features import speed
+    from steermap_export.data.features import speed
 
     phi = speed(data.action)[sp.train]
     f = art.manifest["feature"]

@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import steermap_export.fit as fitmod
-from _export_helpers import small_data
-from steermap_export.dataset import load_input, save_input
+import steermap_export.fit.fitter as fitter
+import steermap_export.fit.methods as fitmod
+from helpers.export import small_data
+from steermap_export.data import load_input, save_input
 from steermap_export.errors import ExportError
 from steermap_export.fit import fit_artifact
 
@@ -20,7 +21,7 @@ def no_compute(monkeypatch):
         raise AssertionError("computation started before the input was rejected")
 
     monkeypatch.setattr(fitmod, "solve", boom)
-    monkeypatch.setattr(fitmod, "fit_gate", boom)
+    monkeypatch.setattr(fitter, "fit_gate", boom)
     monkeypatch.setattr(fitmod, "fit_ridge", boom)
 
 
@@ -67,25 +68,25 @@ def test_single_class_gate(data, no_compute):
 def test_non_finite_activations_and_actions(no_compute):
     d1 = small_data()
     d1.hidden[1][7, 3] = np.nan
-    assert _code(lambda: fit_artifact(d1)) == "non_finite_input"
+    assert _code(lambda: fit_artifact(d1)) == "input_non_finite"
     d2 = small_data()
     d2.hidden[0][0, 0] = np.inf
-    assert _code(lambda: fit_artifact(d2)) == "non_finite_input"
+    assert _code(lambda: fit_artifact(d2)) == "input_non_finite"
     d3 = small_data()
     d3.action[5, 2] = np.inf
-    assert _code(lambda: fit_artifact(d3)) == "non_finite_input"
+    assert _code(lambda: fit_artifact(d3)) == "input_non_finite"
 
 
 def test_shape_and_step_mismatches(tmp_path, no_compute):
     d = small_data()
     d.hidden[1] = d.hidden[1][:-1]
-    assert _code(lambda: fit_artifact(d)) == "shape_mismatch"
+    assert _code(lambda: fit_artifact(d)) == "input_shape"
     d = small_data()
     d.hidden[1] = d.hidden[1][:, :-1]
-    assert _code(lambda: fit_artifact(d)) == "shape_mismatch"
+    assert _code(lambda: fit_artifact(d)) == "input_shape"
     d = small_data()
     d.success = d.success[:-3]
-    assert _code(lambda: fit_artifact(d)) == "shape_mismatch"
+    assert _code(lambda: fit_artifact(d)) == "input_shape"
     d = small_data()
     assert _code(lambda: fit_artifact(d, steps="0,5")) == "step_mismatch"
     assert _code(lambda: fit_artifact(d, steps="zero")) == "step_mismatch"
@@ -95,7 +96,7 @@ def test_shape_and_step_mismatches(tmp_path, no_compute):
     assert _code(lambda: load_input(p)) == "step_mismatch"
     d = small_data()
     d.action = d.action[:, :2]
-    assert _code(lambda: fit_artifact(d, feature="speed")) == "shape_mismatch"
+    assert _code(lambda: fit_artifact(d, feature="speed")) == "input_shape"
 
 
 def test_episode_labels_must_be_consistent(no_compute):
@@ -106,7 +107,7 @@ def test_episode_labels_must_be_consistent(no_compute):
 
 
 def test_missing_input_and_target(tmp_path, no_compute):
-    assert _code(lambda: fit_artifact(tmp_path / "nope.npz")) == "io"
+    assert _code(lambda: fit_artifact(tmp_path / "nope.npz")) == "input_io"
     d = small_data()
     d.meta = {}
     assert _code(lambda: fit_artifact(d)) == "invalid_argument"  # policy_id etc. required

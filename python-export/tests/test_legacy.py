@@ -8,10 +8,10 @@ import warnings
 import numpy as np
 import pytest
 
-from _export_helpers import save_artifact, small_data
+from helpers.export import save_artifact, small_data
 from steermap_export.errors import ExportError
-from steermap_export.features import speed
-from steermap_export.legacy import RestrictedUnpickler, convert_legacy, load_legacy, restricted_loads
+from steermap_export.data.features import speed
+from steermap_export.fit.legacy import RestrictedUnpickler, convert_legacy, load_legacy, restricted_loads
 from steermap_export.reference import Steerer, validate_deep
 
 

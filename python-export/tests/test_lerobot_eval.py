@@ -15,9 +15,10 @@ pytest.importorskip("lerobot")
 pytest.importorskip("mujoco")
 pytest.importorskip("matplotlib")
 
-from steermap_export.lerobot.evaluate import PROMPTS, evaluate, paired_p, speed, z_displacement  # noqa: E402
+from helpers.artifacts import write_always_on_artifact  # noqa: E402
+from steermap_export.data.features import episode_speed, episode_z_displacement  # noqa: E402
+from steermap_export.lerobot.evaluate import PROMPTS, evaluate, paired_p  # noqa: E402
 from steermap_export.lerobot.steering import load_steering  # noqa: E402
-from steermap_export.lerobot.testing import write_always_on_artifact  # noqa: E402
 from steermap_export.lerobot.tiny import build_tiny_smolvla  # noqa: E402
 from steermap_export.sim import TabletopEnv, init_state  # noqa: E402
 
@@ -32,7 +33,7 @@ def smolvla(tmp_path_factory):
 
 def test_feature_definitions():
     a = np.array([[3, 4, 0, 0, 0, 0, 1], [0, 0, -2, 0, 0, 0, 1]], dtype=np.float32)
-    assert speed(a) == pytest.approx(3.5) and z_displacement(a) == pytest.approx(2.0)
+    assert episode_speed(a) == pytest.approx(3.5) and episode_z_displacement(a) == pytest.approx(2.0)
     base = np.array([1.0, 2.0, 3.0, 4.0])
     assert paired_p(base, base + np.array([0.1, 0.2, 0.1, 0.3])) < 0.05
     assert paired_p(base, base) == 1.0

@@ -23,15 +23,6 @@ from steermap_export.lerobot.tiny import build_tiny_smolvla  # noqa: E402
 from steermap_export.sim import TabletopEnv, init_state  # noqa: E402
 
 torch.set_num_threads(1)
-REPO = Path(__file__).resolve().parents[2]
-
-
-def _steermap_binary() -> Path | None:
-    for p in (REPO / "target" / "release" / "steermap", REPO / "target" / "debug" / "steermap"):
-        if p.is_file() and os.access(p, os.X_OK):
-            return p
-    found = shutil.which("steermap")
-    return Path(found) if found else None
 
 
 @pytest.fixture(scope="module")
@@ -146,12 +137,9 @@ def test_recorded_dataset_fits_a_valid_artifact(smolvla, recorded, fitted):
     assert plan.layer == 2
 
 
-def test_fitted_artifact_passes_the_rust_validator(fitted):
+def test_fitted_artifact_passes_the_rust_validator(fitted, steermap_bin):
     _, path = fitted
-    binary = _steermap_binary()
-    if binary is None:
-        pytest.skip("Rust CLI not built (target/{release,debug}/steermap): `steermap validate` not run")
-    res = subprocess.run([str(binary), "validate", str(path)], capture_output=True, text=True, timeout=60)
+    res = subprocess.run([str(steermap_bin), "validate", str(path)], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stdout + res.stderr
 
 
@@ -160,7 +148,7 @@ def test_record_a_steered_run_logs_the_gate(smolvla, tmp_path):
 
     from steermap_export.lerobot.record import steered_key
     from steermap_export.lerobot.steering import load_steering
-    from steermap_export.lerobot.testing import write_always_on_artifact
+    from helpers.artifacts import write_always_on_artifact
 
     policy, pre, post = smolvla
     art = write_always_on_artifact(tmp_path / "on.steer.safetensors", policy, layer=-2, tokens=[0, 1])
@@ -181,7 +169,7 @@ def test_record_pi05_expert_rollout(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from steermap_export.lerobot.dataset_io import load_step_data
-    from steermap_export.lerobot.tiny import build_tiny_pi05_policy
+    from helpers.tiny_pi05 import build_tiny_pi05_policy
 
     policy = build_tiny_pi05_policy(hidden=32, layers=3, chunk_size=50, n_action_steps=10)
     env = TabletopEnv("reach", max_episode_steps=12)

@@ -1,4 +1,4 @@
-"""The paper demo (``python -m steermap_export.paper_demo --quick``): every stage produces valid output.
+"""The paper demo (``python examples/paper_demo/run.py --quick``): every stage produces valid output.
 
 Reduced version of the README's main job: the shipped checkpoint, few episodes, sweep (0, 0.5, 1).
 Checks the recorded LeRobotDataset, the 12 artifacts (reference reader, Rust CLI ``validate --deep``,
@@ -21,15 +21,15 @@ pytest.importorskip("lerobot")
 pytest.importorskip("mujoco")
 pytest.importorskip("matplotlib")
 
-from steermap_export.paper_demo import pipeline  # noqa: E402
-from steermap_export.paper_demo.policy import CHECKPOINT  # noqa: E402
+from paper_demo import pipeline, stages  # noqa: E402 - examples/ is on sys.path (conftest.py)
+from paper_demo.policy import CHECKPOINT  # noqa: E402
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
-    if pipeline.find_cli() is None:
+    if stages.steermap_cli() is None:
         pytest.skip("steermap CLI not built (scripts/setup.sh)")
     if not (CHECKPOINT / "model.safetensors").exists():
         pytest.fail(f"the shipped checkpoint is missing at {CHECKPOINT}")
@@ -66,9 +66,9 @@ def test_every_artifact_fits_and_validates_natively_and_in_wasm(run):
     assert len(arts) == 12
     for p in arts:
         man = read_file(p).manifest
-        assert man["feature"]["name"] in pipeline.FEATURES
+        assert man["feature"]["name"] in stages.FEATURES
         assert res["validate_native"][p.name]["ok"], res["validate_native"][p.name]
-        if shutil.which("node") and (pipeline.REPO / "wasm" / "pkg" / "node" / "steermap_wasm.js").exists():
+        if shutil.which("node") and (stages.REPO / "wasm" / "pkg" / "node" / "steermap_wasm.js").exists():
             assert res["validate_wasm"][p.name]["ok"], res["validate_wasm"][p.name]
 
 
@@ -88,13 +88,13 @@ def test_report_table_plots_and_sweep(run):
     for r in res["rows"]:
         assert 0.0 <= r["success_rate"] <= 1.0 and math.isfinite(r["mean"])
         assert r["p_value"] is None or 0.0 <= r["p_value"] <= 1.0
-    assert set(res["sweep"]) == {f"{f}|{d}" for f in pipeline.FEATURES for d in pipeline.DIRECTIONS}
+    assert set(res["sweep"]) == {f"{f}|{d}" for f in stages.FEATURES for d in stages.DIRECTIONS}
     assert all([p["alpha"] for p in pts] == [0.0, 0.5, 1.0] for pts in res["sweep"].values())
     rep = (out / "report.md").read_text()
     lines = rep.splitlines()
-    for f in pipeline.FEATURES:
-        for m in pipeline.METHODS:
-            for d in pipeline.DIRECTIONS:
+    for f in stages.FEATURES:
+        for m in stages.METHODS:
+            for d in stages.DIRECTIONS:
                 assert sum(ln.startswith(f"| {f} | {m} | {d} | 0.5 |") for ln in lines) == 1, (f, m, d)
     assert "Verdict" in rep and "How this differs from the paper" in rep
     for png in ("speed.png", "z-displacement.png", "alpha-sweep.png"):

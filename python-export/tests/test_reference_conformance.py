@@ -15,8 +15,8 @@ from steermap_export.reference.errors import ErrorCode
 from steermap_export.reference.margins import check_call_margins
 from steermap_export.reference.vectors import write_vectors
 
-ROOT = Path(__file__).resolve().parents[2]
-VECTORS = ROOT / "spec" / "vectors"
+from helpers import REPO_ROOT as ROOT
+from helpers import VECTORS
 
 
 def index() -> dict:

@@ -11,8 +11,8 @@ from hypothesis import strategies as st
 
 from steermap_export.reference import SteermapError, Steerer, decode, validate_deep
 
-ROOT = Path(__file__).resolve().parents[2]
-VECTORS = ROOT / "spec" / "vectors"
+from helpers import REPO_ROOT as ROOT
+from helpers import VECTORS
 _INDEX = json.loads((VECTORS / "manifest.json").read_text())
 SEEDS = [(VECTORS / c["artifact"]).read_bytes() for c in _INDEX["cases"] if c["expect"] == "valid"][:12]
 

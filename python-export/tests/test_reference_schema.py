@@ -11,8 +11,8 @@ import pytest
 
 from steermap_export.reference.container import parse_container, strict_json_loads
 
-ROOT = Path(__file__).resolve().parents[2]
-VECTORS = ROOT / "spec" / "vectors"
+from helpers import REPO_ROOT as ROOT
+from helpers import VECTORS
 SCHEMA = json.loads((ROOT / "spec" / "manifest.schema.json").read_text())
 VALIDATOR = jsonschema.Draft202012Validator(SCHEMA)
 INDEX = json.loads((VECTORS / "manifest.json").read_text())

@@ -131,7 +131,7 @@ def test_scripted_demos_dataset(tmp_path):
     pytest.importorskip("lerobot")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from steermap_export.sim.demos import collect
+    from steermap_export.sim.demonstrations import collect
 
     collect(tmp_path / "demos", ["reach", "lift"], episodes=1, progress=False)
     ds = LeRobotDataset("local/steermap_demos", root=tmp_path / "demos")

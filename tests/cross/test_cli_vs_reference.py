@@ -11,23 +11,19 @@ import numpy as np
 import pytest
 from safetensors.numpy import load_file, save_file
 
+from steermap_export.data import make_synthetic
 from steermap_export.fit import fit_artifact, write_artifact
 from steermap_export.reference import Steerer
-from steermap_export.synth import make_synthetic
 
-ROOT = Path(__file__).resolve().parents[2]
 CREATED_AT = "2026-01-01T00:00:00Z"
 
 
-def steermap_bin() -> Path:
-    for cand in (ROOT / "target/release/steermap", ROOT / "target/debug/steermap"):
-        if cand.is_file():
-            return cand
-    pytest.fail("the Rust CLI is not built: run `cargo build --release` (scripts/setup.sh does)")
+@pytest.fixture
+def run_cli(steermap_cli):
+    def run(*args) -> subprocess.CompletedProcess:
+        return subprocess.run([str(steermap_cli), *map(str, args)], capture_output=True, text=True)
 
-
-def run_cli(*args) -> subprocess.CompletedProcess:
-    return subprocess.run([str(steermap_bin()), *map(str, args)], capture_output=True, text=True)
+    return run
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +45,7 @@ CONFIGS = [
 
 
 @pytest.mark.parametrize("cfg", CONFIGS, ids=lambda c: "-".join(str(v) for v in c.values() if not isinstance(v, dict)))
-def test_rust_cli_validates_and_applies_like_the_reference(tmp_path, data, cfg):
+def test_rust_cli_validates_and_applies_like_the_reference(tmp_path, data, cfg, run_cli):
     cfg = dict(cfg)
     tokens = cfg.pop("tokens", [0])
     art = fit_artifact(data, feature="speed", tokens=tokens, created_at=CREATED_AT,
@@ -91,7 +87,7 @@ def test_rust_cli_validates_and_applies_like_the_reference(tmp_path, data, cfg):
         assert ref_mask.any(), "the gate never fired: the test would not exercise the map"
 
 
-def test_rust_cli_rejects_a_corrupted_export_with_the_spec_code(tmp_path, data):
+def test_rust_cli_rejects_a_corrupted_export_with_the_spec_code(tmp_path, data, run_cli):
     art = fit_artifact(data, feature="speed", method="mean-difference", direction="decrease",
                        created_at=CREATED_AT, tokens=[0])
     path = tmp_path / "a.steer.safetensors"

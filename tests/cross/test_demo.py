@@ -1,17 +1,13 @@
-"""The README's main job on its embedded default, end to end: every stage must produce valid
+"""The synthetic example (examples/synthetic/run.py) end to end: every stage must produce valid
 output and the steering must move the probed feature the intended way."""
 
 import json
-from pathlib import Path
-
-from steermap_export import demo
-
-ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_demo_runs_end_to_end(tmp_path, monkeypatch):
-    monkeypatch.chdir(ROOT)
-    assert demo.main(["--out", str(tmp_path), "--d", "32", "--steps", "2"]) == 0
+def test_synthetic_example_runs_end_to_end(tmp_path, monkeypatch, repo_root, steermap_cli, synthetic_example):
+    monkeypatch.chdir(repo_root)
+    argv = ["--out", str(tmp_path), "--d", "32", "--steps", "2", "--steermap", str(steermap_cli)]
+    assert synthetic_example.main(argv) == 0
     rows = json.loads((tmp_path / "summary.json").read_text())
     assert len(rows) == 6
     for r in rows:

@@ -14,10 +14,10 @@ Modules:
 * :mod:`.steering` - artifact loading and the pluggable apply function.
 * :mod:`.rollout` - running a policy in a gymnasium / LeRobot env.
 * :mod:`.record` - rollouts into a LeRobotDataset (v3) with activations.
-* :mod:`.dataset_io` - a recorded dataset -> the fitting input (:class:`steermap_export.dataset.StepData`).
+* :mod:`.dataset_io` - a recorded dataset -> the fitting input (:class:`steermap_export.data.StepData`).
 * :mod:`.evaluate` - baseline vs steered / prompt-steered runs, stats and box plot.
 * :mod:`.cli` - ``steermap-export record`` and ``steermap-export eval``.
-* :mod:`.tiny` - tiny offline SmolVLA / pi0.5-expert builders for tests and demos.
+* :mod:`.tiny` - a tiny offline SmolVLA (``--policy.path=tiny:smolvla``, smoke tests, the paper demo's training).
 """
 
 from __future__ import annotations

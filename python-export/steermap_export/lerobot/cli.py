@@ -14,7 +14,7 @@ Examples::
         --eval.n_episodes=20 --steer.artifact=speed-down.steer.safetensors --steer.alpha=0.5 \\
         --eval.prompts=slower,faster --output_dir=outputs/eval/speed_down
 
-``--policy.path=tiny:smolvla`` / ``tiny:pi05`` build the tiny random offline policies of
+``--policy.path=tiny:smolvla`` builds the tiny random offline SmolVLA of
 :mod:`steermap_export.lerobot.tiny` (smoke tests only).
 """
 
@@ -26,26 +26,17 @@ import json
 import sys
 from pathlib import Path
 
-
-def _bool(s: str) -> bool:
-    if s.lower() in ("1", "true", "yes", "on"):
-        return True
-    if s.lower() in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected a boolean, got {s!r}")
+from .._util import argtype, parse_bool, parse_ints
 
 
-def _ints(s: str) -> list[int]:
-    try:
-        return [int(x) for x in s.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}") from None
+_bool = argtype(parse_bool)
+_ints = argtype(parse_ints)
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("policy")
     g.add_argument("--policy.path", dest="policy_path", required=True,
-                   help="pretrained policy directory or hub id (tiny:smolvla / tiny:pi05 for smoke tests)")
+                   help="pretrained policy directory or hub id (tiny:smolvla for smoke tests)")
     g.add_argument("--policy.device", dest="policy_device", default="cpu")
     g.add_argument("--policy.id", dest="policy_id", default=None, help="recorded as the policy id (default: the path)")
     g = p.add_argument_group("env")
@@ -114,9 +105,7 @@ def load_policy(path: str, device: str = "cpu"):
 
             d = Path(tempfile.gettempdir()) / "steermap_tiny_vlm"
             return tiny.build_tiny_smolvla(d)
-        if kind == "pi05":
-            return tiny.build_tiny_pi05_policy(), None, None
-        raise SystemExit(f"unknown tiny policy {kind!r} (tiny:smolvla, tiny:pi05)")
+        raise SystemExit(f"unknown tiny policy {kind!r} (tiny:smolvla)")
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
@@ -154,8 +143,8 @@ def make_runs(env_type: str, task: str | None, n_episodes: int, seed: int, episo
             closers.append(venv)
             for i in range(n_episodes):
                 if env_type == "steermap_sim":
-                    from steermap_export.sim import N_INIT_STATES, init_state
-                    from steermap_export.sim.lerobot_env import parse_tasks
+                    from ..sim import N_INIT_STATES, init_state
+                    from ..sim.lerobot_env import parse_tasks
 
                     name = parse_tasks(cfg.task)[task_id]
                     s = init_state(name, (seed + i) % N_INIT_STATES)

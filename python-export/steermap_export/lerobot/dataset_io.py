@@ -1,4 +1,4 @@
-"""A recorded LeRobotDataset -> the fitting input (:class:`steermap_export.dataset.StepData`).
+"""A recorded LeRobotDataset -> the fitting input (:class:`steermap_export.data.StepData`).
 
 Reads only the tabular columns (no image decoding): the activations of one layer,
 ``action``, ``episode_index``, ``task_index``, ``next.success``, ``frame_index``,
@@ -49,10 +49,10 @@ def _resolve(meta: dict, layer: int | None) -> tuple[int, dict]:
 
 
 def load_step_data(root: str | Path, layer: int | None = None, repo_id: str = "local/steermap_rollouts"):
-    """Load a recorded dataset as :class:`~steermap_export.dataset.StepData` for one layer."""
+    """Load a recorded dataset as :class:`~steermap_export.data.StepData` for one layer."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from steermap_export.dataset import StepData
+    from ..data import StepData
 
     root = Path(root)
     meta = read_capture_meta(root)
@@ -127,7 +127,7 @@ def _task_names(ds) -> list[str]:
 
 def concat_step_data(parts, suites: list[str] | None = None):
     """Concatenate StepData from several datasets (episode ids renumbered, suite_index set)."""
-    from steermap_export.dataset import StepData
+    from ..data import StepData
 
     parts = list(parts)
     M = parts[0].num_steps

@@ -8,8 +8,8 @@ Conditions (all on the same (env, seed) runs, so episodes pair up):
   a sentence appended (:data:`PROMPTS`).
 
 Per episode: success, and the feature value computed from the executed actions
-(``speed``: mean over frames of sqrt(dx^2+dy^2+dz^2); ``z-displacement``: sum over
-frames of |dz|). Per condition: success rate, mean feature, the change from the
+(:data:`steermap_export.data.features.EPISODE_FEATURES`: ``speed`` is the mean over frames
+of sqrt(dx^2+dy^2+dz^2), ``z-displacement`` the sum over frames of |dz|). Per condition: success rate, mean feature, the change from the
 baseline and the paired t-test p-value (``scipy.stats.ttest_rel``) against the
 baseline's episodes. The plot shows the per-episode feature distributions (box
 plots, opaque when p < 0.01), annotated with SR and p, like the paper's figures.
@@ -25,6 +25,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .._util import json_safe
+from ..data.features import EPISODE_FEATURES, episode_speed, episode_z_displacement
 from .hooks import ExpertHooks
 from .rollout import Episode, run_episode
 
@@ -34,17 +36,6 @@ PROMPTS = {
     "higher": " Do this at high height.",
     "lower": " Do this at low height.",
 }
-
-
-def speed(actions: np.ndarray) -> float:
-    return float(np.mean(np.linalg.norm(actions[:, :3], axis=1))) if len(actions) else float("nan")
-
-
-def z_displacement(actions: np.ndarray) -> float:
-    return float(np.sum(np.abs(actions[:, 2]))) if len(actions) else float("nan")
-
-
-EPISODE_FEATURES: dict[str, Callable[[np.ndarray], float]] = {"speed": speed, "z-displacement": z_displacement}
 
 
 @dataclass
@@ -229,7 +220,7 @@ def evaluate(
                 g = ep.gate_rate(layer) if layer is not None else float("nan")
                 f.write(
                     f"{name},{json.dumps(ep.task)},{ep.seed},{int(ep.success)},{len(ep.frames)},"
-                    f"{speed(a):.6g},{z_displacement(a):.6g},{g:.6g}\n"
+                    f"{episode_speed(a):.6g},{episode_z_displacement(a):.6g},{g:.6g}\n"
                 )
     if steering is not None:
         with open(out / "gate_log.jsonl", "w") as f:
@@ -244,7 +235,7 @@ def evaluate(
     result = {
         "feature": feature,
         "n_runs": len(runs),
-        "conditions": [_json_safe(asdict(s)) for s in stats],
+        "conditions": [json_safe(asdict(s)) for s in stats],
         "plot": str(png),
         "steering": None if steering is None else {
             "layer": steering.layer, "alpha": steering.alpha, "method": steering.manifest.get("method"),
@@ -256,7 +247,3 @@ def evaluate(
     (out / "stats.json").write_text(json.dumps(result, indent=2))
     result["episodes"] = conditions
     return result
-
-
-def _json_safe(d: dict) -> dict:
-    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}

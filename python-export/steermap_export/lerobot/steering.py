@@ -10,12 +10,11 @@ The apply function is pluggable: a *backend* is a factory ``path -> object`` wit
 
 from __future__ import annotations
 
-import json
 import re
-import struct
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from .adapters import HookPointError, PolicyAdapter, check_artifact_fits, get_adapter, policy_type_of
 from .hooks import ExpertHooks
@@ -29,7 +28,7 @@ def register_backend(name: str, factory: Callable[[str], Any]) -> None:
 
 class _ReferenceBackend:
     def __init__(self, path: str):
-        from steermap_export.reference import Steerer, read_file
+        from ..reference import Steerer, read_file
 
         art = read_file(path)
         self.manifest = art.manifest
@@ -40,14 +39,6 @@ class _ReferenceBackend:
 
 
 register_backend("reference", _ReferenceBackend)
-
-
-def read_manifest(path: str | Path) -> dict:
-    """The manifest of an artifact, read from its safetensors header only (no validation)."""
-    with open(path, "rb") as f:
-        (n,) = struct.unpack("<Q", f.read(8))
-        header = json.loads(f.read(n))
-    return json.loads(header["__metadata__"]["steermap"])
 
 
 def layer_from_target(target: dict) -> int | None:

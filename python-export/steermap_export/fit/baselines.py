@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import ExportError
+from ..errors import ExportError
 
 __all__ = ["mean_difference", "fit_ridge", "regression_target"]
 

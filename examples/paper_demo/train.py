@@ -1,12 +1,12 @@
 """Regenerate the demo policy: scripted demos -> stock ``lerobot-train`` (tiny SmolVLA, CPU) -> checkpoint.
 
-    python -m steermap_export.paper_demo.train --work outputs/paper_demo_train --steps 3000
+    cd examples && python -m paper_demo.train --work outputs/paper_demo_train --steps 3000
 
 Steps: (1) write the tiny SmolVLM description (:func:`steermap_export.lerobot.tiny.write_tiny_vlm_dir`);
-(2) record scripted demonstrations on the training init states (:mod:`.demos`); (3) run LeRobot's
+(2) record scripted demonstrations on the training init states (:mod:`.training_data`); (3) run LeRobot's
 own training entry point (``lerobot.scripts.lerobot_train``, the code behind ``lerobot-train``) on the
 local dataset, on CPU, no hub, no wandb; (4) copy ``pretrained_model`` (safetensors + configs) and the
-VLM description into ``--ship`` (default: the package's ``checkpoint/``) with a relative VLM path;
+VLM description into ``--ship`` (default: this example's ``checkpoint/``) with a relative VLM path;
 (5) measure the success rate on the held-out init states (:func:`.policy.success_rate`).
 """
 
@@ -80,8 +80,8 @@ def main(argv=None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from ..lerobot.tiny import write_tiny_vlm_dir
-    from .demos import collect
+    from steermap_export.lerobot.tiny import write_tiny_vlm_dir
+    from .training_data import collect
 
     work = Path(a.work).resolve()
     work.mkdir(parents=True, exist_ok=True)

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import ExportError
+from ..errors import ExportError
 
 __all__ = ["Plan", "TransportResult", "SOLVERS", "DEFAULT_PARAMS", "solve", "check_solver"]
 
@@ -234,7 +234,7 @@ def solve(name: str, X_rows, X_cols, params: dict | None = None) -> TransportRes
     p = check_solver(name, params)
     Xr, Xc = np.asarray(X_rows), np.asarray(X_cols)
     if Xr.ndim != 2 or Xc.ndim != 2 or Xr.shape[1] != Xc.shape[1] or len(Xr) == 0 or len(Xc) == 0:
-        raise ExportError("shape_mismatch", f"transport needs [n, d] and [k, d] samples, got {Xr.shape}, {Xc.shape}")
+        raise ExportError("input_shape", f"transport needs [n, d] and [k, d] samples, got {Xr.shape}, {Xc.shape}")
     plan, info = _IMPL[name](Xr, Xc, p)
     info = {"solver": name, "params": p, **info, "marginal_error": plan.marginal_error()}
     return TransportResult(plan, info)

@@ -4,7 +4,7 @@ The scripted expert's speed and carrying height vary per episode (uniform in
 ``--speed`` and ``--height`` ranges), so a policy trained on these demos has the
 behavioural spread (fast/slow, high/low) that steering acts on::
 
-    python -m steermap_export.sim.demos --root outputs/demos --tasks reach,lift,place --episodes 50
+    python -m steermap_export.sim.demonstrations --root outputs/demos --tasks reach,lift,place --episodes 50
     lerobot-train --dataset.repo_id=local/steermap_demos --dataset.root=outputs/demos \\
         --policy.type=smolvla --policy.device=cpu --policy.push_to_hub=false ...
 """

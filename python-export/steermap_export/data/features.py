@@ -6,26 +6,57 @@ displacement (dx, dy, dz) (LIBERO / LeRobot convention, gripper last).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
-from .errors import ExportError
+from ..errors import ExportError
 
-__all__ = ["Feature", "FEATURES", "register_feature", "resolve_feature", "speed", "z_displacement"]
+__all__ = [
+    "EPISODE_FEATURES",
+    "FEATURES",
+    "Feature",
+    "episode_speed",
+    "episode_z_displacement",
+    "register_feature",
+    "resolve_feature",
+    "speed",
+    "z_displacement",
+]
 
 
-def speed(action: np.ndarray) -> np.ndarray:
-    """End-effector speed: ||(dx, dy, dz)|| (paper: ``(action[:, :3]**2).sum(1).sqrt()``)."""
-    a = np.asarray(action, dtype=np.float64)
+def speed(action: np.ndarray, dtype=np.float64) -> np.ndarray:
+    """Per-row end-effector speed: ||(dx, dy, dz)|| (paper: ``(action[:, :3]**2).sum(1).sqrt()``).
+
+    Computed in ``dtype`` (float64 for fitting; the per-episode evaluation keeps the
+    recorded float32, see :func:`episode_speed`)."""
+    a = np.asarray(action, dtype=dtype)
     return np.sqrt(np.sum(a[:, :3] ** 2, axis=1))
 
 
-def z_displacement(action: np.ndarray) -> np.ndarray:
-    """Vertical displacement magnitude |dz| (paper: ``action[:, 2].abs()``)."""
-    a = np.asarray(action, dtype=np.float64)
+def z_displacement(action: np.ndarray, dtype=np.float64) -> np.ndarray:
+    """Per-row vertical displacement magnitude |dz| (paper: ``action[:, 2].abs()``), in ``dtype``."""
+    a = np.asarray(action, dtype=dtype)
     return np.abs(a[:, 2])
+
+
+def episode_speed(actions: np.ndarray) -> float:
+    """Per-episode speed (the paper's evaluation): the mean over frames of :func:`speed`,
+    in the actions' own float32 precision; NaN for an empty episode."""
+    a = np.asarray(actions)
+    return float(np.mean(speed(a, dtype=a.dtype))) if len(a) else float("nan")
+
+
+def episode_z_displacement(actions: np.ndarray) -> float:
+    """Per-episode z-displacement (the paper's evaluation): the **sum** over frames of
+    :func:`z_displacement` (|dz| accumulated), in the actions' precision; NaN if empty."""
+    a = np.asarray(actions)
+    return float(np.sum(z_displacement(a, dtype=a.dtype))) if len(a) else float("nan")
+
+
+#: feature name -> per-episode value (evaluation), next to the per-row :data:`FEATURES` (fitting).
+EPISODE_FEATURES = {"speed": episode_speed, "z-displacement": episode_z_displacement}
 
 
 @dataclass(frozen=True)
@@ -38,23 +69,23 @@ class Feature:
     def __call__(self, action: np.ndarray) -> np.ndarray:
         action = np.asarray(action)
         if action.ndim != 2:
-            raise ExportError("shape_mismatch", f"action must be 2-D [N, A], got shape {action.shape}")
+            raise ExportError("input_shape", f"action must be 2-D [N, A], got shape {action.shape}")
         if action.shape[1] < self.min_action_dims:
             raise ExportError(
-                "shape_mismatch",
+                "input_shape",
                 f"feature {self.name!r} needs at least {self.min_action_dims} action dims, "
                 f"action has {action.shape[1]}",
             )
         phi = np.asarray(self.fn(action), dtype=np.float64)
         if phi.shape != (action.shape[0],):
             raise ExportError(
-                "shape_mismatch",
+                "input_shape",
                 f"feature {self.name!r} returned shape {phi.shape}, expected ({action.shape[0]},)",
             )
         bad = ~np.isfinite(phi)
         if bad.any():
             raise ExportError(
-                "non_finite_input",
+                "input_non_finite",
                 f"feature {self.name!r} is NaN/Inf for {int(bad.sum())} rows (first row {int(np.argmax(bad))})",
             )
         return phi

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import ExportError
+from ..errors import ExportError
 
 __all__ = ["LinearGate", "fit_gate", "gate_fires", "gate_proba"]
 

@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ExportError
+from ..errors import ExportError
 
 __all__ = ["StepData", "load_input", "save_input"]
 
@@ -86,20 +86,20 @@ class StepData:
             raise ExportError("step_mismatch", "input has no steps.{m}.hidden arrays")
         action = np.asarray(self.action)
         if action.ndim != 2 or action.shape[0] == 0:
-            raise ExportError("shape_mismatch", f"action must be [N, A] with N >= 1, got {action.shape}")
+            raise ExportError("input_shape", f"action must be [N, A] with N >= 1, got {action.shape}")
         n = action.shape[0]
         d = None
         for m, h in enumerate(self.hidden):
             if not hasattr(h, "shape") or len(h.shape) != 2:
-                raise ExportError("shape_mismatch", f"steps.{m}.hidden must be 2-D [N, d], got {getattr(h, 'shape', None)}")
+                raise ExportError("input_shape", f"steps.{m}.hidden must be 2-D [N, d], got {getattr(h, 'shape', None)}")
             if h.shape[0] != n:
                 raise ExportError(
-                    "shape_mismatch", f"steps.{m}.hidden has {h.shape[0]} rows but action has {n} (rows must pair up)"
+                    "input_shape", f"steps.{m}.hidden has {h.shape[0]} rows but action has {n} (rows must pair up)"
                 )
             if d is None:
                 d = h.shape[1]
             if h.shape[1] != d or d == 0:
-                raise ExportError("shape_mismatch", f"steps.{m}.hidden has hidden size {h.shape[1]}, steps.0 has {d}")
+                raise ExportError("input_shape", f"steps.{m}.hidden has hidden size {h.shape[1]}, steps.0 has {d}")
             if np.dtype(h.dtype).kind != "f":
                 raise ExportError("invalid_input", f"steps.{m}.hidden must be floating point, got {h.dtype}")
         if np.dtype(action.dtype).kind not in "fiu":
@@ -112,7 +112,7 @@ class StepData:
                 continue
             v = np.asarray(v)
             if v.shape != (n,):
-                raise ExportError("shape_mismatch", f"{name} must have shape ({n},), got {v.shape}")
+                raise ExportError("input_shape", f"{name} must have shape ({n},), got {v.shape}")
             if name == "success":
                 if v.dtype.kind not in "biu":
                     raise ExportError("invalid_input", f"success must be bool or int, got {v.dtype}")
@@ -140,7 +140,7 @@ class StepData:
                 )
         if check_finite:
             if not np.all(np.isfinite(action)):
-                raise ExportError("non_finite_input", "action contains NaN or Inf")
+                raise ExportError("input_non_finite", "action contains NaN or Inf")
             for m, h in enumerate(self.hidden):
                 # chunked to keep memory flat on memory-mapped inputs
                 step = max(1, (1 << 22) // max(1, d))
@@ -149,7 +149,7 @@ class StepData:
                     if not np.all(np.isfinite(blk)):
                         bad = ~np.all(np.isfinite(blk), axis=1)
                         raise ExportError(
-                            "non_finite_input",
+                            "input_non_finite",
                             f"steps.{m}.hidden contains NaN or Inf (first bad row {s + int(np.argmax(bad))})",
                         )
         if not isinstance(self.meta, dict):
@@ -225,7 +225,7 @@ def load_input(path, validate: bool = True) -> StepData:
     """Load an exporter input (``.npz``, directory of ``.npy``, or ``.safetensors``)."""
     p = Path(path)
     if not p.exists():
-        raise ExportError("io", f"input {str(p)!r} does not exist")
+        raise ExportError("input_io", f"input {str(p)!r} does not exist")
     try:
         if p.is_dir():
             files = {f.name[: -len(".npy")]: f for f in p.iterdir() if f.name.endswith(".npy")}
@@ -252,7 +252,7 @@ def load_input(path, validate: bool = True) -> StepData:
     except ExportError:
         raise
     except (OSError, ValueError) as e:
-        raise ExportError("io", f"cannot read input {str(p)!r}: {e}") from None
+        raise ExportError("input_io", f"cannot read input {str(p)!r}: {e}") from None
     if validate:
         data.validate()
     return data

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..sim.demos import features, record_episode
+from steermap_export.sim.demonstrations import features, record_episode
 from .envs import DEMO_STATE_DIM, N_TRAIN_INIT, TASKS, DemoEnv, seed_of
 
 

@@ -1,4 +1,4 @@
-"""Shared helpers for the exporter tests (test_fit*, test_legacy*, test_cli*)."""
+"""Shared helpers for the exporter tests (test_fit*, test_legacy*, test_cli*): small data, tails."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from steermap_export.features import speed
-from steermap_export.synth import make_synthetic
+from steermap_export.data import make_synthetic
+from steermap_export.data.features import speed
 
 ARTIFACTS_ENV = "STEERMAP_EXPORT_ARTIFACTS_DIR"
 

@@ -41,9 +41,13 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
-from .errors import ExportError
-from .fit import DIRECTIONS, EXPORTER, dimas_step_tensors, json_safe
+from .._version import __version__
+from ..errors import ExportError
+from ..reference import builder
+from .config import DIRECTIONS, StorageConfig, TargetBinding, binding_from_kwargs
+from .finalize import ResolvedTarget, finalize
+from .provenance import EXPORTER
+from .step_tensors import dimas_step_tensors
 from .transport import Plan
 
 __all__ = ["ALLOWED_GLOBALS", "RestrictedUnpickler", "restricted_loads", "load_legacy", "convert_legacy",
@@ -93,7 +97,7 @@ def _resolve(module: str, name: str):
         raise ExportError(
             "unsafe_pickle",
             f"legacy file references {module}.{name}, which is not on the allow-list "
-            f"(see steermap_export.legacy.ALLOWED_GLOBALS); refusing to load it",
+            f"(see steermap_export.fit.legacy.ALLOWED_GLOBALS); refusing to load it",
         )
     import warnings
 
@@ -143,7 +147,7 @@ def load_legacy(path):
     try:
         raw = p.read_bytes()
     except OSError as e:
-        raise ExportError("io", f"cannot read {str(p)!r}: {e}") from None
+        raise ExportError("input_io", f"cannot read {str(p)!r}: {e}") from None
     if zipfile.is_zipfile(io.BytesIO(raw)):
         fmt = "torch"
     else:
@@ -219,41 +223,17 @@ def _infer_feature(path: str | None):
     return None, None
 
 
-def convert_legacy(
-    src,
-    direction: str,
-    *,
-    policy_id: str,
-    policy_type: str,
-    hook: str | None = None,
-    layer: int | None = None,
-    tokens=None,
-    aggregation: str | None = None,
-    feature: str | None = None,
-    feature_definition: str | None = None,
-    alpha: float = 0.5,
-    store_plan: bool = False,
-    storage_dtype: str = "f32",
-    activation_dtype: str = "f32",
-    created_at: str | None = None,
-):
-    """Convert a legacy DiMaS dict (or a path to one) into an artifact for ``direction``."""
-    from .reference import Artifact, builder, decode, encode, validate_deep
-
-    if direction not in DIRECTIONS:
-        raise ExportError("invalid_argument", f"direction must be one of {DIRECTIONS}, got {direction!r}")
-    path = None
-    fmt = "object"
-    sha = None
-    if isinstance(src, (str, Path)):
+def _read_legacy(src) -> tuple[dict, str | None, str, str | None]:
+    """(legacy dict, path, format, sha256) of a path or an already loaded dict."""
+    if not isinstance(src, (str, Path)):
+        obj, path, fmt, sha = src, None, "object", None
+    else:
         path = str(src)
         try:
             sha = hashlib.sha256(Path(src).read_bytes()).hexdigest()
         except OSError as e:
-            raise ExportError("io", f"cannot read {path!r}: {e}") from None
+            raise ExportError("input_io", f"cannot read {path!r}: {e}") from None
         obj, fmt = load_legacy(src)
-    else:
-        obj = src
     if not isinstance(obj, dict):
         raise ExportError("legacy_format", f"legacy file holds a {type(obj).__name__}, expected a dict")
     need = ("classifiers", "ot_couplings", "ot_Xs", "ot_Xt", "low_thresh", "high_thresh")
@@ -262,65 +242,66 @@ def convert_legacy(
         raise ExportError("legacy_format", f"legacy dict lacks {missing}; is this an FM_steering_vecs_OT_*.pt file?")
     if obj.get("mode", "classifier") != "classifier":
         raise ExportError("legacy_format", f"mode {obj.get('mode')!r}: only mode='classifier' files have a usable gate")
-    clfs, cps, xss, xts = (list(obj[k]) for k in ("classifiers", "ot_couplings", "ot_Xs", "ot_Xt"))
+    return obj, path, fmt, sha
+
+
+def _num_steps(obj: dict) -> int:
+    cps = list(obj["ot_couplings"])
     filled = [not isinstance(c, int) for c in cps]
     M = filled.index(False) if False in filled else len(cps)
     if M == 0 or any(filled[M:]):
         raise ExportError("legacy_format", f"ot_couplings must be filled for steps 0..M-1 without gaps (filled: {filled})")
-    if len(clfs) < M or len(xss) < M or len(xts) < M:
+    if any(len(list(obj[k])) < M for k in ("classifiers", "ot_Xs", "ot_Xt")):
         raise ExportError("legacy_format", "classifiers / ot_Xs / ot_Xt are shorter than ot_couplings")
-    layer_num = obj.get("layer_num")
+    return M
+
+
+def _legacy_target(t: TargetBinding, layer_num) -> ResolvedTarget:
+    """The binding with the legacy defaults: layer from ``layer_num``, hook/tokens per policy type."""
+    layer = t.layer
     if layer is None and isinstance(layer_num, (int, np.integer)):
         layer = int(layer_num)
+    hook = t.hook
     if hook is None:
-        if policy_type in DEFAULT_HOOKS and layer is not None:
-            hook = DEFAULT_HOOKS[policy_type].format(layer=layer)
+        if t.policy_type in DEFAULT_HOOKS and layer is not None:
+            hook = DEFAULT_HOOKS[t.policy_type].format(layer=layer)
         else:
             raise ExportError("invalid_argument", "hook is required (no default for this policy_type / layer)")
-    dtok, dagg = DEFAULT_TOKENS.get(policy_type, ([0], "per-token"))
-    tokens = list(tokens) if tokens is not None else dtok
-    aggregation = aggregation or dagg
-    if feature is None:
-        feature, fdef = _infer_feature(path)
-        feature_definition = feature_definition or fdef
-        if feature is None:
-            raise ExportError("invalid_argument", "feature name is required (cannot infer it from the file name)")
-    q_low, q_high = float(obj["low_thresh"]), float(obj["high_thresh"])
-    lq, hq = obj.get("low_quantile", 0.25), obj.get("high_quantile", 0.75)
-    tau = float(lq)
-    if not 0 < tau <= 0.5:
-        raise ExportError("legacy_format", f"low_quantile {lq!r} is not a valid tau in (0, 0.5]")
+    dtok, dagg = DEFAULT_TOKENS.get(t.policy_type, ([0], "per-token"))
+    tokens = list(t.tokens) if t.tokens is not None else dtok
+    return ResolvedTarget(t.policy_id, t.policy_type, hook, layer, tokens, t.aggregation or dagg,
+                          t.activation_dtype or "f32")
 
-    tensors = {}
-    d = None
-    row_err, n_src, n_tgt = [], [], []
-    for m in range(M):
-        w, b, A, B = _classifier(clfs[m], m)
-        C = _np(cps[m], f"ot_couplings[{m}]")
-        Xs, Xt = _np(xss[m], f"ot_Xs[{m}]"), _np(xts[m], f"ot_Xt[{m}]")
-        if C.ndim != 2 or Xs.ndim != 2 or Xt.ndim != 2 or C.shape != (len(Xs), len(Xt)) or Xs.shape[1] != Xt.shape[1]:
-            raise ExportError("legacy_format", f"step {m}: coupling {C.shape} does not match Xs {Xs.shape} x Xt {Xt.shape}")
-        if d is None:
-            d = Xs.shape[1]
-        if Xs.shape[1] != d or w.shape != (d,):
-            raise ExportError("legacy_format", f"step {m}: hidden size differs (Xs {Xs.shape[1]}, gate {w.shape}, d {d})")
-        for nm, a in (("coupling", C), ("Xs", Xs), ("Xt", Xt), ("gate", w)):
-            if not np.all(np.isfinite(a)):
-                raise ExportError("non_finite_input", f"step {m}: legacy {nm} holds NaN/Inf")
-        if np.any(C < 0):
-            raise ExportError("legacy_format", f"step {m}: coupling has negative entries")
-        row_err.append(float(np.max(np.abs(C.sum(axis=1) - 1.0))))
-        if direction == "decrease":  # source = high (Xs); gate p_high = 1/(1+exp(A s - B))
-            platt, plan, src, tgt = (A, -B), Plan("dense", C.shape, dense=C), Xs, Xt
-        else:  # source = low (Xt); p_low = 1/(1+exp(-A s + B)); columns of the coupling
-            platt, plan, src, tgt = (-A, B), Plan("dense", C.T.shape, dense=np.ascontiguousarray(C.T)), Xt, Xs
-        tensors |= builder.gate_tensors(m, w, b, platt=platt)
-        t, _ = dimas_step_tensors(m, src, plan, tgt, store_plan=store_plan, store_targets=store_plan,
-                                  dtype=storage_dtype)
-        tensors |= t
-        n_src.append(len(src))
-        n_tgt.append(len(tgt))
-    prov = {
+
+def _convert_step(obj: dict, m: int, direction: str, storage: StorageConfig, d: int | None):
+    """(gate + map tensors, coupling row-sum error, n_source, n_target, d) of step ``m``."""
+    w, b, A, B = _classifier(obj["classifiers"][m], m)
+    C = _np(obj["ot_couplings"][m], f"ot_couplings[{m}]")
+    Xs, Xt = _np(obj["ot_Xs"][m], f"ot_Xs[{m}]"), _np(obj["ot_Xt"][m], f"ot_Xt[{m}]")
+    if C.ndim != 2 or Xs.ndim != 2 or Xt.ndim != 2 or C.shape != (len(Xs), len(Xt)) or Xs.shape[1] != Xt.shape[1]:
+        raise ExportError("legacy_format", f"step {m}: coupling {C.shape} does not match Xs {Xs.shape} x Xt {Xt.shape}")
+    d = Xs.shape[1] if d is None else d
+    if Xs.shape[1] != d or w.shape != (d,):
+        raise ExportError("legacy_format", f"step {m}: hidden size differs (Xs {Xs.shape[1]}, gate {w.shape}, d {d})")
+    for nm, a in (("coupling", C), ("Xs", Xs), ("Xt", Xt), ("gate", w)):
+        if not np.all(np.isfinite(a)):
+            raise ExportError("input_non_finite", f"step {m}: legacy {nm} holds NaN/Inf")
+    if np.any(C < 0):
+        raise ExportError("legacy_format", f"step {m}: coupling has negative entries")
+    row_err = float(np.max(np.abs(C.sum(axis=1) - 1.0)))
+    if direction == "decrease":  # source = high (Xs); gate p_high = 1/(1+exp(A s - B))
+        platt, plan, src, tgt = (A, -B), Plan("dense", C.shape, dense=C), Xs, Xt
+    else:  # source = low (Xt); p_low = 1/(1+exp(-A s + B)); columns of the coupling
+        platt, plan, src, tgt = (-A, B), Plan("dense", C.T.shape, dense=np.ascontiguousarray(C.T)), Xt, Xs
+    tensors = builder.gate_tensors(m, w, b, platt=platt)
+    t, _ = dimas_step_tensors(m, src, plan, tgt, store_plan=storage.plan, store_targets=storage.plan,
+                              dtype=storage.dtype)
+    return tensors | t, row_err, len(src), len(tgt), d
+
+
+def _legacy_provenance(obj: dict, path, fmt, sha, row_err, n_src, n_tgt) -> dict:
+    layer_num = obj.get("layer_num")
+    return {
         "exporter": EXPORTER,
         "exporter_version": __version__,
         "legacy_source": {
@@ -331,8 +312,8 @@ def convert_legacy(
             "kernel": obj.get("kernel"),
             "layer_num": layer_num if isinstance(layer_num, (int, np.integer)) else None,
             "authors_hook": f"model.vlm_with_expert.layer_hooks.1.{layer_num}" if layer_num is not None else None,
-            "low_quantile": lq,
-            "high_quantile": hq,
+            "low_quantile": obj.get("low_quantile", 0.25),
+            "high_quantile": obj.get("high_quantile", 0.75),
             "coupling_row_sum_max_error": row_err,
             "note": "images are exact barycentric projections; the authors' high->low rule used the "
                     "unnormalised coupling rows (n * Q diag(1/g) R^T), equal up to coupling_row_sum_max_error",
@@ -342,16 +323,51 @@ def convert_legacy(
         "samples": {"source": n_src, "target": n_tgt},
         "gate": {"model": "SVC(kernel='linear', probability=True) (legacy libsvm Platt)"},
     }
-    man = builder.new_manifest(
-        policy_id=policy_id, policy_type=policy_type, hook=hook, hidden_size=d, num_steps=M, tokens=tokens,
-        feature_name=feature, feature_definition=feature_definition, tau=tau, q_low=q_low, q_high=q_high,
-        direction=direction, method="dimas", alpha=alpha, calibration="platt", threshold=0.5,
-        aggregation=aggregation, plan="dense" if store_plan else "none", target_samples=bool(store_plan),
-        activation_dtype=activation_dtype, layer=layer, half_precision=storage_dtype != "f32",
-        created_at=created_at, provenance=json_safe(prov),
+
+
+def convert_legacy(src, direction: str, *, target: TargetBinding | None = None, storage: StorageConfig | None = None,
+                   feature: str | None = None, feature_definition: str | None = None, alpha: float = 0.5,
+                   **binding):
+    """Convert a legacy DiMaS dict (or a path to one) into an artifact for ``direction``.
+
+    ``target``/``storage``: as for :class:`~steermap_export.fit.FitConfig` (``policy_id`` and
+    ``policy_type`` are required; hook, tokens and aggregation default per policy type). For one
+    release the flat keywords of 0.1 (``policy_id=``, ``store_plan=``, ``storage_dtype=``, ...)
+    are accepted instead.
+    """
+    if binding:
+        if target is not None or storage is not None:
+            raise TypeError("pass either target=/storage= or flat keywords, not both")
+        target, storage = binding_from_kwargs(binding)
+    target, storage = target or TargetBinding(), storage or StorageConfig()
+    if direction not in DIRECTIONS:
+        raise ExportError("invalid_argument", f"direction must be one of {DIRECTIONS}, got {direction!r}")
+    if not target.policy_id or not target.policy_type:
+        raise ExportError("invalid_argument", "convert_legacy needs policy_id and policy_type")
+    obj, path, fmt, sha = _read_legacy(src)
+    M = _num_steps(obj)
+    resolved = _legacy_target(target, obj.get("layer_num"))
+    if feature is None:
+        feature, fdef = _infer_feature(path)
+        feature_definition = feature_definition or fdef
+        if feature is None:
+            raise ExportError("invalid_argument", "feature name is required (cannot infer it from the file name)")
+    q_low, q_high = float(obj["low_thresh"]), float(obj["high_thresh"])
+    lq = obj.get("low_quantile", 0.25)
+    tau = float(lq)
+    if not 0 < tau <= 0.5:
+        raise ExportError("legacy_format", f"low_quantile {lq!r} is not a valid tau in (0, 0.5]")
+    tensors, d, row_err, n_src, n_tgt = {}, None, [], [], []
+    for m in range(M):
+        t, err, ns, nt, d = _convert_step(obj, m, direction, storage, d)
+        tensors |= t
+        row_err.append(err)
+        n_src.append(ns)
+        n_tgt.append(nt)
+    return finalize(
+        tensors, target=resolved, storage=storage, deep=bool(storage.plan),
+        provenance=_legacy_provenance(obj, path, fmt, sha, row_err, n_src, n_tgt),
+        hidden_size=d, num_steps=M, feature_name=feature, feature_definition=feature_definition, tau=tau,
+        q_low=q_low, q_high=q_high, direction=direction, method="dimas", alpha=alpha, calibration="platt",
+        threshold=0.5, plan="dense" if storage.plan else "none",
     )
-    art = Artifact(man, tensors)
-    out = decode(encode(art))
-    if store_plan:
-        validate_deep(out)
-    return art

@@ -13,7 +13,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from ..sim.env import STATE_DIM, TabletopEnv, init_state
+from steermap_export.sim.env import STATE_DIM, TabletopEnv, init_state
 
 DEMO_STATE_DIM = STATE_DIM + 6
 TASKS = ("lift", "place")          # the demo's tasks (both lift the cube; place also carries it)

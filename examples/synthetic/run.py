@@ -1,10 +1,9 @@
-"""The embedded default job: fit artifacts on synthetic activations and run them through
-every runtime.
+"""The synthetic example: fit artifacts on synthetic activations and run them through every runtime.
 
-    python -m steermap_export.demo --out out/demo [--steermap target/release/steermap]
+    python examples/synthetic/run.py --out out/demo [--steermap target/release/steermap]
 
 What it does, on data with known structure (two activation clusters whose position along one
-direction per step sets the action's speed; `steermap_export.synth`):
+direction per step sets the action's speed; `steermap_export.data.make_synthetic`):
 
 1. makes the data and a held-out split (setting 2: held-out episodes of every task);
 2. fits six artifacts: DiMaS (exact OT, `emd`), mean-difference and regression, each to
@@ -17,15 +16,14 @@ direction per step sets the action's speed; `steermap_export.synth`):
    activations before and after steering;
 6. writes `summary.md` (and prints it).
 
-Synthetic data is a stand-in until the LeRobot demo (issue 6) lands; no number here says
-anything about a real policy.
+No number here says anything about a real policy; the paper demo (examples/paper_demo) runs a
+real (tiny) one.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -33,16 +31,31 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
-from .features import speed
-from .fit import fit_artifact, write_artifact
-from .reference import Steerer
-from .splits import compute_tails, make_split
-from .synth import make_synthetic
+from steermap_export import __version__
+from steermap_export.data import make_synthetic
+from steermap_export.data.features import speed
+from steermap_export.fit import (
+    DIRECTIONS,
+    FitConfig,
+    SolverConfig,
+    SplitConfig,
+    StorageConfig,
+    TargetBinding,
+    fit_artifact,
+    write_artifact,
+)
+from steermap_export.fit.splits import make_split
+from steermap_export.fit.tails import compute_tails
+from steermap_export.native import find_cli
+from steermap_export.reference import Steerer
 
 CREATED_AT = "2026-01-01T00:00:00Z"  # fixed, so the demo's artifacts are byte-reproducible
+#: (method, solver) fitted to each direction (DIRECTIONS, from steermap_export.fit)
 METHODS = [("dimas", "emd"), ("mean-difference", None), ("regression", None)]
-DIRECTIONS = ["decrease", "increase"]
+TARGET = TargetBinding(policy_id="synthetic/two-clusters", policy_type="synthetic", hook="synthetic.layer",
+                       tokens=[0])
+#: the git checkout this example lives in (its Rust build)
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _run(cmd: list[str], **kw) -> subprocess.CompletedProcess:
@@ -53,10 +66,14 @@ def _run(cmd: list[str], **kw) -> subprocess.CompletedProcess:
 
 
 def _find_steermap(explicit: str | None) -> str:
-    for cand in [explicit, "target/release/steermap", "target/debug/steermap", shutil.which("steermap")]:
-        if cand and Path(cand).is_file():
-            return str(cand)
-    raise SystemExit("steermap CLI not found: build it with `cargo build --release` or pass --steermap")
+    """--steermap, $STEERMAP_CLI, this checkout's build (release, then debug), then PATH."""
+    try:
+        found = find_cli(explicit, prefer=[REPO / "target" / "release" / "steermap", REPO / "target" / "debug" / "steermap"])
+    except FileNotFoundError as e:
+        raise SystemExit(f"--steermap: {e}") from None
+    if found is None:
+        raise SystemExit("steermap CLI not found: build it with `cargo build --release` or pass --steermap")
+    return str(found)
 
 
 def _ridge_probe(h: np.ndarray, y: np.ndarray, lam: float = 1.0):
@@ -85,9 +102,9 @@ def _apply_with_cli(steermap: str, artifact: Path, step: int, hidden: np.ndarray
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m steermap_export.demo", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="examples/synthetic/run.py", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="out/demo", help="output directory (default: out/demo)")
-    ap.add_argument("--steermap", default=None, help="path of the Rust CLI (default: target/release/steermap)")
+    ap.add_argument("--steermap", default=None, help="path of the Rust CLI (default: $STEERMAP_CLI, target/release/steermap, PATH)")
     ap.add_argument("--alpha", type=float, default=None, help="override every artifact's default alpha")
     ap.add_argument("--d", type=int, default=64, help="hidden size of the synthetic activations")
     ap.add_argument("--steps", type=int, default=4, help="flow-matching steps M")
@@ -118,12 +135,10 @@ def main(argv: list[str] | None = None) -> int:
             name = f"{method}-{direction}"
             path = out / f"speed-{name}.steer.safetensors"
             print(f"[2/5] fit {name} ({i + 1}/6)", flush=True)
-            art = fit_artifact(
-                data, feature="speed", direction=direction, method=method,
-                solver=solver or "emd", split=split, store_plan=(method == "dimas"),
-                policy_id="synthetic/two-clusters", policy_type="synthetic",
-                hook="synthetic.layer", tokens=[0], created_at=CREATED_AT,
-            )
+            cfg = FitConfig(feature="speed", direction=direction, method=method, target=TARGET,
+                            solver=SolverConfig(solver or "emd"), split=SplitConfig(split),
+                            storage=StorageConfig(plan=(method == "dimas"), created_at=CREATED_AT))
+            art = fit_artifact(data, cfg)
             write_artifact(path, art)
             _run([steermap, "validate", "--deep", str(path)])
             if i == 0:

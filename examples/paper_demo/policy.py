@@ -44,7 +44,7 @@ def held_out_runs(n_per_task: int = len(HELD_OUT), tasks=TASKS, first: int = 0):
 
 
 def success_rate(path=CHECKPOINT, n_per_task: int = len(HELD_OUT), progress: bool = True) -> dict:
-    from ..lerobot.evaluate import run_condition
+    from steermap_export.lerobot.evaluate import run_condition
 
     policy, pre, post = load_policy(path)
     out = {}

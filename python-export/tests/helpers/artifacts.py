@@ -1,4 +1,4 @@
-"""Helpers for tests and demos: synthetic artifacts that fit a given policy."""
+"""Test-only: synthetic artifacts that fit a given policy (moved out of ``steermap_export.lerobot``)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .adapters import PolicyAdapter, get_adapter
+from steermap_export.lerobot.adapters import PolicyAdapter, get_adapter
 
 
 def write_always_on_artifact(

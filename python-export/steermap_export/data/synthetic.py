@@ -1,4 +1,4 @@
-"""Synthetic exporter inputs with known structure (tests, benchmark, demos).
+"""Synthetic fitting inputs with known structure (tests, benchmark, examples).
 
 Every frame has a latent speed u drawn from a two-component mixture ("slow"
 around 0.3, "fast" around 0.8). Its action moves the end effector by

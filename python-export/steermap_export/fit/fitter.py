@@ -1,0 +1,254 @@
+"""The fit driver: prepare the data, fit every selected step, finalize the artifact.
+
+Library API::
+
+    from steermap_export.fit import FitConfig, fit_artifact, write_artifact
+    cfg = FitConfig(direction="decrease", method="dimas", solver=SolverConfig("emd"))
+    art = fit_artifact("data.npz", cfg)          # or fit_artifact(data, direction=..., solver=...)
+    write_artifact("speed-down.steer.safetensors", art)   # atomic, re-read + validated
+
+Everything that can be checked is checked before the first solve (names, ranges in
+:class:`FitConfig`; shapes, finiteness, tail sizes, gate classes in :func:`prepare`), so bad
+input fails in seconds with an :class:`~steermap_export.errors.ExportError`.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass
+
+import numpy as np
+
+from .._util import parse_ints
+from ..data import Feature, StepData, load_input
+from ..errors import ExportError
+from ..reference import builder
+from .config import ACTIVATION_DTYPES, FitConfig
+from .finalize import ResolvedTarget, finalize
+from .gate import check_gate_inputs, fit_gate
+from .methods import STEP_FITTERS, StepFit
+from .provenance import fit_provenance
+from .splits import Split, make_split
+from .tails import Tails, apply_tails, compute_tails
+from .step_tensors import PLAN_KIND
+
+__all__ = ["Prepared", "fit_artifact", "parse_steps", "prepare"]
+
+
+def parse_steps(steps, num_steps: int) -> list[int]:
+    """``"all"``, ``None``, ``"0,1,4"`` or a list of ints -> sorted unique step indices."""
+    if steps is None or (isinstance(steps, str) and steps.strip().lower() == "all"):
+        return list(range(num_steps))
+    if isinstance(steps, str):
+        try:
+            steps = parse_ints(steps)
+        except ValueError:
+            raise ExportError("step_mismatch", f"steps must be 'all' or comma-separated integers, got {steps!r}") from None
+    try:
+        out = sorted({int(s) for s in steps})
+    except (TypeError, ValueError):
+        raise ExportError("step_mismatch", f"steps must be integers, got {steps!r}") from None
+    if not out:
+        raise ExportError("step_mismatch", "no steps selected")
+    bad = [s for s in out if not 0 <= s < num_steps]
+    if bad:
+        raise ExportError("step_mismatch", f"steps {bad} are not in the input (it has steps 0..{num_steps - 1})")
+    return out
+
+
+@dataclass
+class Prepared:
+    """The data of one fit, cut into tails, before any step is fitted."""
+
+    data: StepData
+    target: ResolvedTarget
+    steps: list[int]  # the fitted steps
+    split: Split
+    feature: Feature
+    train_rows: np.ndarray  # indices into all rows
+    phi: np.ndarray  # feature of the training rows
+    tails: Tails
+    src_idx: np.ndarray  # indices into train rows
+    tgt_idx: np.ndarray
+    test_src: np.ndarray  # indices into all rows
+    test_tgt: np.ndarray
+    ot_high: np.ndarray  # (sub)samples used for OT, indices into train rows
+    ot_low: np.ndarray
+    plan_kind: str
+    solver_params: dict | None
+
+
+def resolve_target(cfg: FitConfig, data: StepData) -> ResolvedTarget:
+    """The target binding with the input's ``meta`` filling what the config leaves unset."""
+    t, meta = cfg.target, data.meta
+    policy_id = t.policy_id or meta.get("policy_id")
+    policy_type = t.policy_type or meta.get("policy_type")
+    hook = t.hook or meta.get("hook")
+    for nm, v in (("policy_id", policy_id), ("policy_type", policy_type), ("hook", hook)):
+        if not isinstance(v, str) or not v:
+            raise ExportError("invalid_argument", f"{nm} is required (pass it or put it in the input's meta)")
+    layer = meta.get("layer") if t.layer is None else t.layer
+    if layer is not None and not (isinstance(layer, numbers.Integral) and not isinstance(layer, bool)):
+        raise ExportError("invalid_argument", f"layer must be an integer or None, got {layer!r}")
+    tokens = list(t.tokens if t.tokens is not None else meta.get("tokens", [0]))
+    if (not tokens or any(not isinstance(k, numbers.Integral) or isinstance(k, bool) or k < 0 for k in tokens)
+            or any(b <= a for a, b in zip(tokens, tokens[1:], strict=False))):
+        raise ExportError("invalid_argument", f"tokens must be a non-empty strictly increasing list of uints, got {tokens!r}")
+    activation_dtype = t.activation_dtype or meta.get("activation_dtype") or data.activation_dtype()
+    if activation_dtype not in ACTIVATION_DTYPES:
+        raise ExportError("invalid_argument", f"activation_dtype must be one of {ACTIVATION_DTYPES}")
+    return ResolvedTarget(policy_id, policy_type, hook, layer, tokens, cfg.aggregation, activation_dtype)
+
+
+def _resolve_split(cfg: FitConfig, data: StepData) -> Split:
+    s = cfg.split
+    if isinstance(s.setting, Split):
+        if s.setting.train.shape != (data.num_rows,):
+            raise ExportError("input_shape", "split masks do not match the input's rows")
+        return s.setting
+    return make_split(data, s.setting, success_only=s.success_only, **s.make_split_kwargs())
+
+
+def _check_tail_sizes(cfg: FitConfig, src_idx, tgt_idx, tails: Tails, n_train: int) -> None:
+    check_gate_inputs(len(src_idx), len(tgt_idx), cfg.gate.cv)
+    need = max(int(cfg.tails.min_samples), 1)
+    for nm, idx in (("source", src_idx), ("target", tgt_idx)):
+        if len(idx) < need:
+            raise ExportError(
+                "too_few_samples",
+                f"the {nm} tail has {len(idx)} training rows, fewer than min_tail_samples={need} "
+                f"(tau={cfg.tails.tau}, q_low={tails.q_low:.6g}, q_high={tails.q_high:.6g}, {n_train} training rows)",
+            )
+
+
+def _ot_samples(cfg: FitConfig, tails: Tails) -> tuple[np.ndarray, np.ndarray]:
+    """(high, low) tail rows for the OT: subsampled to ``tails.max_samples`` (DiMaS only).
+
+    The draws are made high tail first, from ``default_rng(seed)``."""
+    if cfg.method != "dimas":
+        return tails.high, tails.low
+    rng = np.random.default_rng(cfg.seed)
+    cap = cfg.tails.max_samples
+
+    def sub(idx):
+        if cap is None or len(idx) <= cap:
+            return idx
+        return np.sort(rng.choice(idx, size=cap, replace=False))
+
+    high = sub(tails.high)
+    return high, sub(tails.low)
+
+
+def prepare(data, cfg: FitConfig) -> Prepared:
+    """Load and check ``data``, resolve the target, split, compute the feature and its tails."""
+    if not isinstance(data, StepData):
+        data = load_input(data)
+    data.validate()
+    target = resolve_target(cfg, data)
+    steps = parse_steps(cfg.steps, data.num_steps)
+    sp = _resolve_split(cfg, data)
+    feat = cfg.feature_fn
+    phi_all = feat(data.action)
+    train_rows = np.flatnonzero(sp.train)
+    phi = phi_all[train_rows]
+    tails = compute_tails(phi, cfg.tails.tau, cfg.tails.low_rule)
+    decrease = cfg.direction == "decrease"
+    src_idx, tgt_idx = (tails.high, tails.low) if decrease else (tails.low, tails.high)
+    _check_tail_sizes(cfg, src_idx, tgt_idx, tails, len(train_rows))
+    test_rows = np.flatnonzero(sp.test)
+    tl, th = apply_tails(phi_all[test_rows], tails.q_low, tails.q_high, cfg.tails.low_rule)
+    test_src, test_tgt = (test_rows[th], test_rows[tl]) if decrease else (test_rows[tl], test_rows[th])
+    ot_high, ot_low = _ot_samples(cfg, tails)
+    plan_kind = PLAN_KIND[cfg.solver.name] if (cfg.method == "dimas" and cfg.storage.plan) else "none"
+    return Prepared(data, target, steps, sp, feat, train_rows, phi, tails, src_idx, tgt_idx, test_src, test_tgt,
+                    ot_high, ot_low, plan_kind, cfg.solver_params())
+
+
+@dataclass
+class GateFit:
+    accuracy: float | None  # held-out (split) or out-of-fold accuracy
+    train_accuracy: float | None
+
+
+def _fit_step(m: int, prep: Prepared, cfg: FitConfig) -> tuple[dict, GateFit, StepFit]:
+    """The gate (fit/gate.py) and the method's map for step ``m``."""
+    X = np.asarray(prep.data.hidden[m][prep.train_rows], dtype=np.float64)
+    has_test, threshold = prep.split.has_test, cfg.threshold
+    gate = fit_gate(X[prep.src_idx], X[prep.tgt_idx], C=cfg.gate.C, cv=cfg.gate.cv, seed=cfg.seed,
+                    threshold=threshold, oof_accuracy=cfg.gate.oof_accuracy and not has_test)
+    tensors = builder.gate_tensors(m, gate.weight, gate.bias, platt=(gate.A, gate.B))
+    if has_test:
+        Xh = prep.data.hidden[m]
+        acc = gate.accuracy(np.asarray(Xh[prep.test_src], np.float64), np.asarray(Xh[prep.test_tgt], np.float64),
+                            threshold)
+    else:
+        acc = gate.oof_accuracy
+    return tensors, GateFit(acc, gate.train_accuracy), STEP_FITTERS[cfg.method].fit_step(m, X, prep, cfg)
+
+
+def _disabled_step(m: int, prep: Prepared, cfg: FitConfig) -> dict:
+    """Tensors for a step the user did not select: a gate that never fires (w = 0, A = 0, B > bound)."""
+    d = prep.data.hidden_size
+    bound = math.log(1.0 / cfg.threshold - 1.0)
+    t = builder.gate_tensors(m, np.zeros(d), 0.0, platt=(0.0, max(1.0, bound + 1.0)))
+    return t | STEP_FITTERS[cfg.method].disabled_tensors(m, d, cfg, prep.plan_kind)
+
+
+@dataclass
+class StepsResult:
+    tensors: dict
+    per_step: list  # provenance.solver.per_step
+    gates: list  # GateFit per fitted step
+    n_source: list
+    n_target: list
+    disabled: list  # the steps not fitted
+
+
+def fit_steps(prep: Prepared, cfg: FitConfig, progress: bool = False) -> StepsResult:
+    """Fit every selected step (in order), then add the never-firing ones."""
+    res = StepsResult({}, [], [], [], [], [])
+    it = prep.steps
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(prep.steps, desc=f"fit {cfg.method}", unit="step")
+    for m in it:
+        gate_t, gate, step = _fit_step(m, prep, cfg)
+        res.tensors |= gate_t
+        res.tensors |= step.tensors
+        res.gates.append(gate)
+        res.per_step.append({"step": m, **step.info})
+        res.n_source.append(step.n_source)
+        res.n_target.append(step.n_target)
+    res.disabled = [m for m in range(prep.data.num_steps) if m not in prep.steps]
+    for m in res.disabled:
+        res.tensors |= _disabled_step(m, prep, cfg)
+    return res
+
+
+def fit_artifact(data, cfg: FitConfig | None = None, /, *, progress: bool = False, **kwargs):
+    """Fit one artifact (one direction, one method, every selected step).
+
+    ``data``: a :class:`~steermap_export.data.StepData` or a path for
+    :func:`~steermap_export.data.load_input`. ``cfg``: a :class:`FitConfig`; or, for one
+    release, the flat keywords of 0.1 (``feature=``, ``solver=``, ``gate_C=``, ...; see
+    :meth:`FitConfig.from_kwargs`). Unselected steps are exported with a gate that never fires
+    (listed in ``provenance.disabled_steps``) so that ``num_steps`` stays the policy's M.
+    Returns a validated :class:`steermap_export.reference.Artifact`.
+    """
+    if cfg is None:
+        cfg = FitConfig.from_kwargs(**kwargs)
+    elif kwargs:
+        raise TypeError("pass either a FitConfig or keyword options, not both")
+    prep = prepare(data, cfg)
+    res = fit_steps(prep, cfg, progress)
+    d, tails = prep.data, prep.tails
+    return finalize(
+        res.tensors, target=prep.target, storage=cfg.storage, deep=prep.plan_kind != "none",
+        provenance=fit_provenance(cfg, prep, res),
+        hidden_size=d.hidden_size, num_steps=d.num_steps, feature_name=prep.feature.name,
+        feature_definition=prep.feature.definition, tau=float(cfg.tails.tau), q_low=tails.q_low,
+        q_high=tails.q_high, direction=cfg.direction, method=cfg.method, alpha=cfg.alpha_value,
+        calibration="platt", threshold=cfg.threshold, plan=prep.plan_kind,
+    )

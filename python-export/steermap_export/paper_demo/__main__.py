@@ -1,3 +1,0 @@
-from .pipeline import main
-
-raise SystemExit(main())

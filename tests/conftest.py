@@ -1,0 +1,41 @@
+"""Fixtures for the repository-level Python tests (tests/cross, tests/wasmtime, tests/oracle).
+
+The package's own tests have theirs in python-export/tests/conftest.py.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from steermap_export.native import find_cli
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def repo_root() -> Path:
+    return REPO_ROOT
+
+
+@pytest.fixture(scope="session")
+def steermap_cli() -> Path:
+    """The Rust CLI: ``$STEERMAP_CLI``, this checkout's build (release, then debug), then ``PATH``.
+
+    Fails (not skips) when it is missing: the cross-implementation tests are the point of tests/cross."""
+    p = find_cli(prefer=[REPO_ROOT / "target" / "release" / "steermap", REPO_ROOT / "target" / "debug" / "steermap"])
+    if p is None:
+        pytest.fail("the Rust CLI is not built: run `cargo build --release` (scripts/setup.sh does)")
+    return p
+
+
+@pytest.fixture(scope="session")
+def synthetic_example(repo_root):
+    """The synthetic example's module (examples/synthetic/run.py), imported from its path."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("synthetic_example", repo_root / "examples" / "synthetic" / "run.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
