@@ -16,15 +16,20 @@ from gymnasium import spaces
 from steermap_export.sim.env import STATE_DIM, TabletopEnv, init_state
 
 DEMO_STATE_DIM = STATE_DIM + 6
-TASKS = ("lift", "place")          # the demo's tasks (both lift the cube; place also carries it)
-N_TRAIN_INIT = 40                  # init states 0..39 are for demonstrations, 40..49 are held out
+TASKS = ("lift", "place")  # the demo's tasks (both lift the cube; place also carries it)
+N_TRAIN_INIT = 40  # init states 0..39 are for demonstrations, 40..49 are held out
 HELD_OUT = tuple(range(40, 50))
 
 
 def privileged_state(env: TabletopEnv) -> np.ndarray:
-    return np.concatenate([
-        env._agent_pos(), env.cube_pos, env.pad_pos[:2], [1.0 if env._grasped else 0.0],
-    ]).astype(np.float32)
+    return np.concatenate(
+        [
+            env._agent_pos(),
+            env.cube_pos,
+            env.pad_pos[:2],
+            [1.0 if env._grasped else 0.0],
+        ]
+    ).astype(np.float32)
 
 
 class DemoEnv(gym.Wrapper):
@@ -33,10 +38,12 @@ class DemoEnv(gym.Wrapper):
     def __init__(self, task: str, image_size: int = 64):
         env = TabletopEnv(task, image_size=image_size)
         super().__init__(env)
-        self.observation_space = spaces.Dict({
-            "agent_pos": spaces.Box(-np.inf, np.inf, shape=(DEMO_STATE_DIM,), dtype=np.float32),
-            "pixels": env.observation_space["pixels"],
-        })
+        self.observation_space = spaces.Dict(
+            {
+                "agent_pos": spaces.Box(-np.inf, np.inf, shape=(DEMO_STATE_DIM,), dtype=np.float32),
+                "pixels": env.observation_space["pixels"],
+            }
+        )
         self.task_description = env.task_description
         self._max_episode_steps = env._max_episode_steps
         self.metadata = env.metadata

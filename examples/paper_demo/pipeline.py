@@ -41,8 +41,8 @@ from .stages import (
     log,
     native_agreement,
     record_baseline,
-    steermap_cli,
     steered_condition,
+    steermap_cli,
     validate_native,
     validate_wasm,
 )
@@ -71,10 +71,17 @@ def condition_row(base: Baseline, feature: str, direction: str, method: str, alp
     delta = float(v.mean() - bm)
     sign = -1 if direction == "decrease" else 1
     return {
-        "feature": feature, "method": method, "direction": direction, "alpha": alpha,
-        "success_rate": float(np.mean([e.success for e in eps])), "sr_base": base.success_rate,
-        "base_mean": bm, "mean": float(v.mean()), "delta": delta,
-        "delta_pct": 100 * delta / bm if bm else float("nan"), "p_value": p,
+        "feature": feature,
+        "method": method,
+        "direction": direction,
+        "alpha": alpha,
+        "success_rate": float(np.mean([e.success for e in eps])),
+        "sr_base": base.success_rate,
+        "base_mean": bm,
+        "mean": float(v.mean()),
+        "delta": delta,
+        "delta_pct": 100 * delta / bm if bm else float("nan"),
+        "p_value": p,
         "gate_fire_rate": float(np.mean(rates)) if rates else None,
         "frames_base": float(np.mean([len(e.frames) for e in base.episodes])),
         "frames": float(np.mean([len(e.frames) for e in eps])),
@@ -91,8 +98,12 @@ def _fresh_out(out: Path) -> None:
 
 
 def _header(quick: bool, checkpoint: Path) -> dict:
-    res: dict = {"started": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "quick": quick,
-                 "machine": f"{os.cpu_count()} CPU cores, torch threads 1", "checkpoint": str(checkpoint.name)}
+    res: dict = {
+        "started": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "quick": quick,
+        "machine": f"{os.cpu_count()} CPU cores, torch threads 1",
+        "checkpoint": str(checkpoint.name),
+    }
     tj = checkpoint / "training.json"
     if tj.exists():
         res["trained_success"] = json.loads(tj.read_text()).get("held_out_success")
@@ -116,8 +127,10 @@ def _validate(cli: Path, paths: list, res: dict) -> None:
     log("4/8 validating with the Rust CLI (--deep) and the wasm build (Node)")
     res["validate_native"] = validate_native(cli, paths)
     res["validate_wasm"] = validate_wasm(paths)
-    log(f"   native {sum(v['ok'] for v in res['validate_native'].values())}/{len(paths)}, "
-        f"wasm {sum(v['ok'] for v in res['validate_wasm'].values())}/{len(paths)}")
+    log(
+        f"   native {sum(v['ok'] for v in res['validate_native'].values())}/{len(paths)}, "
+        f"wasm {sum(v['ok'] for v in res['validate_wasm'].values())}/{len(paths)}"
+    )
 
 
 def _steer_at_half(policy, pre, post, arts: dict, n_eval: int, res: dict):
@@ -139,8 +152,10 @@ def _steer_at_half(policy, pre, post, arts: dict, n_eval: int, res: dict):
         logs[(feature, method, direction, 0.5)] = (path, calls)
         r = condition_row(base, feature, direction, method, 0.5, eps, layer)
         rows.append(r)
-        log(f"   {feature} {name}: SR {100 * r['success_rate']:.0f} %, change {r['delta_pct']:+.1f} %, "
-            f"p {fmt_p(r['p_value'])}")
+        log(
+            f"   {feature} {name}: SR {100 * r['success_rate']:.0f} %, change {r['delta_pct']:+.1f} %, "
+            f"p {fmt_p(r['p_value'])}"
+        )
     res["rows"] = rows
     return runs, base, conditions, logs
 
@@ -157,11 +172,15 @@ def _sweep(policy, pre, post, arts: dict, runs, base: Baseline, sweep_alphas, lo
                 if a == 0.0:
                     r = condition_row(base, feature, direction, "dimas", 0.0, base.episodes, layer=-1)
                 elif a == 0.5:
-                    r = next(x for x in res["rows"]
-                             if (x["feature"], x["method"], x["direction"]) == (feature, "dimas", direction))
+                    r = next(
+                        x
+                        for x in res["rows"]
+                        if (x["feature"], x["method"], x["direction"]) == (feature, "dimas", direction)
+                    )
                 else:
-                    eps, calls, layer = steered_condition(policy, pre, post, runs, path, a,
-                                                          f"{feature} dimas {direction} a={a:g}")
+                    eps, calls, layer = steered_condition(
+                        policy, pre, post, runs, path, a, f"{feature} dimas {direction} a={a:g}"
+                    )
                     logs[(feature, "dimas", direction, a)] = (path, calls)
                     r = condition_row(base, feature, direction, "dimas", a, eps, layer)
                 pts.append({k: r[k] for k in ("alpha", "success_rate", "mean", "delta_pct", "p_value", "frames")})
@@ -177,13 +196,21 @@ def _agreement(cli: Path, logs: dict, out: Path, res: dict) -> None:
         agreement[f"{path.name}@{a:g}"] = native_agreement(cli, path, calls, out / "agreement-tmp")
     shutil.rmtree(out / "agreement-tmp", ignore_errors=True)
     res["agreement"] = agreement
-    log(f"   {sum(x['calls'] for x in agreement.values())} calls, max |diff| "
+    log(
+        f"   {sum(x['calls'] for x in agreement.values())} calls, max |diff| "
         f"{max(x['max_abs_diff'] for x in agreement.values()):.1e}, all agree: "
-        f"{all(x['agree'] for x in agreement.values())}")
+        f"{all(x['agree'] for x in agreement.values())}"
+    )
 
 
-def run(out: Path, quick: bool = False, n_fit: int | None = None, n_eval: int | None = None,
-        checkpoint: Path | None = None, sweep_alphas=SWEEP) -> dict:
+def run(
+    out: Path,
+    quick: bool = False,
+    n_fit: int | None = None,
+    n_eval: int | None = None,
+    checkpoint: Path | None = None,
+    sweep_alphas=SWEEP,
+) -> dict:
     """Every stage in order; returns (and writes to ``out/results.json``) the results."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
@@ -198,7 +225,9 @@ def run(out: Path, quick: bool = False, n_fit: int | None = None, n_eval: int | 
     _fresh_out(out)
     cli = steermap_cli()
     if cli is None:
-        raise SystemExit("steermap CLI not found: build it (scripts/setup.sh or cargo build --release) or set STEERMAP_CLI")
+        raise SystemExit(
+            "steermap CLI not found: build it (scripts/setup.sh or cargo build --release) or set STEERMAP_CLI"
+        )
     res = _header(quick, checkpoint)
 
     log("1/8 loading the shipped policy")
@@ -229,9 +258,17 @@ def main(argv=None) -> int:
     p.add_argument("--eval-episodes", type=int, default=None, help="held-out init states per task (<= 10)")
     p.add_argument("--checkpoint", default=None)
     a = p.parse_args(argv)
-    res = run(Path(a.out), quick=a.quick, n_fit=a.fit_episodes, n_eval=a.eval_episodes,
-              checkpoint=Path(a.checkpoint) if a.checkpoint else None,
-              sweep_alphas=(0.0, 0.5, 1.0) if a.quick else SWEEP)
-    ok = (all(v["ok"] for v in res["validate_native"].values()) and all(v["ok"] for v in res["validate_wasm"].values())
-          and all(x["agree"] for x in res["agreement"].values()))
+    res = run(
+        Path(a.out),
+        quick=a.quick,
+        n_fit=a.fit_episodes,
+        n_eval=a.eval_episodes,
+        checkpoint=Path(a.checkpoint) if a.checkpoint else None,
+        sweep_alphas=(0.0, 0.5, 1.0) if a.quick else SWEEP,
+    )
+    ok = (
+        all(v["ok"] for v in res["validate_native"].values())
+        and all(v["ok"] for v in res["validate_wasm"].values())
+        and all(x["agree"] for x in res["agreement"].values())
+    )
     return 0 if ok else 1

@@ -31,9 +31,12 @@ def load_policy(path: str | Path = CHECKPOINT):
     policy = SmolVLAPolicy.from_pretrained(path, config=cfg)
     policy.eval()
     pre, post = make_pre_post_processors(
-        cfg, pretrained_path=str(path),
-        preprocessor_overrides={"device_processor": {"device": "cpu"},
-                                "tokenizer_processor": {"tokenizer_name": cfg.vlm_model_name}},
+        cfg,
+        pretrained_path=str(path),
+        preprocessor_overrides={
+            "device_processor": {"device": "cpu"},
+            "tokenizer_processor": {"tokenizer_name": cfg.vlm_model_name},
+        },
     )
     return policy, pre, post
 

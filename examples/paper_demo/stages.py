@@ -13,8 +13,17 @@ from pathlib import Path
 
 import numpy as np
 
-from steermap_export.fit import DIRECTIONS, METHODS, FitConfig, SolverConfig, SplitConfig, StorageConfig, TailConfig
-from steermap_export.fit import fit_artifact, write_artifact
+from steermap_export.fit import (
+    DIRECTIONS,
+    METHODS,
+    FitConfig,
+    SolverConfig,
+    SplitConfig,
+    StorageConfig,
+    TailConfig,
+    fit_artifact,
+    write_artifact,
+)
 from steermap_export.native import find_cli, find_node
 
 from .envs import HELD_OUT, TASKS, DemoEnv, seed_of
@@ -24,9 +33,25 @@ LAYER = -2
 #: the git checkout this example lives in (its Rust build, wasm build and Node scripts)
 REPO = Path(__file__).resolve().parents[2]
 
-__all__ = ["DIRECTIONS", "FEATURES", "LAYER", "METHODS", "REPO", "LoggingBackend", "artifact_name", "fit_all",
-           "fit_config", "held_out_runs", "log", "native_agreement", "record_baseline", "steermap_cli",
-           "steered_condition", "validate_native", "validate_wasm"]
+__all__ = [
+    "DIRECTIONS",
+    "FEATURES",
+    "LAYER",
+    "METHODS",
+    "REPO",
+    "LoggingBackend",
+    "artifact_name",
+    "fit_all",
+    "fit_config",
+    "held_out_runs",
+    "log",
+    "native_agreement",
+    "record_baseline",
+    "steermap_cli",
+    "steered_condition",
+    "validate_native",
+    "validate_wasm",
+]
 
 
 def log(msg: str) -> None:
@@ -53,8 +78,15 @@ class LoggingBackend:
     def apply(self, step, block, n_tokens, alpha):
         x = np.array(block, dtype=np.float32, copy=True)
         out, steered = self.inner.apply(step, block, n_tokens, alpha)
-        self.calls.append((int(step), x, np.asarray(out, dtype=np.float32).reshape(x.shape).copy(),
-                           [int(p) for p in steered], float(alpha)))
+        self.calls.append(
+            (
+                int(step),
+                x,
+                np.asarray(out, dtype=np.float32).reshape(x.shape).copy(),
+                [int(p) for p in steered],
+                float(alpha),
+            )
+        )
         return out, steered
 
 
@@ -64,8 +96,16 @@ def record_baseline(policy, pre, post, root: Path, n_per_task: int):
     runs = [(DemoEnv(t), seed_of(t, i)) for t in TASKS for i in range(n_per_task)]
     if root.exists():
         shutil.rmtree(root)
-    _, eps = record(policy, runs, root, layers=[LAYER], preprocessor=pre, postprocessor=post,
-                    policy_id="steermap/paper-demo-tiny-smolvla", progress=True)
+    _, eps = record(
+        policy,
+        runs,
+        root,
+        layers=[LAYER],
+        preprocessor=pre,
+        postprocessor=post,
+        policy_id="steermap/paper-demo-tiny-smolvla",
+        progress=True,
+    )
     for env, _ in runs:
         env.close()
     return eps
@@ -76,8 +116,14 @@ def fit_config(feature: str, method: str, direction: str, seed: int = 0, success
     kw = {}
     if method == "dimas":
         kw = dict(solver=SolverConfig("emd"), storage=StorageConfig(plan=True), tails=TailConfig(max_samples=600))
-    return FitConfig(feature=feature, direction=direction, method=method, seed=seed,
-                     split=SplitConfig(success_only=success_only), **kw)
+    return FitConfig(
+        feature=feature,
+        direction=direction,
+        method=method,
+        seed=seed,
+        split=SplitConfig(success_only=success_only),
+        **kw,
+    )
 
 
 def fit_all(rollouts: Path, art_dir: Path, seed: int = 0, success_only: bool = True) -> dict:
@@ -155,8 +201,23 @@ def native_agreement(cli: Path, path: Path, calls, work: Path) -> dict:
         ref = np.stack([c[2] for c in sel])
         inp, outp = work / f"in-{m}.safetensors", work / f"out-{m}.safetensors"
         save_file({"hidden": x}, str(inp))
-        r = subprocess.run([str(cli), "apply", str(path), "--input", str(inp), "--output", str(outp),
-                            "--step", str(m), "--alpha", repr(alpha)], capture_output=True, text=True)
+        r = subprocess.run(
+            [
+                str(cli),
+                "apply",
+                str(path),
+                "--input",
+                str(inp),
+                "--output",
+                str(outp),
+                "--step",
+                str(m),
+                "--alpha",
+                repr(alpha),
+            ],
+            capture_output=True,
+            text=True,
+        )
         if r.returncode != 0:
             raise RuntimeError(f"steermap apply failed: {r.stderr.strip()}")
         got = load_file(str(outp))
@@ -173,6 +234,12 @@ def native_agreement(cli: Path, path: Path, calls, work: Path) -> dict:
         outp.unlink()
     n_steered = sum(1 for c in calls if c[3])
     # the runtimes may round the blend (1 - a) h + a y differently by an f32 ulp; allow a few
-    return {"calls": n_calls, "calls_with_steering": n_steered, "max_abs_diff": max_diff,
-            "max_rel_diff": max_rel, "steered_set_mismatches": mismatched_sets, "alpha": alpha,
-            "agree": mismatched_sets == 0 and max_rel <= 1e-6}
+    return {
+        "calls": n_calls,
+        "calls_with_steering": n_steered,
+        "max_abs_diff": max_diff,
+        "max_rel_diff": max_rel,
+        "steered_set_mismatches": mismatched_sets,
+        "alpha": alpha,
+        "agree": mismatched_sets == 0 and max_rel <= 1e-6,
+    }

@@ -25,21 +25,40 @@ HERE = Path(__file__).resolve().parent
 CHECKPOINT = HERE / "checkpoint"
 
 
-def train_args(dataset_root: Path, vlm_dir: Path, out: Path, steps: int, batch_size: int, seed: int,
-               lr: float) -> list[str]:
+def train_args(
+    dataset_root: Path, vlm_dir: Path, out: Path, steps: int, batch_size: int, seed: int, lr: float
+) -> list[str]:
     return [
-        "--dataset.repo_id=local/paper_demo_demos", f"--dataset.root={dataset_root}",
-        "--policy.type=smolvla", "--policy.device=cpu", "--policy.push_to_hub=false",
-        f"--policy.vlm_model_name={vlm_dir}", "--policy.load_vlm_weights=false",
-        "--policy.chunk_size=10", "--policy.n_action_steps=5", "--policy.num_steps=10",
-        "--policy.resize_imgs_with_padding=[64,64]", "--policy.num_vlm_layers=4",
-        "--policy.max_state_dim=16", "--policy.max_action_dim=8", "--policy.tokenizer_max_length=24",
-        "--policy.train_expert_only=false", "--policy.freeze_vision_encoder=true",
-        f"--policy.optimizer_lr={lr}", "--policy.scheduler_warmup_steps=100",
-        f"--policy.scheduler_decay_steps={steps}", f"--policy.scheduler_decay_lr={lr / 20}",
-        f"--steps={steps}", f"--batch_size={batch_size}", f"--seed={seed}", "--num_workers=0",
-        "--wandb.enable=false", f"--save_freq={steps}", "--log_freq=100",
-        f"--output_dir={out}", "--job_name=paper_demo",
+        "--dataset.repo_id=local/paper_demo_demos",
+        f"--dataset.root={dataset_root}",
+        "--policy.type=smolvla",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        f"--policy.vlm_model_name={vlm_dir}",
+        "--policy.load_vlm_weights=false",
+        "--policy.chunk_size=10",
+        "--policy.n_action_steps=5",
+        "--policy.num_steps=10",
+        "--policy.resize_imgs_with_padding=[64,64]",
+        "--policy.num_vlm_layers=4",
+        "--policy.max_state_dim=16",
+        "--policy.max_action_dim=8",
+        "--policy.tokenizer_max_length=24",
+        "--policy.train_expert_only=false",
+        "--policy.freeze_vision_encoder=true",
+        f"--policy.optimizer_lr={lr}",
+        "--policy.scheduler_warmup_steps=100",
+        f"--policy.scheduler_decay_steps={steps}",
+        f"--policy.scheduler_decay_lr={lr / 20}",
+        f"--steps={steps}",
+        f"--batch_size={batch_size}",
+        f"--seed={seed}",
+        "--num_workers=0",
+        "--wandb.enable=false",
+        f"--save_freq={steps}",
+        "--log_freq=100",
+        f"--output_dir={out}",
+        "--job_name=paper_demo",
     ]
 
 
@@ -81,6 +100,7 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(1)
     from steermap_export.lerobot.tiny import write_tiny_vlm_dir
+
     from .training_data import collect
 
     work = Path(a.work).resolve()
@@ -93,16 +113,28 @@ def main(argv=None) -> int:
         if demos.exists():
             shutil.rmtree(demos)
         ds, ok = collect(demos, repeats=a.repeats, seed=a.seed)
-        print(f"[train] demos: {ds.num_episodes} episodes, {ds.num_frames} frames, scripted success {ok:.0%}"
-              f" ({time.time() - t0:.0f} s)", flush=True)
-        demo_info = {"episodes": ds.num_episodes, "frames": ds.num_frames, "scripted_success": ok,
-                     "repeats": a.repeats, "seconds": round(time.time() - t0)}
+        print(
+            f"[train] demos: {ds.num_episodes} episodes, {ds.num_frames} frames, scripted success {ok:.0%}"
+            f" ({time.time() - t0:.0f} s)",
+            flush=True,
+        )
+        demo_info = {
+            "episodes": ds.num_episodes,
+            "frames": ds.num_frames,
+            "scripted_success": ok,
+            "repeats": a.repeats,
+            "seconds": round(time.time() - t0),
+        }
     out = work / "run"
     if out.exists():
         shutil.rmtree(out)
     t1 = time.time()
-    cmd = [sys.executable, "-m", "lerobot.scripts.lerobot_train",
-           *train_args(demos, vlm, out, a.steps, a.batch_size, a.seed, a.lr)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "lerobot.scripts.lerobot_train",
+        *train_args(demos, vlm, out, a.steps, a.batch_size, a.seed, a.lr),
+    ]
     print("[train] " + " ".join(cmd), flush=True)
     env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1")
     subprocess.run(cmd, check=True, env=env)
@@ -113,9 +145,16 @@ def main(argv=None) -> int:
     from .policy import success_rate
 
     sr = success_rate(dest, n_per_task=a.eval_episodes)
-    info = {"steps": a.steps, "batch_size": a.batch_size, "lr": a.lr, "seed": a.seed, "train_seconds": round(train_s),
-            "demos": demo_info, "eval_init_states": "40..49 per task (held out from the demos' 0..39)",
-            "held_out_success": sr}
+    info = {
+        "steps": a.steps,
+        "batch_size": a.batch_size,
+        "lr": a.lr,
+        "seed": a.seed,
+        "train_seconds": round(train_s),
+        "demos": demo_info,
+        "eval_init_states": "40..49 per task (held out from the demos' 0..39)",
+        "held_out_success": sr,
+    }
     (dest / "training.json").write_text(json.dumps(info, indent=2))
     print(f"[train] held-out success: {json.dumps(sr)}", flush=True)
     return 0

@@ -6,16 +6,24 @@ The sim's scripted expert (``TabletopEnv.expert_action``) with a per-episode spe
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from steermap_export.sim.demonstrations import features, record_episode
+
 from .envs import DEMO_STATE_DIM, N_TRAIN_INIT, TASKS, DemoEnv, seed_of
 
 
-def collect(root, tasks=TASKS, episodes: int = N_TRAIN_INIT, speed=(0.3, 1.0), height=(0.06, 0.18),
-            seed: int = 0, repeats: int = 1, repo_id: str = "local/paper_demo_demos", progress: bool = True):
+def collect(
+    root,
+    tasks=TASKS,
+    episodes: int = N_TRAIN_INIT,
+    speed=(0.3, 1.0),
+    height=(0.06, 0.18),
+    seed: int = 0,
+    repeats: int = 1,
+    repo_id: str = "local/paper_demo_demos",
+    progress: bool = True,
+):
     """``repeats`` x ``episodes`` demos per task on init states 0..episodes-1 (training split)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm.auto import tqdm

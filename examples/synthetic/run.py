@@ -52,8 +52,7 @@ from steermap_export.reference import Steerer
 CREATED_AT = "2026-01-01T00:00:00Z"  # fixed, so the demo's artifacts are byte-reproducible
 #: (method, solver) fitted to each direction (DIRECTIONS, from steermap_export.fit)
 METHODS = [("dimas", "emd"), ("mean-difference", None), ("regression", None)]
-TARGET = TargetBinding(policy_id="synthetic/two-clusters", policy_type="synthetic", hook="synthetic.layer",
-                       tokens=[0])
+TARGET = TargetBinding(policy_id="synthetic/two-clusters", policy_type="synthetic", hook="synthetic.layer", tokens=[0])
 #: the git checkout this example lives in (its Rust build)
 REPO = Path(__file__).resolve().parents[2]
 
@@ -68,7 +67,9 @@ def _run(cmd: list[str], **kw) -> subprocess.CompletedProcess:
 def _find_steermap(explicit: str | None) -> str:
     """--steermap, $STEERMAP_CLI, this checkout's build (release, then debug), then PATH."""
     try:
-        found = find_cli(explicit, prefer=[REPO / "target" / "release" / "steermap", REPO / "target" / "debug" / "steermap"])
+        found = find_cli(
+            explicit, prefer=[REPO / "target" / "release" / "steermap", REPO / "target" / "debug" / "steermap"]
+        )
     except FileNotFoundError as e:
         raise SystemExit(f"--steermap: {e}") from None
     if found is None:
@@ -95,8 +96,21 @@ def _apply_with_cli(steermap: str, artifact: Path, step: int, hidden: np.ndarray
     # [calls, n_tokens = 1, d]: every leading index is one independent apply call.
     block = np.ascontiguousarray(hidden[:, None, :], dtype=np.float32)
     save_file({"hidden": block}, str(src))
-    _run([steermap, "apply", str(artifact), "--input", str(src), "--output", str(dst),
-          "--step", str(step), "--alpha", repr(float(alpha))])
+    _run(
+        [
+            steermap,
+            "apply",
+            str(artifact),
+            "--input",
+            str(src),
+            "--output",
+            str(dst),
+            "--step",
+            str(step),
+            "--alpha",
+            repr(float(alpha)),
+        ]
+    )
     out = load_file(str(dst))
     return out["hidden"][:, 0, :], out["steered"].astype(bool).reshape(-1)
 
@@ -104,7 +118,9 @@ def _apply_with_cli(steermap: str, artifact: Path, step: int, hidden: np.ndarray
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="examples/synthetic/run.py", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="out/demo", help="output directory (default: out/demo)")
-    ap.add_argument("--steermap", default=None, help="path of the Rust CLI (default: $STEERMAP_CLI, target/release/steermap, PATH)")
+    ap.add_argument(
+        "--steermap", default=None, help="path of the Rust CLI (default: $STEERMAP_CLI, target/release/steermap, PATH)"
+    )
     ap.add_argument("--alpha", type=float, default=None, help="override every artifact's default alpha")
     ap.add_argument("--d", type=int, default=64, help="hidden size of the synthetic activations")
     ap.add_argument("--steps", type=int, default=4, help="flow-matching steps M")
@@ -122,22 +138,29 @@ def main(argv: list[str] | None = None) -> int:
     tails = compute_tails(phi[train], tau=0.25)
     low_test = test & (phi < tails.q_low)
     high_test = test & (phi > tails.q_high)
-    print(f"      rows: {data.num_rows}, train {int(train.sum())}, held out {int(test.sum())} "
-          f"(low tail {int(low_test.sum())}, high tail {int(high_test.sum())}); "
-          f"q_low={tails.q_low:.3f} q_high={tails.q_high:.3f}", flush=True)
+    print(
+        f"      rows: {data.num_rows}, train {int(train.sum())}, held out {int(test.sum())} "
+        f"(low tail {int(low_test.sum())}, high tail {int(high_test.sum())}); "
+        f"q_low={tails.q_low:.3f} q_high={tails.q_high:.3f}",
+        flush=True,
+    )
 
     rows = []
     with tempfile.TemporaryDirectory() as tmpd:
         tmp = Path(tmpd)
-        for i, ((method, solver), direction) in enumerate(
-            [(m, dr) for m in METHODS for dr in DIRECTIONS]
-        ):
+        for i, ((method, solver), direction) in enumerate([(m, dr) for m in METHODS for dr in DIRECTIONS]):
             name = f"{method}-{direction}"
             path = out / f"speed-{name}.steer.safetensors"
             print(f"[2/5] fit {name} ({i + 1}/6)", flush=True)
-            cfg = FitConfig(feature="speed", direction=direction, method=method, target=TARGET,
-                            solver=SolverConfig(solver or "emd"), split=SplitConfig(split),
-                            storage=StorageConfig(plan=(method == "dimas"), created_at=CREATED_AT))
+            cfg = FitConfig(
+                feature="speed",
+                direction=direction,
+                method=method,
+                target=TARGET,
+                solver=SolverConfig(solver or "emd"),
+                split=SplitConfig(split),
+                storage=StorageConfig(plan=(method == "dimas"), created_at=CREATED_AT),
+            )
             art = fit_artifact(data, cfg)
             write_artifact(path, art)
             _run([steermap, "validate", "--deep", str(path)])
@@ -163,8 +186,10 @@ def main(argv: list[str] | None = None) -> int:
                     ref_out[r] = o[0]
                     ref_mask[r] = bool(steered)
                 if not np.array_equal(rust_mask, ref_mask):
-                    raise SystemExit(f"{name} step {m}: Rust and reference gates disagree on "
-                                     f"{int((rust_mask != ref_mask).sum())} rows")
+                    raise SystemExit(
+                        f"{name} step {m}: Rust and reference gates disagree on "
+                        f"{int((rust_mask != ref_mask).sum())} rows"
+                    )
                 max_diff = max(max_diff, float(np.max(np.abs(rust_out - ref_out))))
                 sel_src = src_rows[test]
                 fired_src += int(ref_mask[sel_src].sum())
@@ -174,14 +199,24 @@ def main(argv: list[str] | None = None) -> int:
             n_src = int(src_rows.sum()) * data.num_steps
             n_tgt = int(tgt_rows.sum()) * data.num_steps
             b, a = np.concatenate(before), np.concatenate(after)
-            rows.append({
-                "artifact": path.name, "method": method, "direction": direction, "alpha": alpha,
-                "gate_fired_source": fired_src / max(n_src, 1), "gate_fired_target": fired_tgt / max(n_tgt, 1),
-                "probe_speed_before": float(b.mean()), "probe_speed_after": float(a.mean()),
-                "rust_vs_reference_max_abs_diff": max_diff,
-            })
-            print(f"[4/5] {name}: Rust CLI == reference (max |diff| {max_diff:.2e}); "
-                  f"probe speed {b.mean():.3f} -> {a.mean():.3f}", flush=True)
+            rows.append(
+                {
+                    "artifact": path.name,
+                    "method": method,
+                    "direction": direction,
+                    "alpha": alpha,
+                    "gate_fired_source": fired_src / max(n_src, 1),
+                    "gate_fired_target": fired_tgt / max(n_tgt, 1),
+                    "probe_speed_before": float(b.mean()),
+                    "probe_speed_after": float(a.mean()),
+                    "rust_vs_reference_max_abs_diff": max_diff,
+                }
+            )
+            print(
+                f"[4/5] {name}: Rust CLI == reference (max |diff| {max_diff:.2e}); "
+                f"probe speed {b.mean():.3f} -> {a.mean():.3f}",
+                flush=True,
+            )
 
     md = [
         "# steermap demo (synthetic activations)",
@@ -195,10 +230,12 @@ def main(argv: list[str] | None = None) -> int:
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        md.append(f"| {r['artifact']} | {r['method']} | {r['direction']} | {r['alpha']:.2f} | "
-                  f"{100 * r['gate_fired_source']:.1f} % | {100 * r['gate_fired_target']:.1f} % | "
-                  f"{r['probe_speed_before']:.3f} | {r['probe_speed_after']:.3f} | "
-                  f"{r['rust_vs_reference_max_abs_diff']:.1e} |")
+        md.append(
+            f"| {r['artifact']} | {r['method']} | {r['direction']} | {r['alpha']:.2f} | "
+            f"{100 * r['gate_fired_source']:.1f} % | {100 * r['gate_fired_target']:.1f} % | "
+            f"{r['probe_speed_before']:.3f} | {r['probe_speed_after']:.3f} | "
+            f"{r['rust_vs_reference_max_abs_diff']:.1e} |"
+        )
     (out / "summary.md").write_text("\n".join(md) + "\n")
     (out / "summary.json").write_text(json.dumps(rows, indent=2) + "\n")
     print("[5/5] " + str(out / "summary.md") + "\n")

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -35,8 +34,9 @@ SOLVER_ORDER = ("emd", "sinkhorn", "pot-lowrank")
 def tails_data(n: int, d: int, seed: int):
     frames = 40
     episodes = int(np.ceil(4.4 * n / frames)) + 1
-    data = make_synthetic(d=d, num_steps=1, n_suites=1, tasks_per_suite=1, episodes_per_task=episodes,
-                          frames=frames, seed=seed)
+    data = make_synthetic(
+        d=d, num_steps=1, n_suites=1, tasks_per_suite=1, episodes_per_task=episodes, frames=frames, seed=seed
+    )
     phi = speed(data.action)
     t = compute_tails(phi, 0.25)
     if len(t.high) < n or len(t.low) < n:
@@ -62,8 +62,11 @@ def run(n: int, d: int, solvers, out: Path, seed: int, params: dict):
         info = {k: v for k, v in res.info.items() if k != "params"}
         rec = {"n": n, "d": d, "solver": name, "seconds": dt, "params": res.info["params"], "info": info}
         res_file.write_text(json.dumps(rec, default=float, indent=1) + "\n")
-        print(f"[done] n={n} solver={name} {dt:.1f}s converged={info.get('converged')} "
-              f"marginal_error={info.get('marginal_error'):.2e}", flush=True)
+        print(
+            f"[done] n={n} solver={name} {dt:.1f}s converged={info.get('converged')} "
+            f"marginal_error={info.get('marginal_error'):.2e}",
+            flush=True,
+        )
 
 
 def rel_diff(a, b):
@@ -110,7 +113,7 @@ def main(argv=None):
     ap.add_argument("--solvers", default=",".join(SOLVER_ORDER))
     ap.add_argument("--out", type=Path, default=Path("bench-out"))
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--params", default="{}", help='JSON {solver: {param: value}} overrides')
+    ap.add_argument("--params", default="{}", help="JSON {solver: {param: value}} overrides")
     ap.add_argument("--table", action="store_true", help="print the markdown table of the results in --out")
     a = ap.parse_args(argv)
     if a.n:

@@ -54,8 +54,7 @@ def _train_tasks(s: str):
 
 
 #: special parsers by dotted name; otherwise the annotation decides (str / int / float / bool)
-_PARSERS = {"target.tokens": parse_ints, "split.train_episodes": _count_or_fraction,
-            "split.train_tasks": _train_tasks}
+_PARSERS = {"target.tokens": parse_ints, "split.train_episodes": _count_or_fraction, "split.train_tasks": _train_tasks}
 _DEFERRED = {"solver.params": _json_object}  # parsed after argparse: their errors are ExportErrors
 
 
@@ -100,19 +99,42 @@ def _alias(p, flag: str, dest: str, **kw) -> None:
     p.add_argument(flag, dest=dest, default=argparse.SUPPRESS, help=argparse.SUPPRESS, **kw)
 
 
-_TARGET_ALIASES = {"--policy-id": "target.policy_id", "--policy-type": "target.policy_type",
-                   "--hook": "target.hook", "--layer": "target.layer", "--tokens": "target.tokens",
-                   "--aggregation": "target.aggregation", "--activation-dtype": "target.activation_dtype",
-                   "--storage-dtype": "storage.dtype", "--created-at": "storage.created_at"}
-_FIT_ALIASES = {"--solver": "solver.name", "--solver-params": "solver.params", "--tau": "tails.tau",
-                "--low-rule": "tails.low_rule", "--max-tail-samples": "tails.max_samples",
-                "--min-tail-samples": "tails.min_samples", "--split": "split.setting", "--task": "split.task",
-                "--suite": "split.suite", "--train-suite": "split.train_suite", "--test-suite": "split.test_suite",
-                "--train-episodes": "split.train_episodes", "--train-tasks": "split.train_tasks",
-                "--gate-c": "gate.C", "--gate-threshold": "gate.threshold", "--ridge-alpha": "ridge.alpha"}
+_TARGET_ALIASES = {
+    "--policy-id": "target.policy_id",
+    "--policy-type": "target.policy_type",
+    "--hook": "target.hook",
+    "--layer": "target.layer",
+    "--tokens": "target.tokens",
+    "--aggregation": "target.aggregation",
+    "--activation-dtype": "target.activation_dtype",
+    "--storage-dtype": "storage.dtype",
+    "--created-at": "storage.created_at",
+}
+_FIT_ALIASES = {
+    "--solver": "solver.name",
+    "--solver-params": "solver.params",
+    "--tau": "tails.tau",
+    "--low-rule": "tails.low_rule",
+    "--max-tail-samples": "tails.max_samples",
+    "--min-tail-samples": "tails.min_samples",
+    "--split": "split.setting",
+    "--task": "split.task",
+    "--suite": "split.suite",
+    "--train-suite": "split.train_suite",
+    "--test-suite": "split.test_suite",
+    "--train-episodes": "split.train_episodes",
+    "--train-tasks": "split.train_tasks",
+    "--gate-c": "gate.C",
+    "--gate-threshold": "gate.threshold",
+    "--ridge-alpha": "ridge.alpha",
+}
 #: flag -> (dest, value) for the 0.1 switches
-_FIT_SWITCHES = {"--store-plan": ("storage.plan", True), "--include-failed": ("split.success_only", False),
-                 "--no-gate-cv": ("gate.oof_accuracy", False), "--ridge-standardize": ("ridge.standardize", True)}
+_FIT_SWITCHES = {
+    "--store-plan": ("storage.plan", True),
+    "--include-failed": ("split.success_only", False),
+    "--no-gate-cv": ("gate.oof_accuracy", False),
+    "--ridge-standardize": ("ridge.standardize", True),
+}
 
 
 def _add_aliases(p, aliases: dict, switches: dict) -> None:
@@ -142,14 +164,17 @@ def _config_parts(ns: argparse.Namespace) -> dict:
 
 # ------------------------------------------------------------------ the parser
 def build_parser() -> argparse.ArgumentParser:
-    from .fit.config import FitConfig, StorageConfig, TargetBinding
     from .fit.config import SECTIONS as FIT_SECTIONS
+    from .fit.config import FitConfig, StorageConfig, TargetBinding
 
     ap = argparse.ArgumentParser(prog="steermap-export", description="Fit and export steermap steering artifacts.")
     sub = ap.add_subparsers(dest="command", required=True)
 
-    f = sub.add_parser("fit", help="fit DiMaS or a linear baseline from an input file",
-                       description="Fit one artifact. Options: steermap_export.fit.config (docs/exporter.md).")
+    f = sub.add_parser(
+        "fit",
+        help="fit DiMaS or a linear baseline from an input file",
+        description="Fit one artifact. Options: steermap_export.fit.config (docs/exporter.md).",
+    )
     f.add_argument("--input", required=True, help=".npz, directory of .npy, or .safetensors (docs/exporter.md)")
     f.add_argument("--output", required=True)
     f.add_argument("--progress", type=argtype(parse_bool), nargs="?", const=True, default=True, metavar="BOOL")
@@ -188,8 +213,10 @@ def _register_lerobot(sub) -> None:
         from .lerobot.cli import register
     except ImportError as e:  # torch/lerobot/mujoco not installed, or an unsupported LeRobot
         why = str(e)
-        for name, text in (("record", "record LeRobot rollouts with activations"),
-                           ("eval", "evaluate baseline vs steered rollouts")):
+        for name, text in (
+            ("record", "record LeRobot rollouts with activations"),
+            ("eval", "evaluate baseline vs steered rollouts"),
+        ):
             p = sub.add_parser(name, help=f"{text} (needs: pip install 'steermap-export[lerobot]')")
             p.set_defaults(func=lambda _a, why=why: _missing_lerobot(why))
         return
@@ -205,14 +232,18 @@ def _summary(art, path) -> str:
     man = art.manifest
     prov = man["provenance"]
     acc = [a for a in prov.get("gate_accuracy") or [] if a is not None]
-    s = (f"wrote {path}: {man['method']} {man['feature']['name']} {man['feature']['direction']}, "
-         f"{man['target']['num_steps']} steps, d={man['target']['hidden_size']}")
+    s = (
+        f"wrote {path}: {man['method']} {man['feature']['name']} {man['feature']['direction']}, "
+        f"{man['target']['num_steps']} steps, d={man['target']['hidden_size']}"
+    )
     if acc:
         s += f", gate accuracy ({prov.get('gate_accuracy_kind')}) mean {sum(acc) / len(acc):.3f}"
     sol = prov.get("solver") or {}
     if man["method"] == "dimas" and sol.get("converged") is not None:
-        s += (f", solver {sol.get('name')} converged={sol.get('converged')} "
-              f"marginal_error={sol.get('marginal_error'):.2e}")
+        s += (
+            f", solver {sol.get('name')} converged={sol.get('converged')} "
+            f"marginal_error={sol.get('marginal_error'):.2e}"
+        )
     return s
 
 
@@ -234,8 +265,14 @@ def _cmd_convert(a) -> int:
     target, storage = TargetBinding(**parts.get("target", {})), StorageConfig(**parts["storage"])
     if not target.policy_id or not target.policy_type:
         raise ExportError("invalid_argument", "convert-legacy needs --target.policy_id and --target.policy_type")
-    art = convert_legacy(a.legacy, a.direction, target=target, storage=storage, feature=parts.get("feature"),
-                         alpha=parts.get("alpha", 0.5))
+    art = convert_legacy(
+        a.legacy,
+        a.direction,
+        target=target,
+        storage=storage,
+        feature=parts.get("feature"),
+        alpha=parts.get("alpha", 0.5),
+    )
     back = write_artifact(a.output, art)
     print(_summary(back, a.output))
     return 0
@@ -244,8 +281,15 @@ def _cmd_convert(a) -> int:
 def _cmd_synth(a) -> int:
     from .data import make_synthetic, save_input
 
-    data = make_synthetic(d=a.d, num_steps=a.num_steps, n_suites=a.suites, tasks_per_suite=a.tasks_per_suite,
-                          episodes_per_task=a.episodes_per_task, frames=a.frames, seed=a.seed)
+    data = make_synthetic(
+        d=a.d,
+        num_steps=a.num_steps,
+        n_suites=a.suites,
+        tasks_per_suite=a.tasks_per_suite,
+        episodes_per_task=a.episodes_per_task,
+        frames=a.frames,
+        seed=a.seed,
+    )
     p = save_input(a.output, data)
     print(f"wrote {p}: {data.num_rows} rows, d={data.hidden_size}, {data.num_steps} steps")
     return 0

@@ -22,7 +22,7 @@ def spec_table() -> dict[str, tuple[str, str]]:
 
 
 def test_reference_codes_are_the_spec_table():
-    assert ErrorCode.ALL == set(spec_table())
+    assert set(spec_table()) == ErrorCode.ALL
 
 
 def test_exporter_codes_never_reuse_a_spec_code():

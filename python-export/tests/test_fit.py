@@ -8,9 +8,9 @@ import pytest
 from helpers.export import save_artifact, small_data, train_tails
 from steermap_export.fit import fit_artifact, write_artifact
 from steermap_export.fit.gate import fit_gate
-from steermap_export.reference import Steerer, read_file, validate_deep
 from steermap_export.fit.splits import make_split
 from steermap_export.fit.tails import compute_tails
+from steermap_export.reference import Steerer, read_file, validate_deep
 
 LOWRANK_FAST = {"numItermax": 30}  # fewer Dykstra iterations than the paper's 5000: same code path, faster
 
@@ -76,7 +76,9 @@ def test_fit_tails_use_training_rows_only(data):
     f = art.manifest["feature"]
     assert f["q_low"] == pytest.approx(np.quantile(phi, 0.25)) and f["q_high"] == pytest.approx(np.quantile(phi, 0.75))
     s = art.manifest["provenance"]["samples"]
-    assert s["train_tail_low"] == int(np.sum(phi < f["q_low"])) and s["train_tail_high"] == int(np.sum(phi > f["q_high"]))
+    assert s["train_tail_low"] == int(np.sum(phi < f["q_low"])) and s["train_tail_high"] == int(
+        np.sum(phi > f["q_high"])
+    )
     assert art.manifest["provenance"]["gate_accuracy_kind"] == "held-out split rows"
 
 
@@ -125,8 +127,15 @@ def _lowrank_reference(Xs, Xt, params):
 @pytest.mark.parametrize("direction", ["decrease", "increase"])
 def test_pot_lowrank_reproduces_pot_and_paper_orientation(data, direction):
     rows, phi, ql, qh, low, high = train_tails(data)
-    art = fit_artifact(data, solver="pot-lowrank", solver_params=LOWRANK_FAST, store_plan=True, steps="all",
-                       direction=direction, gate_oof_accuracy=False)
+    art = fit_artifact(
+        data,
+        solver="pot-lowrank",
+        solver_params=LOWRANK_FAST,
+        store_plan=True,
+        steps="all",
+        direction=direction,
+        gate_oof_accuracy=False,
+    )
     validate_deep(art)
     X = np.asarray(data.hidden[1], np.float64)[rows]
     Xs, Xt = X[high], X[low]  # the authors: Xs = high states, Xt = low states
@@ -147,8 +156,15 @@ def test_pot_lowrank_reproduces_pot_and_paper_orientation(data, direction):
 
 
 def test_sinkhorn_dense_plan_and_apply(data):
-    art = fit_artifact(data, solver="sinkhorn", store_plan=True, direction="increase", steps="1",
-                       gate_oof_accuracy=False, storage_dtype="f16")
+    art = fit_artifact(
+        data,
+        solver="sinkhorn",
+        store_plan=True,
+        direction="increase",
+        steps="1",
+        gate_oof_accuracy=False,
+        storage_dtype="f16",
+    )
     validate_deep(art)
     assert art.manifest["map"]["plan"] == "dense" and art.manifest["requires"] == ["half-precision"]
     assert art.manifest["provenance"]["disabled_steps"] == [0]
@@ -186,7 +202,9 @@ def test_mean_difference_matches_formula(data):
         assert art.manifest["alpha"] == 1.0
         for m in range(2):
             X = np.asarray(data.hidden[m], np.float64)[rows]
-            np.testing.assert_allclose(art.f64(f"steps.{m}.shift"), X[tgt].mean(0) - X[src].mean(0), rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(
+                art.f64(f"steps.{m}.shift"), X[tgt].mean(0) - X[src].mean(0), rtol=1e-5, atol=1e-6
+            )
         save_artifact(f"fit-mean-difference-{direction}", art)
 
 
@@ -198,9 +216,14 @@ def test_regression_matches_formula(data, standardize):
 
     rows, phi, ql, qh, low, high = train_tails(data)
     X = np.asarray(data.hidden[0], np.float64)[rows]
-    art = fit_artifact(data, method="regression", direction="decrease", ridge_standardize=standardize,
-                       gate_oof_accuracy=False)
-    w, b, s_star = art.f64("steps.0.regression.weight"), art.f64("steps.0.regression.bias")[0], art.f64("steps.0.regression.target")[0]
+    art = fit_artifact(
+        data, method="regression", direction="decrease", ridge_standardize=standardize, gate_oof_accuracy=False
+    )
+    w, b, s_star = (
+        art.f64("steps.0.regression.weight"),
+        art.f64("steps.0.regression.bias")[0],
+        art.f64("steps.0.regression.target")[0],
+    )
     ref = make_pipeline(StandardScaler(), Ridge(alpha=1.0)) if standardize else Ridge(alpha=1.0)
     ref.fit(X, phi)
     np.testing.assert_allclose(X @ w + b, ref.predict(X), rtol=1e-4, atol=1e-5)  # scaler folded into (w, b)
@@ -236,7 +259,13 @@ def test_custom_feature_callable(data):
     def gripper_weighted(action):
         return np.abs(action[:, 0]) + np.abs(action[:, 1])
 
-    art = fit_artifact(data, feature=gripper_weighted, feature_definition="|dx|+|dy|", method="mean-difference",
-                       gate_oof_accuracy=False, min_tail_samples=5)
+    art = fit_artifact(
+        data,
+        feature=gripper_weighted,
+        feature_definition="|dx|+|dy|",
+        method="mean-difference",
+        gate_oof_accuracy=False,
+        min_tail_samples=5,
+    )
     assert art.manifest["feature"]["name"] == "gripper-weighted"
     assert art.manifest["feature"]["definition"] == "|dx|+|dy|"

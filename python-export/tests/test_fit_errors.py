@@ -119,12 +119,17 @@ def test_input_formats_roundtrip(tmp_path):
         back = load_input(save_input(target, d))
         assert back.num_steps == 2 and back.meta == d.meta
         np.testing.assert_array_equal(np.asarray(back.hidden[1]), d.hidden[1])
-    from safetensors.numpy import save_file
     import json
 
+    from safetensors.numpy import save_file
+
     arrs = {f"steps.{m}.hidden": h for m, h in enumerate(d.hidden)}
-    arrs |= {"action": d.action, "episode_index": d.episode_index, "task_index": d.task_index,
-             "success": d.success.astype(np.uint8)}
+    arrs |= {
+        "action": d.action,
+        "episode_index": d.episode_index,
+        "task_index": d.task_index,
+        "success": d.success.astype(np.uint8),
+    }
     save_file(arrs, str(tmp_path / "x.safetensors"), metadata={"steermap_input": json.dumps(d.meta)})
     back = load_input(tmp_path / "x.safetensors")
     assert back.meta["policy_id"] == d.meta["policy_id"] and back.success.dtype == bool

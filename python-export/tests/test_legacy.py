@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from helpers.export import save_artifact, small_data
-from steermap_export.errors import ExportError
 from steermap_export.data.features import speed
+from steermap_export.errors import ExportError
 from steermap_export.fit.legacy import RestrictedUnpickler, convert_legacy, load_legacy, restricted_loads
 from steermap_export.reference import Steerer, validate_deep
 
@@ -38,9 +38,19 @@ def build_legacy_dict(data, numItermax=100, classifiers_as_bytes=False):
         cps.append(coupling.astype(np.float32))
         xss.append(Xs)
         xts.append(Xt)
-    return {"mode": "classifier", "kernel": "linear", "layer_num": 14, "low_thresh": lo, "high_thresh": hi,
-            "low_quantile": 0.25, "high_quantile": 0.75, "classifiers": clfs, "ot_couplings": cps,
-            "ot_Xs": xss, "ot_Xt": xts}
+    return {
+        "mode": "classifier",
+        "kernel": "linear",
+        "layer_num": 14,
+        "low_thresh": lo,
+        "high_thresh": hi,
+        "low_quantile": 0.25,
+        "high_quantile": 0.75,
+        "classifiers": clfs,
+        "ot_couplings": cps,
+        "ot_Xs": xss,
+        "ot_Xt": xts,
+    }
 
 
 def paper_apply(obj, m, h, direction, alpha):
@@ -78,8 +88,14 @@ def legacy(tmp_path_factory):
 @pytest.mark.parametrize("direction", ["decrease", "increase"])
 def test_converted_artifact_applies_like_the_paper(legacy, direction):
     data, obj, path = legacy
-    art = convert_legacy(path, direction, policy_id="lerobot/smolvla_libero", policy_type="smolvla",
-                         store_plan=True, created_at="2025-01-01T00:00:00Z")
+    art = convert_legacy(
+        path,
+        direction,
+        policy_id="lerobot/smolvla_libero",
+        policy_type="smolvla",
+        store_plan=True,
+        created_at="2025-01-01T00:00:00Z",
+    )
     validate_deep(art)
     man = art.manifest
     assert man["target"]["hook"] == "model.vlm_with_expert.lm_expert.layers.14" and man["target"]["layer"] == 14
@@ -166,8 +182,14 @@ def test_torch_file_with_weights_only(tmp_path, legacy):
     loaded, fmt = load_legacy(p)
     assert fmt == "torch"
     a_t = convert_legacy(p, "decrease", policy_id="a", policy_type="smolvla")
-    a_p = convert_legacy(obj, "decrease", policy_id="a", policy_type="smolvla", feature="speed",
-                         feature_definition="sqrt(dx^2+dy^2+dz^2)")
+    a_p = convert_legacy(
+        obj,
+        "decrease",
+        policy_id="a",
+        policy_type="smolvla",
+        feature="speed",
+        feature_definition="sqrt(dx^2+dy^2+dz^2)",
+    )
     for k in a_p.tensors:
         np.testing.assert_array_equal(np.asarray(a_t.tensors[k]), np.asarray(a_p.tensors[k]))
     # a torch file holding a disallowed global is refused by weights_only

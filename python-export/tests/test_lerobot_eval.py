@@ -42,14 +42,24 @@ def test_feature_definitions():
 
 def test_steered_eval_end_to_end(smolvla, tmp_path):
     policy, pre, post = smolvla
-    art = write_always_on_artifact(tmp_path / "md.steer.safetensors", policy, layer=-2,
-                                   method="mean-difference", shift=2.0)
+    art = write_always_on_artifact(
+        tmp_path / "md.steer.safetensors", policy, layer=-2, method="mean-difference", shift=2.0
+    )
     plan = load_steering(policy, art, alpha=1.0)
     env = TabletopEnv("reach", max_episode_steps=10)
     runs = [(env, init_state("reach", i)) for i in range(4)]
     try:
-        res = evaluate(policy, runs, tmp_path / "eval", feature="speed", steering=plan, prompts=["slower"],
-                       preprocessor=pre, postprocessor=post, progress=False)
+        res = evaluate(
+            policy,
+            runs,
+            tmp_path / "eval",
+            feature="speed",
+            steering=plan,
+            prompts=["slower"],
+            preprocessor=pre,
+            postprocessor=post,
+            progress=False,
+        )
     finally:
         env.close()
     out = tmp_path / "eval"
@@ -82,8 +92,14 @@ def test_cli_record_and_eval(smolvla, tmp_path):
     policy.save_pretrained(pdir)
     pre.save_pretrained(pdir)
     post.save_pretrained(pdir)
-    common = [f"--policy.path={pdir}", "--env.type=steermap_sim", "--env.task=reach,lift",
-              "--eval.n_episodes=2", "--env.episode_length=8", "--progress=false"]
+    common = [
+        f"--policy.path={pdir}",
+        "--env.type=steermap_sim",
+        "--env.task=reach,lift",
+        "--eval.n_episodes=2",
+        "--env.episode_length=8",
+        "--progress=false",
+    ]
     assert cli.main(["record", *common, "--record.layers=-2,-1", f"--dataset.root={tmp_path / 'ds'}"]) == 0
     ds = LeRobotDataset("local/steermap_rollouts", root=tmp_path / "ds")
     assert ds.num_episodes == 4 and "steermap.activations.layer_3" in ds.features
@@ -91,8 +107,19 @@ def test_cli_record_and_eval(smolvla, tmp_path):
     assert meta["layers"]["2"]["layer"] == -2 and meta["policy_type"] == "smolvla"
 
     art = write_always_on_artifact(tmp_path / "a.steer.safetensors", policy, layer=-2)
-    assert cli.main(["eval", *common, f"--steer.artifact={art}", "--steer.alpha=0.5",
-                     "--eval.prompts=faster", f"--output_dir={tmp_path / 'ev'}"]) == 0
+    assert (
+        cli.main(
+            [
+                "eval",
+                *common,
+                f"--steer.artifact={art}",
+                "--steer.alpha=0.5",
+                "--eval.prompts=faster",
+                f"--output_dir={tmp_path / 'ev'}",
+            ]
+        )
+        == 0
+    )
     stats = json.loads((tmp_path / "ev" / "stats.json").read_text())
     assert [c["name"] for c in stats["conditions"]] == ["baseline", "steered(alpha=0.5)", "prompt:faster"]
     assert stats["steering"]["alpha"] == 0.5 and (tmp_path / "ev" / "speed.png").exists()

@@ -9,6 +9,8 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("lerobot")
 pytest.importorskip("transformers")
 
+from helpers.artifacts import write_always_on_artifact  # noqa: E402
+from helpers.tiny_pi05 import build_tiny_pi05_policy  # noqa: E402
 from steermap_export.lerobot import (  # noqa: E402
     ExpertHooks,
     HookPointError,
@@ -19,8 +21,6 @@ from steermap_export.lerobot import (  # noqa: E402
 )
 from steermap_export.lerobot.adapters import ADAPTERS, register_adapter  # noqa: E402
 from steermap_export.lerobot.steering import load_steering  # noqa: E402
-from helpers.artifacts import write_always_on_artifact  # noqa: E402
-from helpers.tiny_pi05 import build_tiny_pi05_policy  # noqa: E402
 from steermap_export.lerobot.tiny import build_tiny_smolvla  # noqa: E402
 
 torch.set_num_threads(1)

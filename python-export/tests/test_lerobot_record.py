@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -37,8 +35,16 @@ def recorded(smolvla, tmp_path_factory):
     envs = {t: TabletopEnv(t, max_episode_steps=20) for t in ("reach", "lift")}
     runs = [(envs[t], init_state(t, i)) for t in envs for i in range(3)]
     try:
-        ds, episodes = record(policy, runs, root, layers=[-2, -1], preprocessor=pre, postprocessor=post,
-                              policy_id="local/tiny_smolvla", progress=False)
+        ds, episodes = record(
+            policy,
+            runs,
+            root,
+            layers=[-2, -1],
+            preprocessor=pre,
+            postprocessor=post,
+            policy_id="local/tiny_smolvla",
+            progress=False,
+        )
     finally:
         for e in envs.values():
             e.close()
@@ -109,9 +115,15 @@ def fitted(smolvla, recorded, tmp_path_factory):
     root, ds, _ = recorded
     data = load_step_data(root, layer=-2)
     art = fit_artifact(
-        data, feature="speed", direction="decrease", method="dimas", solver="emd",
+        data,
+        feature="speed",
+        direction="decrease",
+        method="dimas",
+        solver="emd",
         success_only=False,  # the tiny random policy never succeeds
-        min_tail_samples=5, gate_cv=2, created_at="2026-01-01T00:00:00Z",
+        min_tail_samples=5,
+        gate_cv=2,
+        created_at="2026-01-01T00:00:00Z",
     )
     path = tmp_path_factory.mktemp("art") / "speed-down.steer.safetensors"
     write_artifact(path, art)
@@ -146,16 +158,24 @@ def test_fitted_artifact_passes_the_rust_validator(fitted, steermap_bin):
 def test_record_a_steered_run_logs_the_gate(smolvla, tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from helpers.artifacts import write_always_on_artifact
     from steermap_export.lerobot.record import steered_key
     from steermap_export.lerobot.steering import load_steering
-    from helpers.artifacts import write_always_on_artifact
 
     policy, pre, post = smolvla
     art = write_always_on_artifact(tmp_path / "on.steer.safetensors", policy, layer=-2, tokens=[0, 1])
     env = TabletopEnv("lift", max_episode_steps=12)
     try:
-        record(policy, [(env, 5)], tmp_path / "steered", layers=[-2],
-               preprocessor=pre, postprocessor=post, steering=load_steering(policy, art, alpha=0.5), progress=False)
+        record(
+            policy,
+            [(env, 5)],
+            tmp_path / "steered",
+            layers=[-2],
+            preprocessor=pre,
+            postprocessor=post,
+            steering=load_steering(policy, art, alpha=0.5),
+            progress=False,
+        )
     finally:
         env.close()
     ds = LeRobotDataset("local/steermap_rollouts", root=tmp_path / "steered")
@@ -168,8 +188,8 @@ def test_record_a_steered_run_logs_the_gate(smolvla, tmp_path):
 def test_record_pi05_expert_rollout(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from steermap_export.lerobot.dataset_io import load_step_data
     from helpers.tiny_pi05 import build_tiny_pi05_policy
+    from steermap_export.lerobot.dataset_io import load_step_data
 
     policy = build_tiny_pi05_policy(hidden=32, layers=3, chunk_size=50, n_action_steps=10)
     env = TabletopEnv("reach", max_episode_steps=12)

@@ -11,7 +11,6 @@ import json
 import math
 import os
 import shutil
-from pathlib import Path
 
 import pytest
 
@@ -40,8 +39,13 @@ def run(tmp_path_factory):
 
 def test_checkpoint_is_small_and_complete():
     files = {p.name for p in CHECKPOINT.iterdir()}
-    assert {"config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json",
-            "training.json"} <= files
+    assert {
+        "config.json",
+        "model.safetensors",
+        "policy_preprocessor.json",
+        "policy_postprocessor.json",
+        "training.json",
+    } <= files
     assert (CHECKPOINT / "vlm" / "tokenizer.json").exists()
     size = sum(p.stat().st_size for p in CHECKPOINT.rglob("*") if p.is_file())
     assert size < 8 * 2**20, size

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from steermap_export.reference import Artifact, SteermapError, Steerer, builder, decode, encode, synth
+from steermap_export.reference import Artifact, Steerer, SteermapError, builder, decode, encode, synth
 
 
 def man(**kw):
@@ -17,7 +17,10 @@ def man(**kw):
 
 
 def a1() -> Steerer:
-    a = Artifact(man(alpha=0.5), builder.gate_tensors(0, [1, 0], [0]) | builder.dimas_tensors(0, [[1, 0], [3, 0]], [[0, 1], [0, 3]]))
+    a = Artifact(
+        man(alpha=0.5),
+        builder.gate_tensors(0, [1, 0], [0]) | builder.dimas_tensors(0, [[1, 0], [3, 0]], [[0, 1], [0, 3]]),
+    )
     return Steerer(decode(encode(a)))
 
 
@@ -37,23 +40,29 @@ def test_appendix_a1():
 
 
 def test_appendix_a2_majority():
-    a = Artifact(man(tokens=[0, 1, 2], method="mean-difference", aggregation="majority"),
-                 builder.gate_tensors(0, [1, 0], [0]) | builder.mean_difference_tensors(0, [0, 1]))
+    a = Artifact(
+        man(tokens=[0, 1, 2], method="mean-difference", aggregation="majority"),
+        builder.gate_tensors(0, [1, 0], [0]) | builder.mean_difference_tensors(0, [0, 1]),
+    )
     s = Steerer(a)
     assert s.apply(0, np.array([[1, 0], [-1, 0], [1, 0]], np.float32), 3, 1.0)[1] == [0, 1, 2]
     assert s.apply(0, np.array([[-1, 0], [1, 0], [-1, 0]], np.float32), 3, 1.0)[1] == []
 
 
 def test_appendix_a3_regression():
-    a = Artifact(man(method="regression"), builder.gate_tensors(0, [1, 0], [0]) | builder.regression_tensors(0, [0, 2], [1], [0]))
+    a = Artifact(
+        man(method="regression"), builder.gate_tensors(0, [1, 0], [0]) | builder.regression_tensors(0, [0, 2], [1], [0])
+    )
     out, steered = Steerer(a).apply(0, np.array([5, 1], np.float32), 1, 1.0)
     assert steered == [0] and np.array_equal(out, [[5, -0.5]])
     assert float(np.dot([0, 2], out[0]) + 1) == 0.0  # ŝ(H) = s*
 
 
 def test_appendix_a4_platt():
-    a = Artifact(man(method="mean-difference", calibration="platt"),
-                 builder.gate_tensors(0, [1, 0], [0], platt=(-2, 0.5)) | builder.mean_difference_tensors(0, [0, 1]))
+    a = Artifact(
+        man(method="mean-difference", calibration="platt"),
+        builder.gate_tensors(0, [1, 0], [0], platt=(-2, 0.5)) | builder.mean_difference_tensors(0, [0, 1]),
+    )
     s = Steerer(a)
     assert s.apply(0, np.array([0.3, 0], np.float32), 1, 1.0)[1] == [0]
     assert s.apply(0, np.array([0.2, 0], np.float32), 1, 1.0)[1] == []
@@ -61,8 +70,10 @@ def test_appendix_a4_platt():
 
 def test_platt_threshold_changes_decision():
     for t, fires in ((0.5, False), (0.3, True)):
-        a = Artifact(man(method="mean-difference", calibration="platt", threshold=t),
-                     builder.gate_tensors(0, [1, 0], [0], platt=(-1, 0.5)) | builder.mean_difference_tensors(0, [0, 1]))
+        a = Artifact(
+            man(method="mean-difference", calibration="platt", threshold=t),
+            builder.gate_tensors(0, [1, 0], [0], platt=(-1, 0.5)) | builder.mean_difference_tensors(0, [0, 1]),
+        )
         # A·s + B = 0.2: not < 0 (t=0.5) but < ln(1/0.3 - 1) = 0.847 (t=0.3)
         assert bool(Steerer(a).apply(0, np.array([0.3, 0], np.float32), 1)[1]) is fires
 
@@ -88,7 +99,10 @@ def test_section_6_1_rules_and_order():
 
 
 def test_nan_in_unselected_token_is_rejected_and_input_untouched():
-    a = Artifact(man(tokens=[0]), builder.gate_tensors(0, [1, 0], [0]) | builder.dimas_tensors(0, [[1, 0], [3, 0]], [[0, 1], [0, 3]]))
+    a = Artifact(
+        man(tokens=[0]),
+        builder.gate_tensors(0, [1, 0], [0]) | builder.dimas_tensors(0, [[1, 0], [3, 0]], [[0, 1], [0, 3]]),
+    )
     s = Steerer(a)
     H = np.array([[2.9, 0.2], [np.nan, 0]], np.float32)
     before = H.copy()
@@ -107,7 +121,9 @@ def test_never_mutates_and_shapes():
 
 
 def test_alpha_zero_bit_exact_with_signed_zero():
-    a = Artifact(man(method="mean-difference"), builder.gate_tensors(0, [1, 0], [0]) | builder.mean_difference_tensors(0, [0, 1]))
+    a = Artifact(
+        man(method="mean-difference"), builder.gate_tensors(0, [1, 0], [0]) | builder.mean_difference_tensors(0, [0, 1])
+    )
     H = np.array([1.0, -0.0], np.float32)
     out, steered = Steerer(a).apply(0, H, 1, 0.0)
     assert steered == [0] and out.tobytes() == H.tobytes()
@@ -120,18 +136,26 @@ def test_alpha_one_dimas_exact_with_negative_zero_image():
 
 
 def test_nearest_neighbour_tie_lowest_index():
-    a = Artifact(man(), builder.gate_tensors(0, [1, 0], [0]) | builder.dimas_tensors(0, [[3, 0], [1, 0], [1, 0]], [[0, 3], [0, 1], [0, 2]]))
+    a = Artifact(
+        man(),
+        builder.gate_tensors(0, [1, 0], [0])
+        | builder.dimas_tensors(0, [[3, 0], [1, 0], [1, 0]], [[0, 3], [0, 1], [0, 2]]),
+    )
     out, _ = Steerer(a).apply(0, np.array([1.0, 0.0], np.float32), 1, 1.0)
     assert np.array_equal(out[0], [0, 1])
     # equidistant distinct rows: lowest index too
-    a = Artifact(man(), builder.gate_tensors(0, [1, 0], [0]) | builder.dimas_tensors(0, [[3, 0], [1, 0]], [[0, 3], [0, 1]]))
+    a = Artifact(
+        man(), builder.gate_tensors(0, [1, 0], [0]) | builder.dimas_tensors(0, [[3, 0], [1, 0]], [[0, 3], [0, 1]])
+    )
     out, _ = Steerer(a).apply(0, np.array([2.0, 0.0], np.float32), 1, 1.0)
     assert np.array_equal(out[0], [0, 3])
 
 
 def test_regression_token_mean_uses_one_delta():
-    a = Artifact(man(tokens=[0, 1], method="regression", aggregation="token-mean"),
-                 builder.gate_tensors(0, [1, 0], [0]) | builder.regression_tensors(0, [0, 2], [1], [0]))
+    a = Artifact(
+        man(tokens=[0, 1], method="regression", aggregation="token-mean"),
+        builder.gate_tensors(0, [1, 0], [0]) | builder.regression_tensors(0, [0, 2], [1], [0]),
+    )
     H = np.array([[5, 1], [3, 3]], np.float32)
     out, steered = Steerer(a).apply(0, H, 2, 1.0)
     assert steered == [0, 1]
@@ -142,8 +166,10 @@ def test_regression_token_mean_uses_one_delta():
 
 
 def test_token_mean_and_untouched_tokens():
-    a = Artifact(man(tokens=[1, 3], method="mean-difference", aggregation="token-mean"),
-                 builder.gate_tensors(0, [1, 0], [0]) | builder.mean_difference_tensors(0, [0, 1]))
+    a = Artifact(
+        man(tokens=[1, 3], method="mean-difference", aggregation="token-mean"),
+        builder.gate_tensors(0, [1, 0], [0]) | builder.mean_difference_tensors(0, [0, 1]),
+    )
     H = np.array([[9, 9], [3, 0], [9, 9], [-1, 0], [9, 9]], np.float32)  # mean s = 1 > 0, token 3 alone wouldn't fire
     out, steered = Steerer(a).apply(0, H, 5, 0.5)
     assert steered == [1, 3]
@@ -152,8 +178,10 @@ def test_token_mean_and_untouched_tokens():
 
 
 def test_majority_half_is_not_enough():
-    a = Artifact(man(tokens=[0, 1, 2, 3], method="mean-difference", aggregation="majority"),
-                 builder.gate_tensors(0, [1, 0], [0]) | builder.mean_difference_tensors(0, [0, 1]))
+    a = Artifact(
+        man(tokens=[0, 1, 2, 3], method="mean-difference", aggregation="majority"),
+        builder.gate_tensors(0, [1, 0], [0]) | builder.mean_difference_tensors(0, [0, 1]),
+    )
     s = Steerer(a)
     H = np.array([[1, 0], [1, 0], [-1, 0], [-1, 0]], np.float32)
     assert s.apply(0, H, 4, 1.0)[1] == []
@@ -162,7 +190,10 @@ def test_majority_half_is_not_enough():
 
 
 def test_default_alpha_and_gate_none_strict():
-    a = Artifact(man(method="mean-difference", alpha=0.25), builder.gate_tensors(0, [1, 0], [0]) | builder.mean_difference_tensors(0, [0, 4]))
+    a = Artifact(
+        man(method="mean-difference", alpha=0.25),
+        builder.gate_tensors(0, [1, 0], [0]) | builder.mean_difference_tensors(0, [0, 4]),
+    )
     s = Steerer(a)
     out, steered = s.apply(0, np.array([0.5, 0], np.float32), 1)
     assert np.allclose(out, [[0.5, 1.0]])

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-
-from steermap_export.reference import decode, encode
-from steermap_export.reference import bench
+from steermap_export.reference import bench, decode, encode
 
 
 def test_bench_artifact_is_valid_deterministic_and_fires():

@@ -16,16 +16,16 @@ from steermap_export.reference import (
     Artifact,
     BF16Array,
     Limits,
-    SteermapError,
     Steerer,
+    SteermapError,
     canonical_manifest_json,
     decode,
     encode,
     read_file,
+    synth,
     validate_deep,
     write_file,
 )
-from steermap_export.reference import synth
 from steermap_export.reference.codec import encode_unchecked
 from steermap_export.reference.container import build_raw, parse_container
 
@@ -224,12 +224,32 @@ def artifacts(draw):
         ns = [draw(st.integers(1, 5)) for _ in range(M)]
         ks = [draw(st.integers(1, 5)) for _ in range(M)]
         return synth.dimas_artifact(
-            rng, d=d, ns=ns, tokens=tokens, calibration=calibration, aggregation=aggregation,
-            threshold=threshold, alpha=alpha, plan=plan, ks=ks, rank=draw(st.integers(1, 3)),
-            target_samples=draw(st.booleans()), dtypes=dtypes, direction=draw(st.sampled_from(["decrease", "increase"])),
+            rng,
+            d=d,
+            ns=ns,
+            tokens=tokens,
+            calibration=calibration,
+            aggregation=aggregation,
+            threshold=threshold,
+            alpha=alpha,
+            plan=plan,
+            ks=ks,
+            rank=draw(st.integers(1, 3)),
+            target_samples=draw(st.booleans()),
+            dtypes=dtypes,
+            direction=draw(st.sampled_from(["decrease", "increase"])),
         )
-    return synth.linear_artifact(rng, d=d, M=M, tokens=tokens, method=method, calibration=calibration,
-                                 aggregation=aggregation, threshold=threshold, alpha=alpha)
+    return synth.linear_artifact(
+        rng,
+        d=d,
+        M=M,
+        tokens=tokens,
+        method=method,
+        calibration=calibration,
+        aggregation=aggregation,
+        threshold=threshold,
+        alpha=alpha,
+    )
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])

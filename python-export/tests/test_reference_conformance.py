@@ -3,20 +3,17 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import msgpack
 import numpy as np
 
+from helpers import VECTORS
 from steermap_export.reference import Steerer, decode
 from steermap_export.reference.conformance import main as conformance_main
 from steermap_export.reference.conformance import run_vectors
 from steermap_export.reference.errors import ErrorCode
 from steermap_export.reference.margins import check_call_margins
 from steermap_export.reference.vectors import write_vectors
-
-from helpers import REPO_ROOT as ROOT
-from helpers import VECTORS
 
 
 def index() -> dict:
@@ -76,9 +73,20 @@ def test_vector_inventory():
     # every load-time error code of §8 appears
     load_codes = {c["error"] for c in invalid}
     assert load_codes == {
-        "truncated", "limit_exceeded", "invalid_header", "invalid_offsets", "missing_manifest",
-        "invalid_manifest", "unsupported_format", "unsupported_version", "unsupported_feature",
-        "invalid_value", "missing_tensor", "dtype_mismatch", "shape_mismatch", "non_finite",
+        "truncated",
+        "limit_exceeded",
+        "invalid_header",
+        "invalid_offsets",
+        "missing_manifest",
+        "invalid_manifest",
+        "unsupported_format",
+        "unsupported_version",
+        "unsupported_feature",
+        "invalid_value",
+        "missing_tensor",
+        "dtype_mismatch",
+        "shape_mismatch",
+        "non_finite",
         "image_mismatch",
     }
     call_codes = set()
@@ -87,7 +95,13 @@ def test_vector_inventory():
             for call in msgpack.unpackb((VECTORS / c["calls"]).read_bytes()):
                 if "error" in call:
                     call_codes.add(call["error"])
-    assert call_codes == {"invalid_alpha", "step_out_of_range", "hidden_size_mismatch", "token_out_of_range", "non_finite_input"}
+    assert call_codes == {
+        "invalid_alpha",
+        "step_out_of_range",
+        "hidden_size_mismatch",
+        "token_out_of_range",
+        "non_finite_input",
+    }
     total = sum(p.stat().st_size for p in VECTORS.rglob("*") if p.is_file())
     assert total < 2 * 1024 * 1024
 
@@ -99,18 +113,38 @@ def test_vectors_cover_features():
             continue
         a = decode((VECTORS / c["artifact"]).read_bytes())
         m = a.manifest
-        seen |= {("method", m["method"]), ("agg", m["gate"]["aggregation"]), ("cal", m["gate"]["calibration"]),
-                 ("dir", m["feature"]["direction"])}
+        seen |= {
+            ("method", m["method"]),
+            ("agg", m["gate"]["aggregation"]),
+            ("cal", m["gate"]["calibration"]),
+            ("dir", m["feature"]["direction"]),
+        }
         if m["method"] == "dimas":
             seen.add(("plan", m["map"]["plan"], bool(c.get("deep"))))
         seen |= {("dtype", a.dtype(k)) for k in a.tensors if k.endswith((".source", ".image", ".target"))}
         if m["gate"]["calibration"] == "platt":
             seen.add(("threshold", m["gate"]["threshold"] != 0.5))
-    for want in [("method", "dimas"), ("method", "mean-difference"), ("method", "regression"),
-                 ("agg", "per-token"), ("agg", "majority"), ("agg", "token-mean"), ("cal", "none"), ("cal", "platt"),
-                 ("dir", "decrease"), ("dir", "increase"), ("plan", "dense", True), ("plan", "low-rank", True),
-                 ("plan", "sparse", True), ("plan", "none", False), ("dtype", "F16"), ("dtype", "BF16"), ("dtype", "F32"),
-                 ("threshold", True), ("threshold", False)]:
+    for want in [
+        ("method", "dimas"),
+        ("method", "mean-difference"),
+        ("method", "regression"),
+        ("agg", "per-token"),
+        ("agg", "majority"),
+        ("agg", "token-mean"),
+        ("cal", "none"),
+        ("cal", "platt"),
+        ("dir", "decrease"),
+        ("dir", "increase"),
+        ("plan", "dense", True),
+        ("plan", "low-rank", True),
+        ("plan", "sparse", True),
+        ("plan", "none", False),
+        ("dtype", "F16"),
+        ("dtype", "BF16"),
+        ("dtype", "F32"),
+        ("threshold", True),
+        ("threshold", False),
+    ]:
         assert want in seen, want
 
 

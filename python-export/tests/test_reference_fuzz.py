@@ -3,16 +3,14 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from steermap_export.reference import SteermapError, Steerer, decode, validate_deep
-
-from helpers import REPO_ROOT as ROOT
 from helpers import VECTORS
+from steermap_export.reference import Steerer, SteermapError, decode, validate_deep
+
 _INDEX = json.loads((VECTORS / "manifest.json").read_text())
 SEEDS = [(VECTORS / c["artifact"]).read_bytes() for c in _INDEX["cases"] if c["expect"] == "valid"][:12]
 
@@ -45,7 +43,7 @@ def mutate(data: bytes, ops) -> bytes:
             break
         if kind == "header_char":
             n = int.from_bytes(b[:8], "little") if len(b) >= 8 else 0
-            if 8 < len(b) and n:
+            if len(b) > 8 and n:
                 i = 8 + pos % min(n, len(b) - 8)
                 b[i] = val
             continue

@@ -4,15 +4,14 @@ from __future__ import annotations
 
 import copy
 import json
-from pathlib import Path
 
 import jsonschema
 import pytest
 
-from steermap_export.reference.container import parse_container, strict_json_loads
-
 from helpers import REPO_ROOT as ROOT
 from helpers import VECTORS
+from steermap_export.reference.container import parse_container, strict_json_loads
+
 SCHEMA = json.loads((ROOT / "spec" / "manifest.schema.json").read_text())
 VALIDATOR = jsonschema.Draft202012Validator(SCHEMA)
 INDEX = json.loads((VECTORS / "manifest.json").read_text())

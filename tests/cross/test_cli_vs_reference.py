@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import subprocess
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -35,8 +34,9 @@ CONFIGS = [
     dict(method="dimas", solver="emd", direction="decrease", store_plan=True),
     dict(method="dimas", solver="emd", direction="increase", store_plan=True, storage_dtype="f16"),
     dict(method="dimas", solver="sinkhorn", direction="decrease", store_plan=True, storage_dtype="bf16"),
-    dict(method="dimas", solver="pot-lowrank", direction="increase", store_plan=True,
-         solver_params={"numItermax": 200}),
+    dict(
+        method="dimas", solver="pot-lowrank", direction="increase", store_plan=True, solver_params={"numItermax": 200}
+    ),
     dict(method="mean-difference", direction="decrease"),
     dict(method="regression", direction="increase"),
     dict(method="dimas", solver="emd", direction="decrease", aggregation="majority", tokens=[0, 2, 3]),
@@ -48,8 +48,16 @@ CONFIGS = [
 def test_rust_cli_validates_and_applies_like_the_reference(tmp_path, data, cfg, run_cli):
     cfg = dict(cfg)
     tokens = cfg.pop("tokens", [0])
-    art = fit_artifact(data, feature="speed", tokens=tokens, created_at=CREATED_AT,
-                       policy_id="synthetic/test", policy_type="synthetic", hook="synthetic.layer", **cfg)
+    art = fit_artifact(
+        data,
+        feature="speed",
+        tokens=tokens,
+        created_at=CREATED_AT,
+        policy_id="synthetic/test",
+        policy_type="synthetic",
+        hook="synthetic.layer",
+        **cfg,
+    )
     path = tmp_path / "a.steer.safetensors"
     write_artifact(path, art)
 
@@ -64,7 +72,9 @@ def test_rust_cli_validates_and_applies_like_the_reference(tmp_path, data, cfg, 
     for m in range(data.num_steps):
         h = np.asarray(data.hidden[m], dtype=np.float32)
         rows = rng.choice(h.shape[0], size=(40, n_tokens))
-        block = np.ascontiguousarray(h[rows] + 0.05 * rng.standard_normal((40, n_tokens, h.shape[1])).astype(np.float32))
+        block = np.ascontiguousarray(
+            h[rows] + 0.05 * rng.standard_normal((40, n_tokens, h.shape[1])).astype(np.float32)
+        )
         for alpha in (0.0, 0.5, 1.0):
             src, dst = tmp_path / "in.safetensors", tmp_path / "out.safetensors"
             save_file({"hidden": block}, str(src))
@@ -88,8 +98,9 @@ def test_rust_cli_validates_and_applies_like_the_reference(tmp_path, data, cfg, 
 
 
 def test_rust_cli_rejects_a_corrupted_export_with_the_spec_code(tmp_path, data, run_cli):
-    art = fit_artifact(data, feature="speed", method="mean-difference", direction="decrease",
-                       created_at=CREATED_AT, tokens=[0])
+    art = fit_artifact(
+        data, feature="speed", method="mean-difference", direction="decrease", created_at=CREATED_AT, tokens=[0]
+    )
     path = tmp_path / "a.steer.safetensors"
     write_artifact(path, art)
     raw = bytearray(path.read_bytes())

@@ -96,7 +96,7 @@ class SteermapWasm:
         if ptr:
             self._call("steermap_free", _usize(ptr))
 
-    def load(self, artifact: bytes, deep: bool = False) -> "WasmSteerer":
+    def load(self, artifact: bytes, deep: bool = False) -> WasmSteerer:
         """Loads (and, with ``deep``, deep-validates) an artifact; raises SteermapWasmError."""
         ptr = self._alloc(artifact)
         try:
@@ -128,8 +128,17 @@ class WasmSteerer:
         hp = w._alloc(hidden)
         sp = w._alloc(4 * max(self.num_tokens, 1))
         try:
-            n = w._call("steermap_apply", self.handle, _usize(step), _usize(hp), _usize(len(hidden) // 4),
-                        _usize(n_tokens), float(alpha), _usize(sp), _usize(self.num_tokens))
+            n = w._call(
+                "steermap_apply",
+                self.handle,
+                _usize(step),
+                _usize(hp),
+                _usize(len(hidden) // 4),
+                _usize(n_tokens),
+                float(alpha),
+                _usize(sp),
+                _usize(self.num_tokens),
+            )
             out = w.memory.read(w.store, hp, hp + len(hidden)) if hidden else b""
             if n < 0:
                 err = w._error()
@@ -152,8 +161,10 @@ def main(argv: list[str]) -> int:
         return 2
     wasm = SteermapWasm()
     st = wasm.load(Path(argv[1]).read_bytes())
-    print(f"loaded under wasmtime: d={st.hidden_size} M={st.num_steps} T={st.tokens} "
-          f"default alpha={st.default_alpha}; {len(wasm.stubbed_imports)} JS imports stubbed (never called)")
+    print(
+        f"loaded under wasmtime: d={st.hidden_size} M={st.num_steps} T={st.tokens} "
+        f"default alpha={st.default_alpha}; {len(wasm.stubbed_imports)} JS imports stubbed (never called)"
+    )
     n_tokens = 1 + max(st.tokens)
     block = struct.pack(f"<{n_tokens * st.hidden_size}f", *([0.5] * (n_tokens * st.hidden_size)))
     try:

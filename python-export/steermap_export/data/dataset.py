@@ -78,7 +78,7 @@ class StepData:
         return "f16" if dt == np.float16 else "f32"
 
     # ------------------------------------------------------------------ checks
-    def validate(self, check_finite: bool = True) -> "StepData":
+    def validate(self, check_finite: bool = True) -> StepData:
         """Shapes, label consistency and finiteness; raises :class:`ExportError`."""
         if self._validated:
             return self
@@ -91,7 +91,9 @@ class StepData:
         d = None
         for m, h in enumerate(self.hidden):
             if not hasattr(h, "shape") or len(h.shape) != 2:
-                raise ExportError("input_shape", f"steps.{m}.hidden must be 2-D [N, d], got {getattr(h, 'shape', None)}")
+                raise ExportError(
+                    "input_shape", f"steps.{m}.hidden must be 2-D [N, d], got {getattr(h, 'shape', None)}"
+                )
             if h.shape[0] != n:
                 raise ExportError(
                     "input_shape", f"steps.{m}.hidden has {h.shape[0]} rows but action has {n} (rows must pair up)"
@@ -245,7 +247,9 @@ def load_input(path, validate: bool = True) -> StepData:
         else:
             z = np.load(p, allow_pickle=False)
             if not isinstance(z, np.lib.npyio.NpzFile):
-                raise ExportError("invalid_input", f"{str(p)!r} is not an .npz archive, a directory or a .safetensors file")
+                raise ExportError(
+                    "invalid_input", f"{str(p)!r} is not an .npz archive, a directory or a .safetensors file"
+                )
             keys = set(z.files)
             meta = _parse_meta(str(z["meta"][()]) if "meta" in keys else None, str(p))
             data = _from_mapping(lambda k: z[k], keys - {"meta"}, meta)

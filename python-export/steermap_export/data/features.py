@@ -97,8 +97,9 @@ FEATURES: dict[str, Feature] = {
 }
 
 
-def register_feature(name: str, fn: Callable[[np.ndarray], np.ndarray], definition: str | None = None,
-                     min_action_dims: int = 0) -> Feature:
+def register_feature(
+    name: str, fn: Callable[[np.ndarray], np.ndarray], definition: str | None = None, min_action_dims: int = 0
+) -> Feature:
     """Register a user-defined feature ``fn(action[N, A]) -> phi[N]`` under ``name``."""
     if not isinstance(name, str) or not name:
         raise ExportError("invalid_argument", "feature name must be a non-empty string")
@@ -113,9 +114,7 @@ def resolve_feature(feature, definition: str | None = None) -> Feature:
         return feature
     if isinstance(feature, str):
         if feature not in FEATURES:
-            raise ExportError(
-                "unknown_feature", f"unknown feature {feature!r}; known: {', '.join(sorted(FEATURES))}"
-            )
+            raise ExportError("unknown_feature", f"unknown feature {feature!r}; known: {', '.join(sorted(FEATURES))}")
         return FEATURES[feature]
     if callable(feature):
         name = getattr(feature, "__name__", None) or "custom"

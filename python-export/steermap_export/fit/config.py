@@ -65,8 +65,7 @@ class TargetBinding:
     hook: str | None = _opt(help="module path of the steered residual stream")
     layer: int | None = _opt(help="layer index (informative; negative counts from the end)")
     tokens: tuple[int, ...] | list[int] | None = _opt(help="selected token positions, e.g. 0 or 0,1,2")
-    aggregation: str | None = _opt(help="per-token | majority | token-mean (default: per-token)",
-                                   choices=AGGREGATIONS)
+    aggregation: str | None = _opt(help="per-token | majority | token-mean (default: per-token)", choices=AGGREGATIONS)
     activation_dtype: str | None = _opt(help="dtype of the policy's activations", choices=ACTIVATION_DTYPES)
 
 
@@ -74,12 +73,14 @@ class TargetBinding:
 class StorageConfig:
     """What the artifact stores besides the map itself."""
 
-    dtype: str = _opt("f32", "dtype of source/image/target samples (f16/bf16 set requires=[half-precision])",
-                      choices=STORAGE_DTYPES)
+    dtype: str = _opt(
+        "f32", "dtype of source/image/target samples (f16/bf16 set requires=[half-precision])", choices=STORAGE_DTYPES
+    )
     plan: bool = _opt(False, "store the transport plan and the target samples (enables validate --deep)")
     targets: bool | None = _opt(None, "store the target samples (default: with the plan)")
-    created_at: str | None = _opt(help="RFC 3339 time for provenance (never taken from the clock; "
-                                  "default: $STEERMAP_CREATED_AT)")
+    created_at: str | None = _opt(
+        help="RFC 3339 time for provenance (never taken from the clock; default: $STEERMAP_CREATED_AT)"
+    )
 
     @property
     def store_targets(self) -> bool:
@@ -91,8 +92,9 @@ class TailConfig:
     """The source and target tails of the feature (DiMaS §3.2)."""
 
     tau: float = _opt(0.25, "tail mass: q_low = quantile(phi, tau), q_high = quantile(phi, 1 - tau)")
-    low_rule: str = _opt("lt", "low tail phi < q_low (authors' code, default) or phi <= q_low (paper's equation)",
-                         choices=("lt", "le"))
+    low_rule: str = _opt(
+        "lt", "low tail phi < q_low (authors' code, default) or phi <= q_low (paper's equation)", choices=("lt", "le")
+    )
     min_samples: int = _opt(10, "fail unless each training tail has at least this many rows")
     max_samples: int | None = _opt(None, "subsample each tail for the OT (DiMaS only)")
 
@@ -112,7 +114,7 @@ class SolverConfig:
     """The optimal-transport solver (DiMaS only; fit/transport.py)."""
 
     name: str = _opt("pot-lowrank", "pot-lowrank | emd | sinkhorn")
-    params: Mapping | None = _opt(None, 'JSON object merged over the solver defaults, e.g. \'{"numItermax": 1000}\'')
+    params: Mapping | None = _opt(None, "JSON object merged over the solver defaults, e.g. '{\"numItermax\": 1000}'")
 
 
 @dataclass(frozen=True)
@@ -138,8 +140,9 @@ class SplitConfig:
 
     def make_split_kwargs(self) -> dict:
         """Keywords for :func:`steermap_export.fit.splits.make_split` (unset options left out)."""
-        out = {k: getattr(self, k) for k in ("task", "suite", "train_suite", "test_suite")
-               if getattr(self, k) is not None}
+        out = {
+            k: getattr(self, k) for k in ("task", "suite", "train_suite", "test_suite") if getattr(self, k) is not None
+        }
         out["train_episodes"] = self.train_episodes
         out["train_tasks"] = self.train_tasks
         return out
@@ -169,8 +172,9 @@ class FitConfig:
     """
 
     method: str = _opt("dimas", "dimas | mean-difference | regression")
-    direction: str = _opt("decrease", "steer the feature down (decrease) or up (increase)", choices=DIRECTIONS,
-                          required=True)
+    direction: str = _opt(
+        "decrease", "steer the feature down (decrease) or up (increase)", choices=DIRECTIONS, required=True
+    )
     feature: Any = _opt("speed", "speed | z-displacement")
     feature_definition: str | None = _opt(help="formula recorded for a custom feature")
     steps: Any = _opt("all", "all | comma-separated steps (others never fire)")
@@ -197,12 +201,14 @@ class FitConfig:
         if agg not in AGGREGATIONS:
             raise ExportError("invalid_argument", f"aggregation must be one of {AGGREGATIONS}, got {agg!r}")
         if self.storage.dtype not in STORAGE_DTYPES:
-            raise ExportError("invalid_argument",
-                              f"storage_dtype must be one of {STORAGE_DTYPES}, got {self.storage.dtype!r}")
+            raise ExportError(
+                "invalid_argument", f"storage_dtype must be one of {STORAGE_DTYPES}, got {self.storage.dtype!r}"
+            )
         self._check_numbers()
         if self.storage.plan and not self.storage.store_targets:
-            raise ExportError("invalid_argument",
-                              "a stored plan needs the target samples (store_targets=True), spec §4.1")
+            raise ExportError(
+                "invalid_argument", "a stored plan needs the target samples (store_targets=True), spec §4.1"
+            )
 
     def _check_numbers(self) -> None:
         tau, g, t = self.tails.tau, self.gate, self.tails
@@ -279,25 +285,51 @@ def _split_args(args) -> dict:
 
 
 #: FitConfig sections (field name -> dataclass); the CLI's dotted prefixes.
-SECTIONS = {"target": TargetBinding, "storage": StorageConfig, "tails": TailConfig, "gate": GateConfig,
-            "solver": SolverConfig, "ridge": RidgeConfig, "split": SplitConfig}
+SECTIONS = {
+    "target": TargetBinding,
+    "storage": StorageConfig,
+    "tails": TailConfig,
+    "gate": GateConfig,
+    "solver": SolverConfig,
+    "ridge": RidgeConfig,
+    "split": SplitConfig,
+}
 
 #: flat keyword of fit_artifact (release 0.1) -> (section or None, field)
 _KWARGS = {
-    "feature": (None, "feature"), "feature_definition": (None, "feature_definition"),
-    "direction": (None, "direction"), "method": (None, "method"), "steps": (None, "steps"),
-    "alpha": (None, "alpha"), "seed": (None, "seed"), "data_description": (None, "data_description"),
-    "solver": ("solver", "name"), "solver_params": ("solver", "params"),
-    "tau": ("tails", "tau"), "low_rule": ("tails", "low_rule"),
-    "min_tail_samples": ("tails", "min_samples"), "max_tail_samples": ("tails", "max_samples"),
-    "split": ("split", "setting"), "split_args": ("split", None), "success_only": ("split", "success_only"),
-    "store_plan": ("storage", "plan"), "store_targets": ("storage", "targets"),
-    "storage_dtype": ("storage", "dtype"), "created_at": ("storage", "created_at"),
-    "gate_C": ("gate", "C"), "gate_cv": ("gate", "cv"), "gate_threshold": ("gate", "threshold"),
+    "feature": (None, "feature"),
+    "feature_definition": (None, "feature_definition"),
+    "direction": (None, "direction"),
+    "method": (None, "method"),
+    "steps": (None, "steps"),
+    "alpha": (None, "alpha"),
+    "seed": (None, "seed"),
+    "data_description": (None, "data_description"),
+    "solver": ("solver", "name"),
+    "solver_params": ("solver", "params"),
+    "tau": ("tails", "tau"),
+    "low_rule": ("tails", "low_rule"),
+    "min_tail_samples": ("tails", "min_samples"),
+    "max_tail_samples": ("tails", "max_samples"),
+    "split": ("split", "setting"),
+    "split_args": ("split", None),
+    "success_only": ("split", "success_only"),
+    "store_plan": ("storage", "plan"),
+    "store_targets": ("storage", "targets"),
+    "storage_dtype": ("storage", "dtype"),
+    "created_at": ("storage", "created_at"),
+    "gate_C": ("gate", "C"),
+    "gate_cv": ("gate", "cv"),
+    "gate_threshold": ("gate", "threshold"),
     "gate_oof_accuracy": ("gate", "oof_accuracy"),
-    "ridge_alpha": ("ridge", "alpha"), "ridge_standardize": ("ridge", "standardize"),
-    "policy_id": ("target", "policy_id"), "policy_type": ("target", "policy_type"), "hook": ("target", "hook"),
-    "layer": ("target", "layer"), "tokens": ("target", "tokens"), "aggregation": ("target", "aggregation"),
+    "ridge_alpha": ("ridge", "alpha"),
+    "ridge_standardize": ("ridge", "standardize"),
+    "policy_id": ("target", "policy_id"),
+    "policy_type": ("target", "policy_type"),
+    "hook": ("target", "hook"),
+    "layer": ("target", "layer"),
+    "tokens": ("target", "tokens"),
+    "aggregation": ("target", "aggregation"),
     "activation_dtype": ("target", "activation_dtype"),
 }
 #: the keywords shared by fit_artifact and convert_legacy (target binding + storage)

@@ -30,14 +30,23 @@ class ResolvedTarget:
     activation_dtype: str
 
 
-def finalize(tensors: dict, *, target: ResolvedTarget, storage: StorageConfig, provenance: dict, deep: bool,
-             **fields) -> Artifact:
+def finalize(
+    tensors: dict, *, target: ResolvedTarget, storage: StorageConfig, provenance: dict, deep: bool, **fields
+) -> Artifact:
     """The checked artifact: ``fields`` are the method's manifest fields (see ``builder.new_manifest``)."""
     man = builder.new_manifest(
-        policy_id=target.policy_id, policy_type=target.policy_type, hook=target.hook, tokens=target.tokens,
-        aggregation=target.aggregation, target_samples=bool(storage.store_targets),
-        activation_dtype=target.activation_dtype, layer=target.layer, half_precision=storage.dtype != "f32",
-        created_at=storage.created_at, provenance=json_safe(provenance), **fields,
+        policy_id=target.policy_id,
+        policy_type=target.policy_type,
+        hook=target.hook,
+        tokens=target.tokens,
+        aggregation=target.aggregation,
+        target_samples=bool(storage.store_targets),
+        activation_dtype=target.activation_dtype,
+        layer=target.layer,
+        half_precision=storage.dtype != "f32",
+        created_at=storage.created_at,
+        provenance=json_safe(provenance),
+        **fields,
     )
     art = Artifact(man, tensors)
     out = decode(encode(art))  # the reader's own checks

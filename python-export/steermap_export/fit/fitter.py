@@ -30,8 +30,8 @@ from .gate import check_gate_inputs, fit_gate
 from .methods import STEP_FITTERS, StepFit
 from .provenance import fit_provenance
 from .splits import Split, make_split
-from .tails import Tails, apply_tails, compute_tails
 from .step_tensors import PLAN_KIND
+from .tails import Tails, apply_tails, compute_tails
 
 __all__ = ["Prepared", "fit_artifact", "parse_steps", "prepare"]
 
@@ -44,7 +44,9 @@ def parse_steps(steps, num_steps: int) -> list[int]:
         try:
             steps = parse_ints(steps)
         except ValueError:
-            raise ExportError("step_mismatch", f"steps must be 'all' or comma-separated integers, got {steps!r}") from None
+            raise ExportError(
+                "step_mismatch", f"steps must be 'all' or comma-separated integers, got {steps!r}"
+            ) from None
     try:
         out = sorted({int(s) for s in steps})
     except (TypeError, ValueError):
@@ -92,9 +94,14 @@ def resolve_target(cfg: FitConfig, data: StepData) -> ResolvedTarget:
     if layer is not None and not (isinstance(layer, numbers.Integral) and not isinstance(layer, bool)):
         raise ExportError("invalid_argument", f"layer must be an integer or None, got {layer!r}")
     tokens = list(t.tokens if t.tokens is not None else meta.get("tokens", [0]))
-    if (not tokens or any(not isinstance(k, numbers.Integral) or isinstance(k, bool) or k < 0 for k in tokens)
-            or any(b <= a for a, b in zip(tokens, tokens[1:], strict=False))):
-        raise ExportError("invalid_argument", f"tokens must be a non-empty strictly increasing list of uints, got {tokens!r}")
+    if (
+        not tokens
+        or any(not isinstance(k, numbers.Integral) or isinstance(k, bool) or k < 0 for k in tokens)
+        or any(b <= a for a, b in zip(tokens, tokens[1:], strict=False))
+    ):
+        raise ExportError(
+            "invalid_argument", f"tokens must be a non-empty strictly increasing list of uints, got {tokens!r}"
+        )
     activation_dtype = t.activation_dtype or meta.get("activation_dtype") or data.activation_dtype()
     if activation_dtype not in ACTIVATION_DTYPES:
         raise ExportError("invalid_argument", f"activation_dtype must be one of {ACTIVATION_DTYPES}")
@@ -161,8 +168,24 @@ def prepare(data, cfg: FitConfig) -> Prepared:
     test_src, test_tgt = (test_rows[th], test_rows[tl]) if decrease else (test_rows[tl], test_rows[th])
     ot_high, ot_low = _ot_samples(cfg, tails)
     plan_kind = PLAN_KIND[cfg.solver.name] if (cfg.method == "dimas" and cfg.storage.plan) else "none"
-    return Prepared(data, target, steps, sp, feat, train_rows, phi, tails, src_idx, tgt_idx, test_src, test_tgt,
-                    ot_high, ot_low, plan_kind, cfg.solver_params())
+    return Prepared(
+        data,
+        target,
+        steps,
+        sp,
+        feat,
+        train_rows,
+        phi,
+        tails,
+        src_idx,
+        tgt_idx,
+        test_src,
+        test_tgt,
+        ot_high,
+        ot_low,
+        plan_kind,
+        cfg.solver_params(),
+    )
 
 
 @dataclass
@@ -175,13 +198,21 @@ def _fit_step(m: int, prep: Prepared, cfg: FitConfig) -> tuple[dict, GateFit, St
     """The gate (fit/gate.py) and the method's map for step ``m``."""
     X = np.asarray(prep.data.hidden[m][prep.train_rows], dtype=np.float64)
     has_test, threshold = prep.split.has_test, cfg.threshold
-    gate = fit_gate(X[prep.src_idx], X[prep.tgt_idx], C=cfg.gate.C, cv=cfg.gate.cv, seed=cfg.seed,
-                    threshold=threshold, oof_accuracy=cfg.gate.oof_accuracy and not has_test)
+    gate = fit_gate(
+        X[prep.src_idx],
+        X[prep.tgt_idx],
+        C=cfg.gate.C,
+        cv=cfg.gate.cv,
+        seed=cfg.seed,
+        threshold=threshold,
+        oof_accuracy=cfg.gate.oof_accuracy and not has_test,
+    )
     tensors = builder.gate_tensors(m, gate.weight, gate.bias, platt=(gate.A, gate.B))
     if has_test:
         Xh = prep.data.hidden[m]
-        acc = gate.accuracy(np.asarray(Xh[prep.test_src], np.float64), np.asarray(Xh[prep.test_tgt], np.float64),
-                            threshold)
+        acc = gate.accuracy(
+            np.asarray(Xh[prep.test_src], np.float64), np.asarray(Xh[prep.test_tgt], np.float64), threshold
+        )
     else:
         acc = gate.oof_accuracy
     return tensors, GateFit(acc, gate.train_accuracy), STEP_FITTERS[cfg.method].fit_step(m, X, prep, cfg)
@@ -245,10 +276,22 @@ def fit_artifact(data, cfg: FitConfig | None = None, /, *, progress: bool = Fals
     res = fit_steps(prep, cfg, progress)
     d, tails = prep.data, prep.tails
     return finalize(
-        res.tensors, target=prep.target, storage=cfg.storage, deep=prep.plan_kind != "none",
+        res.tensors,
+        target=prep.target,
+        storage=cfg.storage,
+        deep=prep.plan_kind != "none",
         provenance=fit_provenance(cfg, prep, res),
-        hidden_size=d.hidden_size, num_steps=d.num_steps, feature_name=prep.feature.name,
-        feature_definition=prep.feature.definition, tau=float(cfg.tails.tau), q_low=tails.q_low,
-        q_high=tails.q_high, direction=cfg.direction, method=cfg.method, alpha=cfg.alpha_value,
-        calibration="platt", threshold=cfg.threshold, plan=prep.plan_kind,
+        hidden_size=d.hidden_size,
+        num_steps=d.num_steps,
+        feature_name=prep.feature.name,
+        feature_definition=prep.feature.definition,
+        tau=float(cfg.tails.tau),
+        q_low=tails.q_low,
+        q_high=tails.q_high,
+        direction=cfg.direction,
+        method=cfg.method,
+        alpha=cfg.alpha_value,
+        calibration="platt",
+        threshold=cfg.threshold,
+        plan=prep.plan_kind,
     )

@@ -135,8 +135,12 @@ def fit_gate(
         B=float(cal.b_),
         model=model,
     )
-    if not (np.all(np.isfinite(gate.weight)) and math.isfinite(gate.bias) and math.isfinite(gate.A)
-            and math.isfinite(gate.B)):
+    if not (
+        np.all(np.isfinite(gate.weight))
+        and math.isfinite(gate.bias)
+        and math.isfinite(gate.A)
+        and math.isfinite(gate.B)
+    ):
         raise ExportError("solver_failed", "the gate SVM or its calibration produced non-finite parameters")
     gate.train_accuracy = gate.accuracy(Xs, Xt, threshold)
     if oof_accuracy:

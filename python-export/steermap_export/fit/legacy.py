@@ -50,8 +50,14 @@ from .provenance import EXPORTER
 from .step_tensors import dimas_step_tensors
 from .transport import Plan
 
-__all__ = ["ALLOWED_GLOBALS", "RestrictedUnpickler", "restricted_loads", "load_legacy", "convert_legacy",
-           "DEFAULT_HOOKS"]
+__all__ = [
+    "ALLOWED_GLOBALS",
+    "RestrictedUnpickler",
+    "restricted_loads",
+    "load_legacy",
+    "convert_legacy",
+    "DEFAULT_HOOKS",
+]
 
 #: (module, name) pairs the legacy loaders may resolve. Nothing else is importable.
 ALLOWED_GLOBALS = frozenset(
@@ -79,8 +85,20 @@ ALLOWED_GLOBALS = frozenset(
     }
 )
 # numpy >= 1.25 pickles dtypes as numpy.dtypes.<Name>DType classes in some paths
-_NUMPY_DTYPE_CLASSES = ("Float16DType", "Float32DType", "Float64DType", "Int8DType", "Int16DType", "Int32DType",
-                        "Int64DType", "UInt8DType", "UInt16DType", "UInt32DType", "UInt64DType", "BoolDType")
+_NUMPY_DTYPE_CLASSES = (
+    "Float16DType",
+    "Float32DType",
+    "Float64DType",
+    "Int8DType",
+    "Int16DType",
+    "Int32DType",
+    "Int64DType",
+    "UInt8DType",
+    "UInt16DType",
+    "UInt32DType",
+    "UInt64DType",
+    "BoolDType",
+)
 ALLOWED_GLOBALS = ALLOWED_GLOBALS | {("numpy.dtypes", n) for n in _NUMPY_DTYPE_CLASSES}
 
 DEFAULT_HOOKS = {
@@ -200,7 +218,9 @@ def _classifier(obj, m):
             "gates (mode='classifier') can be converted",
         )
     if getattr(obj, "kernel", None) != "linear":
-        raise ExportError("legacy_format", f"classifiers[{m}] has kernel {obj.kernel!r}; only linear gates are supported")
+        raise ExportError(
+            "legacy_format", f"classifiers[{m}] has kernel {obj.kernel!r}; only linear gates are supported"
+        )
     classes = list(getattr(obj, "classes_", []))
     if len(classes) != 2:
         raise ExportError("legacy_format", f"classifiers[{m}] is not a binary classifier (classes {classes})")
@@ -250,7 +270,9 @@ def _num_steps(obj: dict) -> int:
     filled = [not isinstance(c, int) for c in cps]
     M = filled.index(False) if False in filled else len(cps)
     if M == 0 or any(filled[M:]):
-        raise ExportError("legacy_format", f"ot_couplings must be filled for steps 0..M-1 without gaps (filled: {filled})")
+        raise ExportError(
+            "legacy_format", f"ot_couplings must be filled for steps 0..M-1 without gaps (filled: {filled})"
+        )
     if any(len(list(obj[k])) < M for k in ("classifiers", "ot_Xs", "ot_Xt")):
         raise ExportError("legacy_format", "classifiers / ot_Xs / ot_Xt are shorter than ot_couplings")
     return M
@@ -269,8 +291,9 @@ def _legacy_target(t: TargetBinding, layer_num) -> ResolvedTarget:
             raise ExportError("invalid_argument", "hook is required (no default for this policy_type / layer)")
     dtok, dagg = DEFAULT_TOKENS.get(t.policy_type, ([0], "per-token"))
     tokens = list(t.tokens) if t.tokens is not None else dtok
-    return ResolvedTarget(t.policy_id, t.policy_type, hook, layer, tokens, t.aggregation or dagg,
-                          t.activation_dtype or "f32")
+    return ResolvedTarget(
+        t.policy_id, t.policy_type, hook, layer, tokens, t.aggregation or dagg, t.activation_dtype or "f32"
+    )
 
 
 def _convert_step(obj: dict, m: int, direction: str, storage: StorageConfig, d: int | None):
@@ -294,8 +317,9 @@ def _convert_step(obj: dict, m: int, direction: str, storage: StorageConfig, d: 
     else:  # source = low (Xt); p_low = 1/(1+exp(-A s + B)); columns of the coupling
         platt, plan, src, tgt = (-A, B), Plan("dense", C.T.shape, dense=np.ascontiguousarray(C.T)), Xt, Xs
     tensors = builder.gate_tensors(m, w, b, platt=platt)
-    t, _ = dimas_step_tensors(m, src, plan, tgt, store_plan=storage.plan, store_targets=storage.plan,
-                              dtype=storage.dtype)
+    t, _ = dimas_step_tensors(
+        m, src, plan, tgt, store_plan=storage.plan, store_targets=storage.plan, dtype=storage.dtype
+    )
     return tensors | t, row_err, len(src), len(tgt), d
 
 
@@ -316,18 +340,31 @@ def _legacy_provenance(obj: dict, path, fmt, sha, row_err, n_src, n_tgt) -> dict
             "high_quantile": obj.get("high_quantile", 0.75),
             "coupling_row_sum_max_error": row_err,
             "note": "images are exact barycentric projections; the authors' high->low rule used the "
-                    "unnormalised coupling rows (n * Q diag(1/g) R^T), equal up to coupling_row_sum_max_error",
+            "unnormalised coupling rows (n * Q diag(1/g) R^T), equal up to coupling_row_sum_max_error",
         },
-        "solver": {"name": "pot-lowrank", "params": {"reg": 1e-4, "numItermax": 5000}, "iterations": None,
-                   "converged": None, "marginal_error": None},
+        "solver": {
+            "name": "pot-lowrank",
+            "params": {"reg": 1e-4, "numItermax": 5000},
+            "iterations": None,
+            "converged": None,
+            "marginal_error": None,
+        },
         "samples": {"source": n_src, "target": n_tgt},
         "gate": {"model": "SVC(kernel='linear', probability=True) (legacy libsvm Platt)"},
     }
 
 
-def convert_legacy(src, direction: str, *, target: TargetBinding | None = None, storage: StorageConfig | None = None,
-                   feature: str | None = None, feature_definition: str | None = None, alpha: float = 0.5,
-                   **binding):
+def convert_legacy(
+    src,
+    direction: str,
+    *,
+    target: TargetBinding | None = None,
+    storage: StorageConfig | None = None,
+    feature: str | None = None,
+    feature_definition: str | None = None,
+    alpha: float = 0.5,
+    **binding,
+):
     """Convert a legacy DiMaS dict (or a path to one) into an artifact for ``direction``.
 
     ``target``/``storage``: as for :class:`~steermap_export.fit.FitConfig` (``policy_id`` and
@@ -365,9 +402,22 @@ def convert_legacy(src, direction: str, *, target: TargetBinding | None = None, 
         n_src.append(ns)
         n_tgt.append(nt)
     return finalize(
-        tensors, target=resolved, storage=storage, deep=bool(storage.plan),
+        tensors,
+        target=resolved,
+        storage=storage,
+        deep=bool(storage.plan),
         provenance=_legacy_provenance(obj, path, fmt, sha, row_err, n_src, n_tgt),
-        hidden_size=d, num_steps=M, feature_name=feature, feature_definition=feature_definition, tau=tau,
-        q_low=q_low, q_high=q_high, direction=direction, method="dimas", alpha=alpha, calibration="platt",
-        threshold=0.5, plan="dense" if storage.plan else "none",
+        hidden_size=d,
+        num_steps=M,
+        feature_name=feature,
+        feature_definition=feature_definition,
+        tau=tau,
+        q_low=q_low,
+        q_high=q_high,
+        direction=direction,
+        method="dimas",
+        alpha=alpha,
+        calibration="platt",
+        threshold=0.5,
+        plan="dense" if storage.plan else "none",
     )

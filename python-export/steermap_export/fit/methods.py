@@ -48,8 +48,9 @@ def fit_dimas_step(m: int, X: np.ndarray, prep: Prepared, cfg: FitConfig) -> Ste
         plan, src, tgt = res.plan, X[prep.ot_high], X[prep.ot_low]
     else:
         plan, src, tgt = res.plan.transpose(), X[prep.ot_low], X[prep.ot_high]
-    t, _ = dimas_step_tensors(m, src, plan, tgt, store_plan=cfg.storage.plan,
-                              store_targets=cfg.storage.store_targets, dtype=cfg.storage.dtype)
+    t, _ = dimas_step_tensors(
+        m, src, plan, tgt, store_plan=cfg.storage.plan, store_targets=cfg.storage.store_targets, dtype=cfg.storage.dtype
+    )
     info = {k: v for k, v in res.info.items() if k not in ("solver", "params")}
     return StepFit(t, info, len(src), len(tgt))
 
@@ -104,8 +105,12 @@ def fit_regression_step(m: int, X: np.ndarray, prep: Prepared, cfg: FitConfig) -
 
 
 def regression_provenance(cfg: FitConfig, per_step: list[dict]) -> dict:
-    params = {"alpha": cfg.ridge.alpha, "standardize": cfg.ridge.standardize, "fit_on": "all training rows",
-              "s_star": "q_low" if cfg.direction == "decrease" else "q_high"}
+    params = {
+        "alpha": cfg.ridge.alpha,
+        "standardize": cfg.ridge.standardize,
+        "fit_on": "all training rows",
+        "s_star": "q_low" if cfg.direction == "decrease" else "q_high",
+    }
     return {"name": "ridge", "params": params, "per_step": per_step}
 
 
@@ -125,7 +130,6 @@ class Method:
 #: method name (manifest ``method``) -> its fitter
 STEP_FITTERS = {
     "dimas": Method(fit_dimas_step, dimas_provenance, dimas_disabled_tensors),
-    "mean-difference": Method(fit_mean_difference_step, mean_difference_provenance,
-                              mean_difference_disabled_tensors),
+    "mean-difference": Method(fit_mean_difference_step, mean_difference_provenance, mean_difference_disabled_tensors),
     "regression": Method(fit_regression_step, regression_provenance, regression_disabled_tensors),
 }

@@ -24,11 +24,19 @@ def _gate_accuracy_kind(cfg: FitConfig, has_test: bool) -> str | None:
 
 def fit_provenance(cfg: FitConfig, prep: Prepared, res: StepsResult) -> dict:
     tails, sp, g = prep.tails, prep.split, cfg.gate
-    samples = {"source": res.n_source, "target": res.n_target, "train_rows": int(len(prep.train_rows)),
-               "train_tail_low": int(len(tails.low)), "train_tail_high": int(len(tails.high)),
-               "held_out_source": int(len(prep.test_src)), "held_out_target": int(len(prep.test_tgt))}
-    calibration = (f"CalibratedClassifierCV(method='sigmoid', ensemble=False, "
-                   f"cv=StratifiedKFold({g.cv}, shuffle=True, random_state={cfg.seed}))")
+    samples = {
+        "source": res.n_source,
+        "target": res.n_target,
+        "train_rows": int(len(prep.train_rows)),
+        "train_tail_low": int(len(tails.low)),
+        "train_tail_high": int(len(tails.high)),
+        "held_out_source": int(len(prep.test_src)),
+        "held_out_target": int(len(prep.test_tgt)),
+    }
+    calibration = (
+        f"CalibratedClassifierCV(method='sigmoid', ensemble=False, "
+        f"cv=StratifiedKFold({g.cv}, shuffle=True, random_state={cfg.seed}))"
+    )
     description = cfg.data_description if cfg.data_description is not None else prep.data.meta.get("description")
     prov = {
         "exporter": EXPORTER,
@@ -39,8 +47,10 @@ def fit_provenance(cfg: FitConfig, prep: Prepared, res: StepsResult) -> dict:
         "gate_accuracy_kind": _gate_accuracy_kind(cfg, sp.has_test),
         "gate_train_accuracy": [x.train_accuracy for x in res.gates],
         "gate": {"model": f"SVC(kernel='linear', C={g.C})", "calibration": calibration, "labels": "1 = source tail"},
-        "tails": {"rule": ("phi <= q_low" if cfg.tails.low_rule == "le" else "phi < q_low") + " | phi > q_high",
-                  "quantiles": "numpy.quantile (linear) on the training rows"},
+        "tails": {
+            "rule": ("phi <= q_low" if cfg.tails.low_rule == "le" else "phi < q_low") + " | phi > q_high",
+            "quantiles": "numpy.quantile (linear) on the training rows",
+        },
         "data": {"split": sp.info, "description": description, "num_rows": prep.data.num_rows},
         "fitted_steps": prep.steps,
         "disabled_steps": res.disabled,

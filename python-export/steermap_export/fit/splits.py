@@ -126,7 +126,9 @@ def make_split(
             tr = np.asarray([int(t) for t in train_tasks])
             unknown = sorted(set(tr.tolist()) - set(tasks.tolist()))
             if unknown or len(tr) == 0 or len(set(tr.tolist())) >= len(tasks):
-                raise ExportError("unknown_split", f"train_tasks {tr.tolist()} must be a proper subset of {tasks.tolist()}")
+                raise ExportError(
+                    "unknown_split", f"train_tasks {tr.tolist()} must be a proper subset of {tasks.tolist()}"
+                )
         else:
             tr = tasks[: _count(train_tasks, len(tasks), "train_tasks")]
         train = rows & np.isin(task_ix, tr)

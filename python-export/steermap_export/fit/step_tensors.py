@@ -47,8 +47,9 @@ def _round_to(x, dtype: str) -> np.ndarray:
     return (v.to_float32() if isinstance(v, BF16Array) else np.asarray(v, dtype=np.float32)).astype(np.float64)
 
 
-def dimas_step_tensors(m: int, source, plan: Plan, targets, *, store_plan: bool, store_targets: bool,
-                       dtype: str = "f32") -> tuple[dict, np.ndarray]:
+def dimas_step_tensors(
+    m: int, source, plan: Plan, targets, *, store_plan: bool, store_targets: bool, dtype: str = "f32"
+) -> tuple[dict, np.ndarray]:
     """``steps.{m}.source/image[/target][/plan.*]`` for a plan oriented source rows x target cols.
 
     Images are the barycentric projection computed in f64 from the plan and

@@ -60,7 +60,9 @@ def check_solver(name: str, params: dict | None = None) -> dict:
         merged[k] = v
     if name == "sinkhorn":
         if merged["scale"] not in ("median", "mean", "max", "absolute"):
-            raise ExportError("invalid_argument", f"sinkhorn scale must be median|mean|max|absolute, got {merged['scale']!r}")
+            raise ExportError(
+                "invalid_argument", f"sinkhorn scale must be median|mean|max|absolute, got {merged['scale']!r}"
+            )
         if not float(merged["eps_rel"]) > 0:
             raise ExportError("invalid_argument", "sinkhorn eps_rel must be > 0")
     if name == "pot-lowrank":
@@ -85,7 +87,7 @@ class Plan:
     cols: np.ndarray | None = None
     values: np.ndarray | None = None
 
-    def transpose(self) -> "Plan":
+    def transpose(self) -> Plan:
         n, k = self.shape
         if self.kind == "dense":
             return Plan("dense", (k, n), dense=np.ascontiguousarray(self.dense.T))
@@ -94,10 +96,19 @@ class Plan:
         order = np.lexsort((self.rows, self.cols))
         return Plan("sparse", (k, n), rows=self.cols[order], cols=self.rows[order], values=self.values[order])
 
-    def astype(self, dtype) -> "Plan":
+    def astype(self, dtype) -> Plan:
         c = lambda a: None if a is None else np.ascontiguousarray(a, dtype=dtype)  # noqa: E731
-        return Plan(self.kind, self.shape, dense=c(self.dense), q=c(self.q), r=c(self.r), g=c(self.g),
-                    rows=self.rows, cols=self.cols, values=c(self.values))
+        return Plan(
+            self.kind,
+            self.shape,
+            dense=c(self.dense),
+            q=c(self.q),
+            r=c(self.r),
+            g=c(self.g),
+            rows=self.rows,
+            cols=self.cols,
+            values=c(self.values),
+        )
 
     def matmul(self, T) -> np.ndarray:
         """P @ T in f64 without forming a dense low-rank/sparse plan."""
@@ -161,8 +172,13 @@ def _solve_lowrank(Xr, Xc, p):
             X_s=np.asarray(Xr, dtype=dt), X_t=np.asarray(Xc, dtype=dt), log=True, **kw
         )
     msgs = [str(w.message) for w in caught if "converge" in str(w.message).lower()]
-    plan = Plan("low-rank", (len(Xr), len(Xc)), q=np.asarray(Q, np.float64), r=np.asarray(R, np.float64),
-                g=np.asarray(g, np.float64))
+    plan = Plan(
+        "low-rank",
+        (len(Xr), len(Xc)),
+        q=np.asarray(Q, np.float64),
+        r=np.asarray(R, np.float64),
+        g=np.asarray(g, np.float64),
+    )
     info = {
         "iterations": 100,  # POT's fixed number of outer mirror-descent iterations
         "inner_not_converged": len(msgs),  # Dykstra calls that hit numItermax
@@ -179,8 +195,14 @@ def _solve_emd(Xr, Xc, p):
     M = ot.dist(np.asarray(Xr, np.float64), np.asarray(Xc, np.float64))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        G, log = ot.emd(_uniform(len(Xr)), _uniform(len(Xc)), M, numItermax=int(p["numItermax"]),
-                        log=True, numThreads=p["numThreads"])
+        G, log = ot.emd(
+            _uniform(len(Xr)),
+            _uniform(len(Xc)),
+            M,
+            numItermax=int(p["numItermax"]),
+            log=True,
+            numThreads=p["numThreads"],
+        )
     msgs = [str(w.message) for w in caught]
     if log.get("warning"):
         msgs.append(str(log["warning"]))
@@ -208,8 +230,16 @@ def _solve_sinkhorn(Xr, Xc, p):
         raise ExportError("solver_failed", f"sinkhorn regularisation {reg} is not positive (all costs zero?)")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        G, log = ot.sinkhorn(_uniform(len(Xr)), _uniform(len(Xc)), M, reg, method="sinkhorn_log",
-                             numItermax=int(p["numItermax"]), stopThr=float(p["stopThr"]), log=True)
+        G, log = ot.sinkhorn(
+            _uniform(len(Xr)),
+            _uniform(len(Xc)),
+            M,
+            reg,
+            method="sinkhorn_log",
+            numItermax=int(p["numItermax"]),
+            stopThr=float(p["stopThr"]),
+            log=True,
+        )
     msgs = [str(w.message) for w in caught]
     if not np.all(np.isfinite(G)):
         raise ExportError("solver_failed", "sinkhorn produced a non-finite plan")

@@ -22,7 +22,8 @@ policy (hidden size, number of flow-matching steps, tokens).
 from __future__ import annotations
 
 import abc
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import torch
 from torch import nn

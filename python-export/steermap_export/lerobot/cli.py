@@ -28,65 +28,115 @@ from pathlib import Path
 
 from .._util import argtype, parse_bool, parse_ints
 
-
 _bool = argtype(parse_bool)
 _ints = argtype(parse_ints)
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("policy")
-    g.add_argument("--policy.path", dest="policy_path", required=True,
-                   help="pretrained policy directory or hub id (tiny:smolvla for smoke tests)")
+    g.add_argument(
+        "--policy.path",
+        dest="policy_path",
+        required=True,
+        help="pretrained policy directory or hub id (tiny:smolvla for smoke tests)",
+    )
     g.add_argument("--policy.device", dest="policy_device", default="cpu")
     g.add_argument("--policy.id", dest="policy_id", default=None, help="recorded as the policy id (default: the path)")
     g = p.add_argument_group("env")
-    g.add_argument("--env.type", dest="env_type", default="steermap_sim",
-                   help="any LeRobot env type (default: steermap_sim, the offline MuJoCo tabletop)")
+    g.add_argument(
+        "--env.type",
+        dest="env_type",
+        default="steermap_sim",
+        help="any LeRobot env type (default: steermap_sim, the offline MuJoCo tabletop)",
+    )
     g.add_argument("--env.task", dest="env_task", default=None, help="task(s); steermap_sim: reach,lift,place")
     g.add_argument("--env.episode_length", dest="env_episode_length", type=int, default=None)
-    g.add_argument("--env.discover_packages_path", dest="env_discover", default=None,
-                   help="import this package first (registers third-party LeRobot envs)")
+    g.add_argument(
+        "--env.discover_packages_path",
+        dest="env_discover",
+        default=None,
+        help="import this package first (registers third-party LeRobot envs)",
+    )
     g = p.add_argument_group("eval")
     g.add_argument("--eval.n_episodes", dest="n_episodes", type=int, default=10, help="episodes per task")
-    g.add_argument("--seed", dest="seed", type=int, default=0,
-                   help="first seed (steermap_sim: first fixed initial state of each task)")
+    g.add_argument(
+        "--seed",
+        dest="seed",
+        type=int,
+        default=0,
+        help="first seed (steermap_sim: first fixed initial state of each task)",
+    )
     g.add_argument("--max_steps", dest="max_steps", type=int, default=None)
     g.add_argument("--progress", dest="progress", type=_bool, default=True)
     g = p.add_argument_group("steer")
     g.add_argument("--steer.artifact", dest="steer_artifact", default=None)
-    g.add_argument("--steer.alpha", dest="steer_alpha", type=float, default=None,
-                   help="interpolation in [0, 1] (default: the artifact's)")
-    g.add_argument("--steer.layer", dest="steer_layer", type=int, default=None,
-                   help="override the artifact's layer (negative counts from the end)")
-    g.add_argument("--steer.backend", dest="steer_backend", default="reference",
-                   help="apply implementation (default: the Python reference)")
+    g.add_argument(
+        "--steer.alpha",
+        dest="steer_alpha",
+        type=float,
+        default=None,
+        help="interpolation in [0, 1] (default: the artifact's)",
+    )
+    g.add_argument(
+        "--steer.layer",
+        dest="steer_layer",
+        type=int,
+        default=None,
+        help="override the artifact's layer (negative counts from the end)",
+    )
+    g.add_argument(
+        "--steer.backend",
+        dest="steer_backend",
+        default="reference",
+        help="apply implementation (default: the Python reference)",
+    )
 
 
 def register(subparsers) -> None:
     """Add ``record`` and ``eval`` to an argparse subparsers object."""
-    r = subparsers.add_parser("record", help="record rollouts with action-expert activations as a LeRobotDataset",
-                              description="Run a policy in an env with capture on; write a LeRobotDataset (v3) "
-                              "whose frames carry the activations of the token that produced each action.")
+    r = subparsers.add_parser(
+        "record",
+        help="record rollouts with action-expert activations as a LeRobotDataset",
+        description="Run a policy in an env with capture on; write a LeRobotDataset (v3) "
+        "whose frames carry the activations of the token that produced each action.",
+    )
     _add_common(r)
     g = r.add_argument_group("record")
-    g.add_argument("--record.layers", dest="layers", type=_ints, default=[-2],
-                   help="expert layers to capture, comma-separated (default -2, the paper's)")
+    g.add_argument(
+        "--record.layers",
+        dest="layers",
+        type=_ints,
+        default=[-2],
+        help="expert layers to capture, comma-separated (default -2, the paper's)",
+    )
     g.add_argument("--dataset.root", dest="dataset_root", required=True)
     g.add_argument("--dataset.repo_id", dest="repo_id", default="local/steermap_rollouts")
     g.add_argument("--dataset.video", dest="video", type=_bool, default=False, help="store images as mp4")
-    g.add_argument("--prompt", dest="prompt", default=None,
-                   help="append a prompt-steering sentence: faster, slower, higher, lower")
+    g.add_argument(
+        "--prompt", dest="prompt", default=None, help="append a prompt-steering sentence: faster, slower, higher, lower"
+    )
     r.set_defaults(func=cmd_record)
 
-    e = subparsers.add_parser("eval", help="baseline vs steered / prompt-steered rollouts: SR, feature, p, plot",
-                              description="Run baseline and steered conditions on the same seeds; write "
-                              "stats.json, episodes.csv, gate_log.jsonl and a box plot PNG.")
+    e = subparsers.add_parser(
+        "eval",
+        help="baseline vs steered / prompt-steered rollouts: SR, feature, p, plot",
+        description="Run baseline and steered conditions on the same seeds; write "
+        "stats.json, episodes.csv, gate_log.jsonl and a box plot PNG.",
+    )
     _add_common(e)
     g = e.add_argument_group("eval output")
-    g.add_argument("--eval.feature", dest="feature", default=None,
-                   help="speed or z-displacement (default: the artifact's feature, else speed)")
-    g.add_argument("--eval.prompts", dest="prompts", default="",
-                   help="prompt-steering conditions, comma-separated: faster,slower,higher,lower")
+    g.add_argument(
+        "--eval.feature",
+        dest="feature",
+        default=None,
+        help="speed or z-displacement (default: the artifact's feature, else speed)",
+    )
+    g.add_argument(
+        "--eval.prompts",
+        dest="prompts",
+        default="",
+        help="prompt-steering conditions, comma-separated: faster,slower,higher,lower",
+    )
     g.add_argument("--output_dir", dest="output_dir", required=True)
     e.set_defaults(func=cmd_eval)
 
@@ -120,8 +170,9 @@ def load_policy(path: str, device: str = "cpu"):
     return policy, pre, post
 
 
-def make_runs(env_type: str, task: str | None, n_episodes: int, seed: int, episode_length: int | None,
-              discover: str | None):
+def make_runs(
+    env_type: str, task: str | None, n_episodes: int, seed: int, episode_length: int | None, discover: str | None
+):
     """[(vector env, seed)], the env config, and the envs to close."""
     if discover:
         importlib.import_module(discover)
@@ -138,7 +189,7 @@ def make_runs(env_type: str, task: str | None, n_episodes: int, seed: int, episo
     envs = cfg.create_envs(n_envs=1)
     runs = []
     closers = []
-    for suite, by_task in envs.items():
+    for _suite, by_task in envs.items():
         for task_id, venv in by_task.items():
             closers.append(venv)
             for i in range(n_episodes):
@@ -169,8 +220,9 @@ def _steering(args, policy):
         return None
     from .steering import load_steering
 
-    return load_steering(policy, args.steer_artifact, alpha=args.steer_alpha, layer=args.steer_layer,
-                         backend=args.steer_backend)
+    return load_steering(
+        policy, args.steer_artifact, alpha=args.steer_alpha, layer=args.steer_layer, backend=args.steer_backend
+    )
 
 
 # ------------------------------------------------------------------ commands
@@ -181,8 +233,9 @@ def cmd_record(args) -> int:
     from .record import record
 
     policy, pre, post = load_policy(args.policy_path, args.policy_device)
-    runs, env_cfg, closers = make_runs(args.env_type, args.env_task, args.n_episodes, args.seed,
-                                       args.env_episode_length, args.env_discover)
+    runs, env_cfg, closers = make_runs(
+        args.env_type, args.env_task, args.n_episodes, args.seed, args.env_episode_length, args.env_discover
+    )
     env_pre, env_post = _env_processors(env_cfg, policy)
     suffix = ""
     if args.prompt:
@@ -191,17 +244,37 @@ def cmd_record(args) -> int:
         suffix = PROMPTS[args.prompt]
     try:
         ds, episodes = record(
-            policy, runs, args.dataset_root, layers=args.layers, repo_id=args.repo_id,
-            preprocessor=pre, postprocessor=post, env_preprocessor=env_pre, env_postprocessor=env_post,
-            steering=_steering(args, policy), task_suffix=suffix, fps=env_cfg.fps, use_videos=args.video,
-            policy_id=args.policy_id or args.policy_path, max_steps=args.max_steps, progress=args.progress,
+            policy,
+            runs,
+            args.dataset_root,
+            layers=args.layers,
+            repo_id=args.repo_id,
+            preprocessor=pre,
+            postprocessor=post,
+            env_preprocessor=env_pre,
+            env_postprocessor=env_post,
+            steering=_steering(args, policy),
+            task_suffix=suffix,
+            fps=env_cfg.fps,
+            use_videos=args.video,
+            policy_id=args.policy_id or args.policy_path,
+            max_steps=args.max_steps,
+            progress=args.progress,
         )
     finally:
         for v in closers:
             v.close()
     sr = sum(ep.success for ep in episodes) / max(1, len(episodes))
-    print(json.dumps({"dataset": str(args.dataset_root), "episodes": ds.num_episodes, "frames": ds.num_frames,
-                      "success_rate": sr}))
+    print(
+        json.dumps(
+            {
+                "dataset": str(args.dataset_root),
+                "episodes": ds.num_episodes,
+                "frames": ds.num_frames,
+                "success_rate": sr,
+            }
+        )
+    )
     return 0
 
 
@@ -214,24 +287,40 @@ def cmd_eval(args) -> int:
     if feature not in ("speed", "z-displacement"):
         feature = "speed"
     prompts = [p for p in args.prompts.split(",") if p.strip()]
-    runs, env_cfg, closers = make_runs(args.env_type, args.env_task, args.n_episodes, args.seed,
-                                       args.env_episode_length, args.env_discover)
+    runs, env_cfg, closers = make_runs(
+        args.env_type, args.env_task, args.n_episodes, args.seed, args.env_episode_length, args.env_discover
+    )
     env_pre, env_post = _env_processors(env_cfg, policy)
     try:
         res = evaluate(
-            policy, runs, args.output_dir, feature=feature, steering=steering, prompts=prompts,
-            preprocessor=pre, postprocessor=post, env_preprocessor=env_pre, env_postprocessor=env_post,
-            max_steps=args.max_steps, progress=args.progress,
-            extra={"policy": args.policy_id or args.policy_path, "env": args.env_type, "task": env_cfg.task,
-                   "artifact": args.steer_artifact},
+            policy,
+            runs,
+            args.output_dir,
+            feature=feature,
+            steering=steering,
+            prompts=prompts,
+            preprocessor=pre,
+            postprocessor=post,
+            env_preprocessor=env_pre,
+            env_postprocessor=env_post,
+            max_steps=args.max_steps,
+            progress=args.progress,
+            extra={
+                "policy": args.policy_id or args.policy_path,
+                "env": args.env_type,
+                "task": env_cfg.task,
+                "artifact": args.steer_artifact,
+            },
         )
     finally:
         for v in closers:
             v.close()
     for c in res["conditions"]:
         p = "-" if c["p_value"] is None else f"{c['p_value']:.3g}"
-        print(f"{c['name']:>24}  SR {100 * c['success_rate']:5.1f}%  {feature} {c['feature_mean']:.4f} "
-              f"(delta {c['delta_mean']:+.4f})  p {p}")
+        print(
+            f"{c['name']:>24}  SR {100 * c['success_rate']:5.1f}%  {feature} {c['feature_mean']:.4f} "
+            f"(delta {c['delta_mean']:+.4f})  p {p}"
+        )
     print(f"wrote {Path(args.output_dir) / 'stats.json'} and {res['plot']}")
     return 0
 

@@ -104,7 +104,9 @@ def _read_columns(root: Path, cols: list[str]) -> dict[str, np.ndarray]:
         t = pq.read_table(f, columns=cols)
         for c in cols:
             arr = t.column(c).combine_chunks()
-            while pa.types.is_list(arr.type) or pa.types.is_large_list(arr.type) or pa.types.is_fixed_size_list(arr.type):
+            while (
+                pa.types.is_list(arr.type) or pa.types.is_large_list(arr.type) or pa.types.is_fixed_size_list(arr.type)
+            ):
                 arr = arr.flatten()
             out[c].append(arr.to_numpy(zero_copy_only=False))
     n = sum(len(x) for x in out["index"]) if "index" in out else None

@@ -21,7 +21,7 @@ import json
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -74,10 +74,16 @@ def run_condition(
         for env, seed in tqdm(runs, desc=desc, disable=not progress):
             episodes.append(
                 run_episode(
-                    policy, env, seed, hooks,
-                    preprocessor=preprocessor, postprocessor=postprocessor,
-                    env_preprocessor=env_preprocessor, env_postprocessor=env_postprocessor,
-                    task_suffix=task_suffix, max_steps=max_steps,
+                    policy,
+                    env,
+                    seed,
+                    hooks,
+                    preprocessor=preprocessor,
+                    postprocessor=postprocessor,
+                    env_preprocessor=env_preprocessor,
+                    env_postprocessor=env_postprocessor,
+                    task_suffix=task_suffix,
+                    max_steps=max_steps,
                 )
             )
     return episodes
@@ -101,7 +107,10 @@ def paired_p(base: np.ndarray, other: np.ndarray) -> float | None:
 
 
 def summarize(
-    conditions: dict[str, list[Episode]], feature: str, steer_layer: int | None = None, alphas: dict | None = None,
+    conditions: dict[str, list[Episode]],
+    feature: str,
+    steer_layer: int | None = None,
+    alphas: dict | None = None,
     suffixes: dict | None = None,
 ) -> list[ConditionStats]:
     base = episode_values(conditions["baseline"], feature)
@@ -131,7 +140,10 @@ def summarize(
 
 
 def plot(
-    conditions: dict[str, list[Episode]], stats: list[ConditionStats], feature: str, path: str | Path,
+    conditions: dict[str, list[Episode]],
+    stats: list[ConditionStats],
+    feature: str,
+    path: str | Path,
     title: str | None = None,
 ) -> Path:
     import matplotlib
@@ -153,11 +165,23 @@ def plot(
         patch.set_facecolor(base_color)
         patch.set_alpha(0.85 if (n == "baseline" or significant) else 0.3)
         ymax = np.nanmax(data[k]) if len(data[k]) else 0.0
-        p_txt = "" if s.p_value is None else (f"\np<0.001" if s.p_value < 1e-3 else f"\np={s.p_value:.3f}")
-        ax.annotate(f"SR {100 * s.success_rate:.0f}%{p_txt}", (k + 1, ymax), textcoords="offset points",
-                    xytext=(0, 6), ha="center", fontsize=8)
-        ax.scatter(np.full(len(data[k]), k + 1) + np.linspace(-0.12, 0.12, len(data[k])), data[k], s=8,
-                   color="black", alpha=0.5, zorder=3)
+        p_txt = "" if s.p_value is None else ("\np<0.001" if s.p_value < 1e-3 else f"\np={s.p_value:.3f}")
+        ax.annotate(
+            f"SR {100 * s.success_rate:.0f}%{p_txt}",
+            (k + 1, ymax),
+            textcoords="offset points",
+            xytext=(0, 6),
+            ha="center",
+            fontsize=8,
+        )
+        ax.scatter(
+            np.full(len(data[k]), k + 1) + np.linspace(-0.12, 0.12, len(data[k])),
+            data[k],
+            s=8,
+            color="black",
+            alpha=0.5,
+            zorder=3,
+        )
     ax.set_ylabel({"speed": "mean speed (|a_xyz|)", "z-displacement": "accumulated |dz|"}.get(feature, feature))
     ax.set_title(title or f"{feature}: per-episode distribution")
     ymin, ymax = ax.get_ylim()
@@ -194,8 +218,12 @@ def evaluate(
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
     kw = dict(
-        preprocessor=preprocessor, postprocessor=postprocessor, env_preprocessor=env_preprocessor,
-        env_postprocessor=env_postprocessor, max_steps=max_steps, progress=progress,
+        preprocessor=preprocessor,
+        postprocessor=postprocessor,
+        env_preprocessor=env_preprocessor,
+        env_postprocessor=env_postprocessor,
+        max_steps=max_steps,
+        progress=progress,
     )
     conditions: dict[str, list[Episode]] = {"baseline": run_condition(policy, runs, desc="baseline", **kw)}
     alphas: dict[str, float] = {}
@@ -228,17 +256,30 @@ def evaluate(
             for e, ep in enumerate(conditions[name]):
                 for t, fr in enumerate(ep.frames):
                     fired = fr.steered.get(layer)
-                    f.write(json.dumps({
-                        "episode": e, "seed": ep.seed, "frame": t, "chunk": fr.chunk, "token": fr.token,
-                        "fired": None if fired is None else [bool(x) for x in fired],
-                    }) + "\n")
+                    f.write(
+                        json.dumps(
+                            {
+                                "episode": e,
+                                "seed": ep.seed,
+                                "frame": t,
+                                "chunk": fr.chunk,
+                                "token": fr.token,
+                                "fired": None if fired is None else [bool(x) for x in fired],
+                            }
+                        )
+                        + "\n"
+                    )
     result = {
         "feature": feature,
         "n_runs": len(runs),
         "conditions": [json_safe(asdict(s)) for s in stats],
         "plot": str(png),
-        "steering": None if steering is None else {
-            "layer": steering.layer, "alpha": steering.alpha, "method": steering.manifest.get("method"),
+        "steering": None
+        if steering is None
+        else {
+            "layer": steering.layer,
+            "alpha": steering.alpha,
+            "method": steering.manifest.get("method"),
             "direction": steering.manifest.get("feature", {}).get("direction"),
             "feature": steering.manifest.get("feature", {}).get("name"),
         },

@@ -20,8 +20,9 @@ positions.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -69,14 +70,14 @@ class ExpertHooks:
         self.active = False
 
     # ------------------------------------------------------------- config
-    def capture(self, *layers: int) -> "ExpertHooks":
+    def capture(self, *layers: int) -> ExpertHooks:
         for layer in layers:
             self.capture_layers.add(self.adapter.resolve_layer(self.policy, layer))
         if self.active:
             self._hook_missing_layers()
         return self
 
-    def steer(self, layer: int, apply: ApplyFn, alpha: float) -> "ExpertHooks":
+    def steer(self, layer: int, apply: ApplyFn, alpha: float) -> ExpertHooks:
         i = self.adapter.resolve_layer(self.policy, layer)
         self.steering[i] = SteerBinding(apply=apply, alpha=float(alpha))
         if self.active:
@@ -84,7 +85,7 @@ class ExpertHooks:
         return self
 
     # ------------------------------------------------------------ install
-    def __enter__(self) -> "ExpertHooks":
+    def __enter__(self) -> ExpertHooks:
         self.install()
         return self
 
@@ -159,9 +160,7 @@ class ExpertHooks:
         self._chunk = None
         if ch is None:
             return
-        self.last_chunk = {
-            i: torch.stack(steps).numpy() for i, steps in ch.steps.items() if steps
-        }
+        self.last_chunk = {i: torch.stack(steps).numpy() for i, steps in ch.steps.items() if steps}
         self.last_steer_log = ch.steer
         if self.keep_history:
             self.history.append(self.last_chunk)

@@ -21,8 +21,9 @@ and :mod:`.dataset_io` turns them into the fitting input.
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
@@ -164,10 +165,16 @@ def record(
         steer_layers = sorted(hooks.steering)
         for env, seed in tqdm(runs, total=n_runs or len(runs), desc="episodes", disable=not progress):
             ep = run_episode(
-                policy, env, seed, hooks,
-                preprocessor=preprocessor, postprocessor=postprocessor,
-                env_preprocessor=env_preprocessor, env_postprocessor=env_postprocessor,
-                task_suffix=task_suffix, max_steps=max_steps,
+                policy,
+                env,
+                seed,
+                hooks,
+                preprocessor=preprocessor,
+                postprocessor=postprocessor,
+                env_preprocessor=env_preprocessor,
+                env_postprocessor=env_postprocessor,
+                task_suffix=task_suffix,
+                max_steps=max_steps,
             )
             if not ep.frames:
                 continue
@@ -175,7 +182,11 @@ def record(
                 features = build_features(ep, layer_idx, steer_layers, use_videos)
                 env_fps = fps or _env_fps(env) or 20
                 ds = LeRobotDataset.create(
-                    repo_id=repo_id, fps=env_fps, features=features, root=root, use_videos=use_videos,
+                    repo_id=repo_id,
+                    fps=env_fps,
+                    features=features,
+                    root=root,
+                    use_videos=use_videos,
                 )
             for fr in ep.frames:
                 ds.add_frame(frame_dict(fr, ep, ds.features, layer_idx, steer_layers))

@@ -11,9 +11,9 @@ The apply function is pluggable: a *backend* is a factory ``path -> object`` wit
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from collections.abc import Callable
 from typing import Any
 
 from .adapters import HookPointError, PolicyAdapter, check_artifact_fits, get_adapter, policy_type_of
@@ -85,8 +85,7 @@ def load_steering(
     target = man["target"]
     if target["policy_type"] != adapter.policy_type and not allow_policy_mismatch:
         raise HookPointError(
-            f"artifact was fitted for policy type {target['policy_type']!r}, this policy is "
-            f"{policy_type_of(policy)!r}"
+            f"artifact was fitted for policy type {target['policy_type']!r}, this policy is {policy_type_of(policy)!r}"
         )
     if layer is None:
         layer = layer_from_target(target)

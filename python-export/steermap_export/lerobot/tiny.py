@@ -25,10 +25,44 @@ SPECIAL_TOKENS = [
     "<end_of_utterance>",
     "<row_1_col_1>",
 ]
-WORDS = (
-    "reach pick up put the red cube on green pad lift place move to a an it and of in do this "
-    "quickly slowly at high low height fast slow please robot arm gripper open close"
-).split()
+WORDS = [
+    "reach",
+    "pick",
+    "up",
+    "put",
+    "the",
+    "red",
+    "cube",
+    "on",
+    "green",
+    "pad",
+    "lift",
+    "place",
+    "move",
+    "to",
+    "a",
+    "an",
+    "it",
+    "and",
+    "of",
+    "in",
+    "do",
+    "this",
+    "quickly",
+    "slowly",
+    "at",
+    "high",
+    "low",
+    "height",
+    "fast",
+    "slow",
+    "please",
+    "robot",
+    "arm",
+    "gripper",
+    "open",
+    "close",
+]
 
 
 def write_tiny_vlm_dir(
@@ -48,9 +82,7 @@ def write_tiny_vlm_dir(
     path.mkdir(parents=True, exist_ok=True)
     vocab = {tok: i for i, tok in enumerate(SPECIAL_TOKENS + [".", ",", "\n"] + WORDS)}
     tok = Tokenizer(models.WordLevel(vocab=vocab, unk_token="<unk>"))
-    tok.pre_tokenizer = pre_tokenizers.Sequence(
-        [pre_tokenizers.WhitespaceSplit(), pre_tokenizers.Punctuation()]
-    )
+    tok.pre_tokenizer = pre_tokenizers.Sequence([pre_tokenizers.WhitespaceSplit(), pre_tokenizers.Punctuation()])
     tok.save(str(path / "tokenizer.json"))
     specials = {
         "fake_image_token": "<fake_token_around_image>",

@@ -90,9 +90,7 @@ class Steerer:
             raise SteermapError(ErrorCode.INVALID_ALPHA, f"alpha {alpha!r} is not in [0, 1]")
         alpha = float(alpha)
         if not isinstance(step, numbers.Integral) or isinstance(step, bool) or not (0 <= step < self.num_steps):
-            raise SteermapError(
-                ErrorCode.STEP_OUT_OF_RANGE, f"step {step!r} is outside [0, {self.num_steps})"
-            )
+            raise SteermapError(ErrorCode.STEP_OUT_OF_RANGE, f"step {step!r} is outside [0, {self.num_steps})")
         H = np.asarray(hidden)
         if H.dtype != np.float32:
             H = H.astype(np.float32)

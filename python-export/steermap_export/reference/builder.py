@@ -88,7 +88,12 @@ def new_manifest(
         "feature": feature,
         "method": method,
         "alpha": float(alpha),
-        "gate": {"kind": "linear", "calibration": calibration, "threshold": float(threshold), "aggregation": aggregation},
+        "gate": {
+            "kind": "linear",
+            "calibration": calibration,
+            "threshold": float(threshold),
+            "aggregation": aggregation,
+        },
         "provenance": prov,
     }
     if method == "dimas":

@@ -54,9 +54,7 @@ def decode(data: bytes | bytearray | memoryview, limits: Limits = Limits()) -> A
             cache[name] = container.array(name)
         return cache[name]
 
-    src = TensorSource(
-        {k: i.dtype for k, i in infos.items()}, {k: i.shape for k, i in infos.items()}, values
-    )
+    src = TensorSource({k: i.dtype for k, i in infos.items()}, {k: i.shape for k, i in infos.items()}, values)
     check_tensors(manifest, src, limits)
     tensors = {}
     for name in sorted(infos):

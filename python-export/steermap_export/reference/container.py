@@ -137,9 +137,7 @@ def strict_json_loads(text: str):
 
     Raises ``ValueError`` (incl. ``json.JSONDecodeError``) on any violation.
     """
-    value = json.loads(
-        text, parse_constant=_reject_constant, parse_float=_parse_float, parse_int=_parse_int
-    )
+    value = json.loads(text, parse_constant=_reject_constant, parse_float=_parse_float, parse_int=_parse_int)
     _check_strings(value)
     _check_depth(value)
     return value
@@ -201,9 +199,7 @@ def parse_container(data: bytes | bytearray | memoryview, limits: Limits = Limit
         )
     # §2.2.3
     if 8 + n > length:
-        raise SteermapError(
-            ErrorCode.TRUNCATED, f"header length {n} runs past the end of a {length}-byte file"
-        )
+        raise SteermapError(ErrorCode.TRUNCATED, f"header length {n} runs past the end of a {length}-byte file")
     # §2.2.4
     raw = bytes(data[8 : 8 + n])
     try:
@@ -238,12 +234,7 @@ def parse_container(data: bytes | bytearray | memoryview, limits: Limits = Limit
         if not isinstance(shape, list) or not all(_is_u64(s) for s in shape):
             raise _header_error(f"tensor {name!r}: shape is not an array of non-negative integers")
         offs = entry.get("data_offsets")
-        if (
-            not isinstance(offs, list)
-            or len(offs) != 2
-            or not all(_is_u64(o) for o in offs)
-            or offs[0] > offs[1]
-        ):
+        if not isinstance(offs, list) or len(offs) != 2 or not all(_is_u64(o) for o in offs) or offs[0] > offs[1]:
             raise _header_error(f"tensor {name!r}: data_offsets is not [begin, end] with begin <= end")
         infos[name] = TensorInfo(name, dtype, tuple(shape), offs[0], offs[1])
     # §2.2.6 (ties in begin are taken shortest first, i.e. ordered by (begin, end))
@@ -271,13 +262,13 @@ def parse_container(data: bytes | bytearray | memoryview, limits: Limits = Limit
             )
         expected = info.end
     if expected != buffer_len:
-        raise SteermapError(
-            ErrorCode.INVALID_OFFSETS, f"tensors end at {expected}, buffer is {buffer_len} bytes"
-        )
+        raise SteermapError(ErrorCode.INVALID_OFFSETS, f"tensors end at {expected}, buffer is {buffer_len} bytes")
     return Container(data, n, metadata, infos)
 
 
-def write_container(tensors: dict[str, tuple[str, tuple[int, ...], np.ndarray]], metadata: dict[str, str] | None) -> bytes:
+def write_container(
+    tensors: dict[str, tuple[str, tuple[int, ...], np.ndarray]], metadata: dict[str, str] | None
+) -> bytes:
     """Serialise with the safetensors library.
 
     ``tensors`` maps name -> (spec dtype, shape, C-contiguous little-endian numpy array of the
@@ -290,9 +281,7 @@ def write_container(tensors: dict[str, tuple[str, tuple[int, ...], np.ndarray]],
         if a.dtype.byteorder == ">":
             a = a.astype(a.dtype.newbyteorder("<"))
         keep.append(a)
-        specs[name] = TensorSpec(
-            dtype=_LIB_DTYPES[dtype], shape=list(shape), data_ptr=a.ctypes.data, data_len=a.nbytes
-        )
+        specs[name] = TensorSpec(dtype=_LIB_DTYPES[dtype], shape=list(shape), data_ptr=a.ctypes.data, data_len=a.nbytes)
     out = bytes(serialize(specs, metadata=metadata))
     del keep
     return out

@@ -31,9 +31,7 @@ class ErrorCode:
     ALL: frozenset[str] = frozenset()  # filled below
 
 
-ErrorCode.ALL = frozenset(
-    v for k, v in vars(ErrorCode).items() if k.isupper() and isinstance(v, str)
-)
+ErrorCode.ALL = frozenset(v for k, v in vars(ErrorCode).items() if k.isupper() and isinstance(v, str))
 
 #: Codes raised while loading an artifact (§2–§4).
 LOAD_CODES = ErrorCode.ALL - {

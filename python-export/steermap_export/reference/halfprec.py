@@ -21,9 +21,7 @@ def f32_to_bf16_bits(values: np.ndarray) -> np.ndarray:
     x = np.ascontiguousarray(values, dtype=np.float32)
     u = x.view(np.uint32)
     lsb = (u >> np.uint32(16)) & np.uint32(1)
-    rounded = ((u.astype(np.uint64) + np.uint64(0x7FFF) + lsb.astype(np.uint64)) >> np.uint64(16)).astype(
-        np.uint16
-    )
+    rounded = ((u.astype(np.uint64) + np.uint64(0x7FFF) + lsb.astype(np.uint64)) >> np.uint64(16)).astype(np.uint16)
     nan = np.isnan(x)
     if nan.any():
         quiet = ((u >> np.uint32(16)) | np.uint32(0x0040)).astype(np.uint16)
@@ -43,7 +41,7 @@ class BF16Array:
         self.bits = np.ascontiguousarray(b)
 
     @classmethod
-    def from_float32(cls, values) -> "BF16Array":
+    def from_float32(cls, values) -> BF16Array:
         """Round float values to BF16 (nearest, ties to even)."""
         return cls(f32_to_bf16_bits(np.asarray(values, dtype=np.float32)))
 
@@ -59,8 +57,10 @@ class BF16Array:
         return int(self.bits.size)
 
     def __eq__(self, other: object) -> bool:
-        return isinstance(other, BF16Array) and self.bits.shape == other.bits.shape and bool(
-            np.array_equal(self.bits, other.bits)
+        return (
+            isinstance(other, BF16Array)
+            and self.bits.shape == other.bits.shape
+            and bool(np.array_equal(self.bits, other.bits))
         )
 
     def __repr__(self) -> str:

@@ -134,9 +134,7 @@ def _short(v) -> str:
 def validate_header_fields(m: dict) -> None:
     """§3.2, in order."""
     if m.get("format", _MISSING) != FORMAT or not isinstance(m.get("format"), str):
-        raise SteermapError(
-            ErrorCode.UNSUPPORTED_FORMAT, f"format must be \"steermap\", got {_short(m.get('format'))}"
-        )
+        raise SteermapError(ErrorCode.UNSUPPORTED_FORMAT, f'format must be "steermap", got {_short(m.get("format"))}')
     version = m.get("format_version", _MISSING)
     if not isinstance(version, str) or _VERSION_RE.fullmatch(version) is None:
         raise SteermapError(
@@ -200,7 +198,7 @@ def validate_body(m: dict, limits: Limits = Limits()) -> None:
 
     if d > limits.max_hidden_size:
         raise over(f"target.hidden_size {d} exceeds max_hidden_size {limits.max_hidden_size}")
-    if M > limits.max_num_steps:
+    if limits.max_num_steps < M:
         raise over(f"target.num_steps {M} exceeds max_num_steps {limits.max_num_steps}")
     if len(tokens) > limits.max_tokens:
         raise over(f"{len(tokens)} tokens exceed max_tokens {limits.max_tokens}")

@@ -158,9 +158,18 @@ def dimas_artifact(
     half = any(t != "f32" for t in dtypes)
     target_samples = target_samples or plan != "none"
     man = manifest(
-        d=d, M=M, tokens=tokens, method="dimas", direction=direction, calibration=calibration,
-        threshold=threshold, aggregation=aggregation, alpha=alpha, plan=plan,
-        target_samples=target_samples, half=half,
+        d=d,
+        M=M,
+        tokens=tokens,
+        method="dimas",
+        direction=direction,
+        calibration=calibration,
+        threshold=threshold,
+        aggregation=aggregation,
+        alpha=alpha,
+        plan=plan,
+        target_samples=target_samples,
+        half=half,
     )
     u = unit(rng, d)
     sgn = 1.0 if direction == "decrease" else -1.0
@@ -203,8 +212,15 @@ def linear_artifact(
     alpha: float = 0.5,
 ) -> Artifact:
     man = manifest(
-        d=d, M=M, tokens=tokens, method=method, direction=direction, calibration=calibration,
-        threshold=threshold, aggregation=aggregation, alpha=alpha,
+        d=d,
+        M=M,
+        tokens=tokens,
+        method=method,
+        direction=direction,
+        calibration=calibration,
+        threshold=threshold,
+        aggregation=aggregation,
+        alpha=alpha,
     )
     u = unit(rng, d)
     sgn = 1.0 if direction == "decrease" else -1.0

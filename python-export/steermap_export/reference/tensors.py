@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -103,10 +103,8 @@ def check_structure(manifest: dict, src: TensorSource, limits: Limits = Limits()
             if dt not in req.dtypes:
                 hint = ""
                 if dt in HALF_DTYPES and req.kind in SAMPLE_TENSORS:
-                    hint = " (half precision needs requires: [\"half-precision\"])"
-                raise SteermapError(
-                    ErrorCode.DTYPE_MISMATCH, f"{name} is {dt}, allowed: {'/'.join(req.dtypes)}{hint}"
-                )
+                    hint = ' (half precision needs requires: ["half-precision"])'
+                raise SteermapError(ErrorCode.DTYPE_MISMATCH, f"{name} is {dt}, allowed: {'/'.join(req.dtypes)}{hint}")
             shape = src.shapes[name]
             _check_shape(req.kind, name, shape, d, dims, limits)
         all_dims.append(dims)
@@ -175,6 +173,7 @@ def check_finite(manifest: dict, src: TensorSource) -> None:
 
 def check_values(manifest: dict, src: TensorSource, dims: list[dict]) -> None:
     """§4.3.3 in table order (plan mass per source row after the step's plan tensors)."""
+
     def bad(msg: str) -> SteermapError:
         return SteermapError(ErrorCode.INVALID_VALUE, msg)
 

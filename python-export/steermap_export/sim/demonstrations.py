@@ -45,15 +45,17 @@ def record_episode(ds, env, obs, *, speed: float, height: float) -> bool:
     for _ in range(env._max_episode_steps):
         a = base.expert_action(speed=speed, height=height)
         nxt, r, term, trunc, info = env.step(a)
-        ds.add_frame({
-            "task": env.task_description,
-            "observation.images.image": obs["pixels"]["image"],
-            "observation.state": obs["agent_pos"],
-            "action": a.astype(np.float32),
-            "next.reward": np.array([r], dtype=np.float32),
-            "next.success": np.array([info["is_success"]], dtype=bool),
-            "next.done": np.array([term or trunc], dtype=bool),
-        })
+        ds.add_frame(
+            {
+                "task": env.task_description,
+                "observation.images.image": obs["pixels"]["image"],
+                "observation.state": obs["agent_pos"],
+                "action": a.astype(np.float32),
+                "next.reward": np.array([r], dtype=np.float32),
+                "next.success": np.array([info["is_success"]], dtype=bool),
+                "next.done": np.array([term or trunc], dtype=bool),
+            }
+        )
         obs = nxt
         if term or trunc:
             success = bool(info["is_success"])
@@ -80,8 +82,13 @@ def collect(
     from tqdm.auto import tqdm
 
     rng = np.random.default_rng(seed)
-    ds = LeRobotDataset.create(repo_id=repo_id, fps=TabletopEnv.metadata["render_fps"],
-                               features=features(image_size, use_videos), root=root, use_videos=use_videos)
+    ds = LeRobotDataset.create(
+        repo_id=repo_id,
+        fps=TabletopEnv.metadata["render_fps"],
+        features=features(image_size, use_videos),
+        root=root,
+        use_videos=use_videos,
+    )
     todo = [(t, i) for t in tasks for i in range(episodes)]
     for task, i in tqdm(todo, desc="demos", disable=not progress):
         env = TabletopEnv(task, image_size=image_size)
@@ -105,8 +112,15 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--video", action="store_true")
     a = p.parse_args(argv)
-    ds = collect(a.root, [t for t in a.tasks.split(",") if t], a.episodes, a.repo_id,
-                 first_init_state=a.first_init_state, use_videos=a.video, seed=a.seed)
+    ds = collect(
+        a.root,
+        [t for t in a.tasks.split(",") if t],
+        a.episodes,
+        a.repo_id,
+        first_init_state=a.first_init_state,
+        use_videos=a.video,
+        seed=a.seed,
+    )
     print(f"wrote {ds.num_episodes} episodes, {ds.num_frames} frames to {a.root}")
     return 0
 

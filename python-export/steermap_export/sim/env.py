@@ -116,7 +116,9 @@ class TabletopEnv(gym.Env):
 
         xml = _scene_xml()
         if self.image_size != 64:
-            xml = xml.replace('offwidth="64" offheight="64"', f'offwidth="{self.image_size}" offheight="{self.image_size}"')
+            xml = xml.replace(
+                'offwidth="64" offheight="64"', f'offwidth="{self.image_size}" offheight="{self.image_size}"'
+            )
         self.model = mujoco.MjModel.from_xml_string(xml)
         self.data = mujoco.MjData(self.model)
         self._renderer: mujoco.Renderer | None = None
@@ -176,9 +178,7 @@ class TabletopEnv(gym.Env):
             return bool(self._grasped and cube[2] > self.LIFT_HEIGHT)
         # place: cube resting on the pad, released
         return bool(
-            not self._grasped
-            and np.linalg.norm(cube[:2] - self.pad_pos[:2]) < 0.04
-            and cube[2] < self.CUBE_HALF + 0.01
+            not self._grasped and np.linalg.norm(cube[:2] - self.pad_pos[:2]) < 0.04 and cube[2] < self.CUBE_HALF + 0.01
         )
 
     def _info(self) -> dict[str, Any]:

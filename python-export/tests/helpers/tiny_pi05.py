@@ -10,7 +10,6 @@ surrounding ``PI05Pytorch`` is assembled without its ``__init__`` and runs LeRob
 
 from __future__ import annotations
 
-
 # --------------------------------------------------------------------------- pi0.5
 
 
@@ -128,9 +127,7 @@ def pi05_sample_actions(model, noise, context_seed: int = 0, prefix_len: int = 4
     masks, cache = pi05_prefix_cache(model, noise.shape[0], prefix_len, context_seed)
     with torch.no_grad():
         return euler_integrate(
-            lambda x_t, t: model.denoise_step(
-                prefix_pad_masks=masks, past_key_values=cache, x_t=x_t, timestep=t
-            ),
+            lambda x_t, t: model.denoise_step(prefix_pad_masks=masks, past_key_values=cache, x_t=x_t, timestep=t),
             noise,
             model.config.num_inference_steps,
             rtc_processor=None,
@@ -172,8 +169,12 @@ def _tiny_pi05_policy_cls():
 
             self._deque = deque
             self.model = build_tiny_pi05_model(
-                hidden=hidden, layers=layers, chunk_size=chunk_size, max_action_dim=max_action_dim,
-                num_steps=num_steps, seed=seed,
+                hidden=hidden,
+                layers=layers,
+                chunk_size=chunk_size,
+                max_action_dim=max_action_dim,
+                num_steps=num_steps,
+                seed=seed,
             )
             cfg = self.model.config
             cfg.type = "pi05"
