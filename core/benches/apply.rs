@@ -21,70 +21,23 @@ use std::hint::black_box;
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 use steermap::manifest::Method;
 use steermap::nn::Strategy;
-use steermap::{Artifact, ArtifactBuilder, Steerer};
+use steermap::synth::{LowRank, Rng};
+use steermap::{Artifact, ArtifactBuilder, Steerer, StepMap};
 
 const N: usize = 3500;
 const D: usize = 720;
 const STEPS: usize = 10;
 const QUERIES: usize = 64;
 
-struct Rng(u64);
-impl Rng {
-    fn u(&mut self) -> f64 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (self.0 >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn normal(&mut self) -> f32 {
-        let (a, b) = (self.u().max(1e-300), self.u());
-        ((-2.0 * a.ln()).sqrt() * (2.0 * std::f64::consts::PI * b).cos()) as f32
-    }
-}
-
-struct LowRank {
-    basis: Vec<f32>,
-    offset: Vec<f32>,
-    rank: usize,
-}
-
-impl LowRank {
-    fn new(rng: &mut Rng, rank: usize) -> Self {
-        LowRank {
-            basis: (0..rank * D)
-                .map(|_| rng.normal() / (D as f32).sqrt())
-                .collect(),
-            offset: (0..D).map(|_| rng.normal()).collect(),
-            rank,
-        }
-    }
-    fn sample(&self, rng: &mut Rng, rows: usize) -> Vec<f32> {
-        let mut out = vec![0.0f32; rows * D];
-        for row in out.chunks_exact_mut(D) {
-            for j in 0..self.rank {
-                let c = rng.normal() * 8.0 / (1.0 + j as f32).sqrt();
-                for (o, &b) in row.iter_mut().zip(&self.basis[j * D..(j + 1) * D]) {
-                    *o += c * b;
-                }
-            }
-            for (o, &m) in row.iter_mut().zip(&self.offset) {
-                *o += m + 0.05 * rng.normal();
-            }
-        }
-        out
-    }
-}
-
 /// (artifact, per-step queries)
 fn synthetic(structured: bool) -> (Artifact, Vec<Vec<Vec<f32>>>) {
-    let mut rng = Rng(if structured { 17 } else { 23 });
+    let mut rng = Rng::new(if structured { 17 } else { 23 });
     let mut b = ArtifactBuilder::new(Method::Dimas, D, STEPS, &[0]);
     let mut queries = Vec::new();
     for m in 0..STEPS {
         b.gate(m, vec![0.0; D], 1.0); // always fires
         let (source, q) = if structured {
-            let model = LowRank::new(&mut rng, 24);
+            let model = LowRank::new(&mut rng, D, 24, 8.0, 0.05);
             (model.sample(&mut rng, N), model.sample(&mut rng, QUERIES))
         } else {
             (
@@ -110,11 +63,13 @@ fn from_file(path: &str) -> (Artifact, Vec<Vec<Vec<f32>>>) {
     let artifact = Artifact::from_bytes(&bytes).expect("valid artifact");
     let d = artifact.hidden_size();
     let n_tokens = artifact.tokens().iter().max().map_or(1, |t| t + 1);
-    let mut rng = Rng(5);
+    let mut rng = Rng::new(5);
     let mut queries = Vec::new();
     for m in 0..artifact.num_steps() {
-        let step = artifact.step(m).expect("step");
-        let src = step.source.and_then(|t| t.as_f32()).unwrap_or(&[]);
+        let src = match &artifact.steps()[m].map {
+            StepMap::Dimas { source, .. } => source.values(),
+            _ => &[],
+        };
         let rows = src.len() / d.max(1);
         let mut per_step = Vec::new();
         for qi in 0..QUERIES {
@@ -147,7 +102,7 @@ fn bench_set(c: &mut Criterion, label: &str, artifact: &Artifact, queries: &[Vec
         ("gemv-filter", Strategy::GemvFilter),
         ("brute", Strategy::BruteForce),
     ] {
-        let mut steerer = Steerer::new(artifact).expect("prepare");
+        let mut steerer = Steerer::new(artifact);
         steerer.set_nn_strategy(strategy);
         let alpha = steerer.default_alpha();
         // Report how often the gate fires and how many exact distances the search evaluates.
@@ -196,9 +151,10 @@ fn benches(c: &mut Criterion) {
     if let Ok(path) = std::env::var("STEERMAP_BENCH_ARTIFACT") {
         let (artifact, queries) = from_file(&path);
         let n = artifact
-            .step(0)
-            .and_then(|s| s.source)
-            .map_or(0, |t| t.shape().first().copied().unwrap_or(0));
+            .steps()
+            .first()
+            .and_then(|s| s.source_rows())
+            .unwrap_or(0);
         eprintln!(
             "artifact {path}: method {}, d = {}, M = {}, |T| = {}, n(step 0) = {n}",
             artifact.manifest().method,
@@ -213,7 +169,7 @@ fn benches(c: &mut Criterion) {
         let t0 = std::time::Instant::now();
         let (artifact, queries) = synthetic(structured);
         let t1 = std::time::Instant::now();
-        let _ = Steerer::new(&artifact).expect("prepare");
+        let _ = Steerer::new(&artifact);
         eprintln!(
             "{}: build {:.2}s, Steerer::new (prepare, {STEPS} steps) {:.3}s",
             if structured {

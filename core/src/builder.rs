@@ -12,7 +12,7 @@ use crate::manifest::{
     GateKind, Manifest, MapConfig, Method, Plan, Target,
 };
 use crate::tensor::{Dtype, Tensor};
-use crate::validate::{Role, tensor_name};
+use crate::layout::{Role, tensor_name};
 
 /// Builds an artifact step by step. [`ArtifactBuilder::build`] validates it exactly as a reader
 /// would; [`ArtifactBuilder::to_bytes_unchecked`] writes whatever was put in (for producing

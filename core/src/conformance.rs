@@ -8,6 +8,7 @@ use serde::Deserialize;
 use crate::artifact::Artifact;
 use crate::error::{Error, ErrorCode};
 use crate::runtime::Steerer;
+use crate::tensor::f32s_from_le;
 
 /// The `manifest.json` of a conformance directory (§10.1).
 #[derive(Debug, Clone, Deserialize)]
@@ -244,8 +245,7 @@ where
                 atol: case.atol.unwrap_or(defaults.atol),
                 rtol: case.rtol.unwrap_or(defaults.rtol),
             };
-            let mut steerer = Steerer::new(&artifact)
-                .map_err(|e| format!("cannot prepare runtime: {}: {e}", e.code()))?;
+            let mut steerer = Steerer::new(&artifact);
             for (i, call) in calls.iter().enumerate() {
                 check_call(&mut steerer, call, tol).map_err(|e| format!("call {i}: {e}"))?;
             }
@@ -254,18 +254,11 @@ where
     }
 }
 
-fn decode_f32(bytes: &[u8]) -> Vec<f32> {
-    bytes
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect()
-}
-
 /// Runs one call and compares it with the record (§10.2, §10.3).
 // The negated comparison is deliberate: a NaN output must not match.
 #[allow(clippy::neg_cmp_op_on_partial_ord)]
 pub fn check_call(steerer: &mut Steerer, call: &Call, tol: Tolerances) -> Result<(), String> {
-    let mut hidden = decode_f32(&call.hidden);
+    let mut hidden = f32s_from_le(&call.hidden);
     if call.hidden.len() % 4 != 0 {
         // A block that is not a whole number of f32 values can never have n_tokens × d values;
         // make sure the length check sees a mismatch.
@@ -308,7 +301,7 @@ pub fn check_call(steerer: &mut Steerer, call: &Call, tol: Tolerances) -> Result
             let expected = call
                 .expected
                 .as_deref()
-                .map(decode_f32)
+                .map(f32s_from_le)
                 .ok_or_else(|| "call has neither `error` nor `expected`".to_owned())?;
             let want_steered: Vec<usize> = call
                 .steered

@@ -1,12 +1,12 @@
 //! The safetensors container (spec §2): ordered structural checks and the deterministic writer.
 //!
 //! Reading performs every §2.2 check itself, in spec order, before anything sized by the header
-//! is allocated (§2.3); only then are the bytes handed to the `safetensors` crate, whose own
-//! checks are a subset of ours (any disagreement is reported as `invalid_header`).
+//! is allocated (§2.3). That the `safetensors` crate accepts every file we accept is a property
+//! checked by the fuzz target and the property tests, not on every load.
 //! Writing uses `safetensors::serialize`, so the tensor layout is the library's own ordering
 //! (§9).
 
-use std::borrow::Cow;
+use std::borrow::{Borrow, Cow};
 use std::collections::{BTreeMap, HashMap};
 
 use serde_json::Value;
@@ -16,35 +16,35 @@ use crate::limits::Limits;
 use crate::tensor::{Dtype, Tensor};
 
 /// The metadata key holding the manifest (§3.1).
-pub const MANIFEST_KEY: &str = "steermap";
+pub(crate) const MANIFEST_KEY: &str = "steermap";
 
 /// One tensor entry of a checked header.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct TensorEntry {
+pub(crate) struct TensorEntry {
     /// Declared dtype.
-    pub dtype: Dtype,
+    pub(crate) dtype: Dtype,
     /// Declared shape (each dimension fits in the file, see §2.3).
-    pub shape: Vec<u64>,
+    pub(crate) shape: Vec<u64>,
     /// Byte range within the data buffer.
-    pub begin: usize,
+    pub(crate) begin: usize,
     /// End of the byte range (exclusive).
-    pub end: usize,
+    pub(crate) end: usize,
 }
 
 /// A structurally valid container (§2.2 passed): header metadata, tensor entries and data.
 #[derive(Debug, Clone)]
-pub struct Container<'a> {
+pub(crate) struct Container<'a> {
     /// `__metadata__`, if present.
-    pub metadata: Option<BTreeMap<String, String>>,
+    pub(crate) metadata: Option<BTreeMap<String, String>>,
     /// Tensor entries by name.
-    pub tensors: BTreeMap<String, TensorEntry>,
+    pub(crate) tensors: BTreeMap<String, TensorEntry>,
     /// The data buffer (file minus length prefix and header).
-    pub buffer: &'a [u8],
+    pub(crate) buffer: &'a [u8],
 }
 
 impl<'a> Container<'a> {
     /// Performs the §2.2 checks (and the §7 `max_file_bytes` limit) in spec order.
-    pub fn parse(bytes: &'a [u8], limits: &Limits) -> Result<Container<'a>, Error> {
+    pub(crate) fn parse(bytes: &'a [u8], limits: &Limits) -> Result<Container<'a>, Error> {
         let file_len = bytes.len() as u64;
         if file_len > limits.max_file_bytes {
             return Err(Error::limit_exceeded(format!(
@@ -186,28 +186,6 @@ impl<'a> Container<'a> {
             );
         }
 
-        // Cross-check with the safetensors crate; everything it checks we have checked above.
-        // The crate reads dimensions as usize, so on 32-bit targets (wasm32) it rejects a
-        // spec-valid zero-size tensor with a dimension ≥ 2³²: skip the cross-check there.
-        let dims_fit_usize = checked
-            .values()
-            .all(|t| t.shape.iter().all(|&dim| usize::try_from(dim).is_ok()));
-        if !dims_fit_usize {
-            return Ok(Container {
-                metadata,
-                tensors: checked,
-                buffer,
-            });
-        }
-        if let Err(e) = safetensors::SafeTensors::deserialize(bytes) {
-            return Err(match e {
-                safetensors::SafeTensorError::HeaderTooLarge => {
-                    Error::limit_exceeded(format!("safetensors reader: {e}"))
-                }
-                other => Error::invalid_header(format!("safetensors reader: {other}")),
-            });
-        }
-
         Ok(Container {
             metadata,
             tensors: checked,
@@ -216,7 +194,7 @@ impl<'a> Container<'a> {
     }
 
     /// The manifest string of `__metadata__["steermap"]` (§3.1).
-    pub fn manifest_str(&self) -> Result<&str, Error> {
+    pub(crate) fn manifest_str(&self) -> Result<&str, Error> {
         let meta = self
             .metadata
             .as_ref()
@@ -227,7 +205,7 @@ impl<'a> Container<'a> {
     }
 
     /// The raw bytes of a tensor.
-    pub fn bytes_of(&self, entry: &TensorEntry) -> Result<&'a [u8], Error> {
+    pub(crate) fn bytes_of(&self, entry: &TensorEntry) -> Result<&'a [u8], Error> {
         self.buffer
             .get(entry.begin..entry.end)
             .ok_or_else(|| Error::invalid_offsets("tensor range outside the buffer"))
@@ -335,28 +313,39 @@ impl safetensors::View for &EncodedView {
     }
 }
 
-/// Writes a container whose only metadata entry is `steermap` = `manifest_json` (§3.1, §9).
-pub fn write<'t>(
-    manifest_json: &str,
-    tensors: impl IntoIterator<Item = (&'t str, &'t Tensor)>,
+/// Writes a safetensors file (§2) with the given `__metadata__` and tensors, laid out by the
+/// `safetensors` crate (sorted by dtype alignment, then name), so equal inputs give equal bytes.
+pub fn write_safetensors<N: AsRef<str>, T: Borrow<Tensor>>(
+    metadata: Option<BTreeMap<String, String>>,
+    tensors: impl IntoIterator<Item = (N, T)>,
 ) -> Result<Vec<u8>, Error> {
-    let encoded: Vec<(&str, EncodedView)> = tensors
+    let encoded: Vec<(N, EncodedView)> = tensors
         .into_iter()
         .map(|(name, t)| {
+            let t = t.borrow();
             (
                 name,
                 EncodedView {
                     dtype: t.dtype().to_safetensors(),
                     shape: t.shape().to_vec(),
-                    bytes: t.encode(),
+                    bytes: t.to_le_bytes(),
                 },
             )
         })
         .collect();
-    let mut meta = HashMap::new();
-    meta.insert(MANIFEST_KEY.to_owned(), manifest_json.to_owned());
-    safetensors::serialize(encoded.iter().map(|(n, v)| (*n, v)), Some(meta))
+    let metadata: Option<HashMap<String, String>> = metadata.map(|m| m.into_iter().collect());
+    safetensors::serialize(encoded.iter().map(|(n, v)| (n.as_ref(), v)), metadata)
         .map_err(|e| Error::io(format!("safetensors writer: {e}")))
+}
+
+/// Writes an artifact container whose only metadata entry is `steermap` = `manifest_json`
+/// (§3.1, §9).
+pub(crate) fn write<N: AsRef<str>, T: Borrow<Tensor>>(
+    manifest_json: &str,
+    tensors: impl IntoIterator<Item = (N, T)>,
+) -> Result<Vec<u8>, Error> {
+    let meta = BTreeMap::from([(MANIFEST_KEY.to_owned(), manifest_json.to_owned())]);
+    write_safetensors(Some(meta), tensors)
 }
 
 #[cfg(test)]
@@ -483,7 +472,7 @@ mod tests {
         assert_eq!(c.manifest_str().unwrap(), "{\"k\":1}");
         let e = &c.tensors["a"];
         assert_eq!(e.dtype, Dtype::F32);
-        assert_eq!(c.bytes_of(e).unwrap(), &a.encode()[..]);
+        assert_eq!(c.bytes_of(e).unwrap(), &a.to_le_bytes()[..]);
         // 8-byte alignment of the header as in the safetensors library
         let n = u64::from_le_bytes(bytes[..8].try_into().unwrap());
         assert_eq!(n % 8, 0);

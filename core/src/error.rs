@@ -3,109 +3,95 @@
 use core::fmt;
 use core::str::FromStr;
 
-/// The stable error codes of spec §8, one per failure class.
-///
-/// [`ErrorCode::as_str`] gives the exact snake_case string of the spec; conformance vectors and
-/// the CLI use those strings.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-#[non_exhaustive]
-pub enum ErrorCode {
-    /// `io`: the file could not be read or written (tools only).
-    Io,
-    /// `truncated`: file shorter than its own header says (§2.2).
-    Truncated,
-    /// `limit_exceeded`: a size beyond the configured limits (§2.2, §3, §4.3, §7).
-    LimitExceeded,
-    /// `invalid_header`: the safetensors header is malformed (§2.2).
-    InvalidHeader,
-    /// `invalid_offsets`: tensor offsets or sizes are inconsistent (§2.2).
-    InvalidOffsets,
-    /// `missing_manifest`: no `steermap` metadata key (§3.1).
-    MissingManifest,
-    /// `invalid_manifest`: manifest JSON, type or enumeration error (§3.1–§3.4).
-    InvalidManifest,
-    /// `unsupported_format`: `format` is not `steermap` (§3.2).
-    UnsupportedFormat,
-    /// `unsupported_version`: unknown major version (§3.2).
-    UnsupportedVersion,
-    /// `unsupported_feature`: unknown entry in `requires` (§3.2).
-    UnsupportedFeature,
-    /// `invalid_value`: a value outside its allowed range (§3.4, §4.3).
-    InvalidValue,
-    /// `missing_tensor`: a required tensor is absent (§4.3).
-    MissingTensor,
-    /// `dtype_mismatch`: a tensor has a dtype the spec does not allow there (§4.2, §4.3).
-    DtypeMismatch,
-    /// `shape_mismatch`: a tensor's shape disagrees with d, n, k, r (§4.3).
-    ShapeMismatch,
-    /// `non_finite`: NaN or Inf in a tensor (§4.3).
-    NonFinite,
-    /// `image_mismatch`: images disagree with the stored plan (§4.4, deep validation).
-    ImageMismatch,
-    /// `invalid_alpha`: α outside [0, 1] or not finite (§6.1).
-    InvalidAlpha,
-    /// `step_out_of_range`: m ≥ M (§6.1).
-    StepOutOfRange,
-    /// `hidden_size_mismatch`: block length ≠ n_tokens × d (§6.1).
-    HiddenSizeMismatch,
-    /// `token_out_of_range`: a selected token ≥ n_tokens (§6.1).
-    TokenOutOfRange,
-    /// `non_finite_input`: NaN or Inf in the block (§6.1).
-    NonFiniteInput,
+/// Writes the §8 catalogue once: each row gives the variant, its constructor on [`Error`], the
+/// code string, the spec clauses that raise it and the meaning, all as in the §8 table (a test
+/// compares them with `spec/SPEC.md`). Everything else about codes is generated from it.
+macro_rules! error_codes {
+    ($($variant:ident, $ctor:ident, $code:literal, $clause:literal, $meaning:literal;)*) => {
+        /// The stable error codes of spec §8, one per failure class.
+        ///
+        /// [`ErrorCode::as_str`] gives the exact snake_case string of the spec; conformance
+        /// vectors and the CLI use those strings.
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+        #[non_exhaustive]
+        pub enum ErrorCode {
+            $(
+                #[doc = concat!("`", $code, "` (", $clause, "): ", $meaning, ".")]
+                $variant,
+            )*
+        }
+
+        impl ErrorCode {
+            /// Every code, in the order of the §8 table.
+            pub const ALL: &'static [ErrorCode] = &[$(ErrorCode::$variant),*];
+
+            /// The exact snake_case code string of spec §8.
+            pub const fn as_str(self) -> &'static str {
+                match self {
+                    $(ErrorCode::$variant => $code,)*
+                }
+            }
+
+            /// The "raised by" column of §8: the clauses that raise it (`tools` for `io`).
+            pub const fn clause(self) -> &'static str {
+                match self {
+                    $(ErrorCode::$variant => $clause,)*
+                }
+            }
+
+            /// The "meaning" column of §8.
+            pub const fn description(self) -> &'static str {
+                match self {
+                    $(ErrorCode::$variant => $meaning,)*
+                }
+            }
+        }
+
+        impl Error {
+            $(
+                #[doc = concat!("An error with code [`ErrorCode::", stringify!($variant), "`].")]
+                pub fn $ctor(message: impl Into<String>) -> Self {
+                    Error::new(ErrorCode::$variant, message)
+                }
+            )*
+        }
+    };
 }
 
-impl ErrorCode {
-    /// Every code, in the order of the §8 table.
-    pub const ALL: [ErrorCode; 21] = [
-        ErrorCode::Io,
-        ErrorCode::Truncated,
-        ErrorCode::LimitExceeded,
-        ErrorCode::InvalidHeader,
-        ErrorCode::InvalidOffsets,
-        ErrorCode::MissingManifest,
-        ErrorCode::InvalidManifest,
-        ErrorCode::UnsupportedFormat,
-        ErrorCode::UnsupportedVersion,
-        ErrorCode::UnsupportedFeature,
-        ErrorCode::InvalidValue,
-        ErrorCode::MissingTensor,
-        ErrorCode::DtypeMismatch,
-        ErrorCode::ShapeMismatch,
-        ErrorCode::NonFinite,
-        ErrorCode::ImageMismatch,
-        ErrorCode::InvalidAlpha,
-        ErrorCode::StepOutOfRange,
-        ErrorCode::HiddenSizeMismatch,
-        ErrorCode::TokenOutOfRange,
-        ErrorCode::NonFiniteInput,
-    ];
-
-    /// The exact snake_case code string of spec §8.
-    pub const fn as_str(self) -> &'static str {
-        match self {
-            ErrorCode::Io => "io",
-            ErrorCode::Truncated => "truncated",
-            ErrorCode::LimitExceeded => "limit_exceeded",
-            ErrorCode::InvalidHeader => "invalid_header",
-            ErrorCode::InvalidOffsets => "invalid_offsets",
-            ErrorCode::MissingManifest => "missing_manifest",
-            ErrorCode::InvalidManifest => "invalid_manifest",
-            ErrorCode::UnsupportedFormat => "unsupported_format",
-            ErrorCode::UnsupportedVersion => "unsupported_version",
-            ErrorCode::UnsupportedFeature => "unsupported_feature",
-            ErrorCode::InvalidValue => "invalid_value",
-            ErrorCode::MissingTensor => "missing_tensor",
-            ErrorCode::DtypeMismatch => "dtype_mismatch",
-            ErrorCode::ShapeMismatch => "shape_mismatch",
-            ErrorCode::NonFinite => "non_finite",
-            ErrorCode::ImageMismatch => "image_mismatch",
-            ErrorCode::InvalidAlpha => "invalid_alpha",
-            ErrorCode::StepOutOfRange => "step_out_of_range",
-            ErrorCode::HiddenSizeMismatch => "hidden_size_mismatch",
-            ErrorCode::TokenOutOfRange => "token_out_of_range",
-            ErrorCode::NonFiniteInput => "non_finite_input",
-        }
-    }
+error_codes! {
+    Io, io, "io", "tools", "the file could not be read or written";
+    Truncated, truncated, "truncated", "§2.2",
+        "file shorter than 8 bytes or than 8 + N (a cut-off tensor buffer is `invalid_offsets`, §2.2.6)";
+    LimitExceeded, limit_exceeded, "limit_exceeded", "§2.2, §3, §4.3, §7",
+        "a size beyond the configured limits";
+    InvalidHeader, invalid_header, "invalid_header", "§2.2", "the safetensors header is malformed";
+    InvalidOffsets, invalid_offsets, "invalid_offsets", "§2.2",
+        "tensor offsets or sizes are inconsistent";
+    MissingManifest, missing_manifest, "missing_manifest", "§3.1", "no `steermap` metadata key";
+    InvalidManifest, invalid_manifest, "invalid_manifest", "§3.1–§3.4",
+        "manifest JSON, type or enumeration error";
+    UnsupportedFormat, unsupported_format, "unsupported_format", "§3.2",
+        "`format` is not `steermap`";
+    UnsupportedVersion, unsupported_version, "unsupported_version", "§3.2",
+        "unknown major version";
+    UnsupportedFeature, unsupported_feature, "unsupported_feature", "§3.2",
+        "unknown entry in `requires`";
+    InvalidValue, invalid_value, "invalid_value", "§3.4, §4.3", "a value outside its allowed range";
+    MissingTensor, missing_tensor, "missing_tensor", "§4.3", "a required tensor is absent";
+    DtypeMismatch, dtype_mismatch, "dtype_mismatch", "§4.2, §4.3",
+        "a tensor has a dtype the spec does not allow there";
+    ShapeMismatch, shape_mismatch, "shape_mismatch", "§4.3",
+        "a tensor's shape disagrees with d, n, k, r";
+    NonFinite, non_finite, "non_finite", "§4.3", "NaN or Inf in a tensor";
+    ImageMismatch, image_mismatch, "image_mismatch", "§4.4",
+        "images disagree with the stored plan (deep validation)";
+    InvalidAlpha, invalid_alpha, "invalid_alpha", "§6.1", "α outside [0, 1] or not finite";
+    StepOutOfRange, step_out_of_range, "step_out_of_range", "§6.1", "m ≥ M";
+    HiddenSizeMismatch, hidden_size_mismatch, "hidden_size_mismatch", "§6.1",
+        "block length ≠ n_tokens × d";
+    TokenOutOfRange, token_out_of_range, "token_out_of_range", "§6.1",
+        "a selected token ≥ n_tokens";
+    NonFiniteInput, non_finite_input, "non_finite_input", "§6.1", "NaN or Inf in the block";
 }
 
 impl fmt::Display for ErrorCode {
@@ -160,43 +146,6 @@ impl Error {
     }
 }
 
-macro_rules! ctor {
-    ($($name:ident => $code:ident),* $(,)?) => {
-        impl Error {
-            $(
-                #[doc = concat!("An error with code [`ErrorCode::", stringify!($code), "`].")]
-                pub fn $name(message: impl Into<String>) -> Self {
-                    Error::new(ErrorCode::$code, message)
-                }
-            )*
-        }
-    };
-}
-
-ctor! {
-    io => Io,
-    truncated => Truncated,
-    limit_exceeded => LimitExceeded,
-    invalid_header => InvalidHeader,
-    invalid_offsets => InvalidOffsets,
-    missing_manifest => MissingManifest,
-    invalid_manifest => InvalidManifest,
-    unsupported_format => UnsupportedFormat,
-    unsupported_version => UnsupportedVersion,
-    unsupported_feature => UnsupportedFeature,
-    invalid_value => InvalidValue,
-    missing_tensor => MissingTensor,
-    dtype_mismatch => DtypeMismatch,
-    shape_mismatch => ShapeMismatch,
-    non_finite => NonFinite,
-    image_mismatch => ImageMismatch,
-    invalid_alpha => InvalidAlpha,
-    step_out_of_range => StepOutOfRange,
-    hidden_size_mismatch => HiddenSizeMismatch,
-    token_out_of_range => TokenOutOfRange,
-    non_finite_input => NonFiniteInput,
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -226,6 +175,7 @@ mod tests {
             "token_out_of_range",
             "non_finite_input",
         ];
+        assert_eq!(ErrorCode::ALL.len(), expected.len());
         for (code, s) in ErrorCode::ALL.iter().zip(expected) {
             assert_eq!(code.as_str(), s);
             assert_eq!(s.parse::<ErrorCode>(), Ok(*code));

@@ -27,6 +27,8 @@
 //!
 //! Data whose scale risks f32 overflow or underflow falls back to brute force.
 
+use std::sync::Arc;
+
 use faer::{Accum, MatMut, MatRef, Par};
 
 /// Rows below which pruning is not worth it.
@@ -104,20 +106,58 @@ pub enum Strategy {
     BruteForce,
 }
 
-/// A prepared nearest-neighbour index over the source rows of one step.
+/// A prepared nearest-neighbour index over the source rows of one step. Immutable after
+/// [`NnIndex::new`] (apart from the strategy), so one index serves any number of threads, each
+/// with its own [`NnScratch`].
 #[derive(Debug, Clone)]
 pub struct NnIndex {
     n: usize,
     d: usize,
-    rows: Vec<f32>,
+    /// Shared with the artifact's `source` matrix.
+    rows: Arc<[f32]>,
     /// ‖x_i‖² (f64 of the f32 rows).
     row_norms: Vec<f64>,
     max_row_norm: f64,
     pruner: Option<Pruner>,
-    /// n scratch values for GEMV results.
-    dots: Vec<f32>,
-    last: SearchStats,
     strategy: Strategy,
+}
+
+/// Per-caller working memory of [`NnIndex::search`]. Sized by [`NnIndex::scratch`] (or grown to
+/// fit on first use), so searches allocate nothing.
+#[derive(Debug, Clone, Default)]
+pub struct NnScratch {
+    /// n GEMV results.
+    dots: Vec<f32>,
+    /// d: h − μ.
+    centred: Vec<f64>,
+    /// kp: Uᵀ(h − μ), in f64 and f32.
+    ph: Vec<f64>,
+    ph32: Vec<f32>,
+    /// n lower bounds L_i.
+    bounds: Vec<f32>,
+    last: SearchStats,
+}
+
+impl NnScratch {
+    /// Statistics of the last search that used this scratch.
+    pub fn last_stats(&self) -> SearchStats {
+        self.last
+    }
+
+    /// Grows the buffers to hold a search over n rows of dimension d with a kp-dimensional
+    /// subspace (no-op, and no allocation, once they are large enough).
+    pub fn fit(&mut self, n: usize, d: usize, kp: usize) {
+        fn grow<T: Copy + Default>(v: &mut Vec<T>, len: usize) {
+            if v.len() < len {
+                v.resize(len, T::default());
+            }
+        }
+        grow(&mut self.dots, n);
+        grow(&mut self.bounds, n);
+        grow(&mut self.centred, d);
+        grow(&mut self.ph, kp);
+        grow(&mut self.ph32, kp);
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -138,19 +178,15 @@ struct Pruner {
     r_max: f64,
     /// Relative slack coefficient (see module docs).
     slack_coef: f64,
-    // Scratch, sized at prepare time.
-    centred: Vec<f64>,
-    ph: Vec<f64>,
-    ph32: Vec<f32>,
-    bounds: Vec<f32>,
 }
 
 /// When more than n / PRUNE_FRACTION rows pass the PCA bound, the GEMV filter is used instead.
 const PRUNE_FRACTION: usize = 32;
 
 impl NnIndex {
-    /// Prepares the index; `rows` is n × d row-major.
-    pub fn new(rows: Vec<f32>, d: usize) -> NnIndex {
+    /// Prepares the index; `rows` is n × d row-major (shared, not copied).
+    pub fn new(rows: impl Into<Arc<[f32]>>, d: usize) -> NnIndex {
+        let rows: Arc<[f32]> = rows.into();
         let n = rows.len().checked_div(d).unwrap_or(0);
         let pruner = if n >= MIN_ROWS && d >= MIN_DIM {
             Pruner::build(&rows, n, d)
@@ -169,10 +205,25 @@ impl NnIndex {
             row_norms,
             max_row_norm,
             pruner,
-            dots: vec![0.0; n],
-            last: SearchStats::default(),
             strategy: Strategy::Auto,
         }
+    }
+
+    /// A scratch sized for this index.
+    pub fn scratch(&self) -> NnScratch {
+        let mut s = NnScratch::default();
+        s.fit(self.n, self.d, self.subspace_dim());
+        s
+    }
+
+    /// The padded subspace dimension kp of the pruning structure (0 without one).
+    pub fn subspace_dim(&self) -> usize {
+        self.pruner.as_ref().map_or(0, |p| p.kp)
+    }
+
+    /// The hidden size d.
+    pub fn dim(&self) -> usize {
+        self.d
     }
 
     /// Number of rows.
@@ -195,23 +246,22 @@ impl NnIndex {
         self.pruner.is_some()
     }
 
-    /// Statistics of the last [`NnIndex::search`].
-    pub fn last_stats(&self) -> SearchStats {
-        self.last
-    }
-
-    /// The nearest row to `h` (length d), ties to the lowest index. Allocates nothing.
-    pub fn search(&mut self, h: &[f32]) -> Option<usize> {
+    /// The nearest row to `h` (length d), ties to the lowest index; the statistics go to
+    /// `scratch`. Allocates nothing once `scratch` fits this index.
+    pub fn search(&self, h: &[f32], scratch: &mut NnScratch) -> Option<usize> {
         if h.len() != self.d || self.n == 0 {
             return None;
         }
+        scratch.fit(self.n, self.d, self.subspace_dim());
         if self.strategy == Strategy::Auto && self.n <= PRUNE_FRACTION {
-            return self.brute(h);
+            return self.brute(h, scratch);
         }
         if self.strategy == Strategy::Auto {
-            if let Some(p) = self.pruner.as_mut() {
-                if let Some((i, evals)) = p.search(&self.rows, self.d, h, self.n / PRUNE_FRACTION) {
-                    self.last = SearchStats {
+            if let Some(p) = self.pruner.as_ref() {
+                if let Some((i, evals)) =
+                    p.search(&self.rows, self.d, h, self.n / PRUNE_FRACTION, scratch)
+                {
+                    scratch.last = SearchStats {
                         exact_evaluations: evals,
                         strategy: Strategy::Auto,
                     };
@@ -220,19 +270,19 @@ impl NnIndex {
             }
         }
         if self.strategy != Strategy::BruteForce {
-            if let Some((i, evals)) = self.gemv_filter(h) {
-                self.last = SearchStats {
+            if let Some((i, evals)) = self.gemv_filter(h, &mut scratch.dots) {
+                scratch.last = SearchStats {
                     exact_evaluations: evals,
                     strategy: Strategy::GemvFilter,
                 };
                 return Some(i);
             }
         }
-        self.brute(h)
+        self.brute(h, scratch)
     }
 
-    fn brute(&mut self, h: &[f32]) -> Option<usize> {
-        self.last = SearchStats {
+    fn brute(&self, h: &[f32], scratch: &mut NnScratch) -> Option<usize> {
+        scratch.last = SearchStats {
             exact_evaluations: self.n,
             strategy: Strategy::BruteForce,
         };
@@ -242,8 +292,9 @@ impl NnIndex {
     /// f32 GEMV `X·h`, then exact distances only for rows whose approximate distance is within
     /// its rounding-error bound of the smallest upper bound. `None` when the scale risks f32
     /// overflow (the caller then uses brute force).
-    fn gemv_filter(&mut self, h: &[f32]) -> Option<(usize, usize)> {
+    fn gemv_filter(&self, h: &[f32], dots: &mut [f32]) -> Option<(usize, usize)> {
         let (n, d) = (self.n, self.d);
+        let dots = dots.get_mut(..n)?;
         let h2: f64 = h.iter().map(|&v| f64::from(v) * f64::from(v)).sum();
         let scale = self.max_row_norm.sqrt() + h2.sqrt();
         // Also rejects NaN.
@@ -252,7 +303,7 @@ impl NnIndex {
             return None;
         }
         faer::linalg::matmul::matmul(
-            MatMut::from_column_major_slice_mut(&mut self.dots, n, 1),
+            MatMut::from_column_major_slice_mut(dots, n, 1),
             Accum::Replace,
             MatRef::from_row_major_slice(&self.rows, n, d),
             MatRef::from_column_major_slice(h, d, 1),
@@ -264,15 +315,14 @@ impl NnIndex {
         let gamma = (d as f64 + 4.0) * f64::from(f32::EPSILON) * 0.5 * 1.1 + 1e-12;
         let tiny = (d as f64 + 4.0) * 1e-44;
         let mut upper = f64::INFINITY;
-        for (&dot, &rn) in self.dots.iter().zip(&self.row_norms) {
+        for (&dot, &rn) in dots.iter().zip(&self.row_norms) {
             let approx = rn + h2 - 2.0 * f64::from(dot);
             let err = gamma * (rn + h2) + tiny;
             upper = upper.min(approx + err);
         }
         let mut best: Option<(usize, f64)> = None;
         let mut evals = 0usize;
-        for (i, ((&dot, &rn), x)) in self
-            .dots
+        for (i, ((&dot, &rn), x)) in dots
             .iter()
             .zip(&self.row_norms)
             .zip(self.rows.chunks_exact(d))
@@ -474,7 +524,6 @@ impl Pruner {
         let slack_coef = 2e-5 + 8.0 * eta.sqrt();
         Some(Pruner {
             kp,
-            centred: vec![0.0; d],
             mean,
             basis,
             proj,
@@ -482,9 +531,6 @@ impl Pruner {
             resid,
             r_max,
             slack_coef,
-            ph: vec![0.0; kp],
-            ph32: vec![0.0; kp],
-            bounds: vec![0.0; n],
         })
     }
 
@@ -492,54 +538,57 @@ impl Pruner {
     /// `max_evals` rows would need an exact distance (the caller then uses the GEMV filter).
     /// Returns (index, exact evaluations).
     fn search(
-        &mut self,
+        &self,
         rows: &[f32],
         d: usize,
         h: &[f32],
         max_evals: usize,
+        scratch: &mut NnScratch,
     ) -> Option<(usize, usize)> {
         let kp = self.kp;
         let n = self.resid.len();
+        let centred = scratch.centred.get_mut(..d)?;
+        let ph = scratch.ph.get_mut(..kp)?;
+        let ph32 = scratch.ph32.get_mut(..kp)?;
+        let bounds = scratch.bounds.get_mut(..n)?;
         // c = h − μ, ‖c‖², p_h = Uᵀc (f64).
         let mut c2 = 0.0f64;
-        for ((c, &hv), &m) in self.centred.iter_mut().zip(h).zip(&self.mean) {
+        for ((c, &hv), &m) in centred.iter_mut().zip(h).zip(&self.mean) {
             *c = f64::from(hv) - m;
             c2 += *c * *c;
         }
         faer::linalg::matmul::matmul(
-            MatMut::from_column_major_slice_mut(&mut self.ph, kp, 1),
+            MatMut::from_column_major_slice_mut(ph, kp, 1),
             Accum::Replace,
             MatRef::from_row_major_slice(&self.basis, d, kp).transpose(),
-            MatRef::from_column_major_slice(&self.centred, d, 1),
+            MatRef::from_column_major_slice(centred, d, 1),
             1.0f64,
             Par::Seq,
         );
-        let p2: f64 = self.ph.iter().map(|v| v * v).sum();
+        let p2: f64 = ph.iter().map(|v| v * v).sum();
         let rho_h = (c2 - p2).max(0.0).sqrt() as f32;
         let scale = c2.sqrt() + self.r_max;
         let scale2 = scale * scale;
         if !(scale2 < 1e34 && scale2 > 1e-28) {
             return None;
         }
-        self.ph32
-            .iter_mut()
-            .zip(&self.ph)
+        ph32.iter_mut()
+            .zip(ph.iter())
             .for_each(|(o, &v)| *o = v as f32);
-        let ph2 = self.ph32.iter().map(|&v| v * v).sum::<f32>();
+        let ph2 = ph32.iter().map(|&v| v * v).sum::<f32>();
 
         // L_i = ‖p_i‖² + ‖p_h‖² − 2 p_i·p_h + (ρ_h − ρ_i)², one f32 GEMV.
         faer::linalg::matmul::matmul(
-            MatMut::from_column_major_slice_mut(&mut self.bounds, n, 1),
+            MatMut::from_column_major_slice_mut(&mut *bounds, n, 1),
             Accum::Replace,
             MatRef::from_column_major_slice(&self.proj, n, kp),
-            MatRef::from_column_major_slice(&self.ph32, kp, 1),
+            MatRef::from_column_major_slice(ph32, kp, 1),
             -2.0f32,
             Par::Seq,
         );
         let mut best_i = 0usize;
         let mut best_l = f32::INFINITY;
-        for (i, ((l, &pn), &rho)) in self
-            .bounds
+        for (i, ((l, &pn), &rho)) in bounds
             .iter_mut()
             .zip(&self.proj_norms)
             .zip(&self.resid)
@@ -557,11 +606,11 @@ impl Pruner {
         let mut best_d = sq_dist(h, rows.get(best_i * d..(best_i + 1) * d)?);
         let mut thr = (best_d * (1.0 + 1e-4) + slack) as f32;
         // Give up early (before any further exact distance) when the bound cannot prune.
-        if self.bounds.iter().filter(|&&l| l <= thr).count() > max_evals {
+        if bounds.iter().filter(|&&l| l <= thr).count() > max_evals {
             return None;
         }
         let mut evals = 1usize;
-        for (i, (&l, x)) in self.bounds.iter().zip(rows.chunks_exact(d)).enumerate() {
+        for (i, (&l, x)) in bounds.iter().zip(rows.chunks_exact(d)).enumerate() {
             if l > thr || i == best_i {
                 continue;
             }
@@ -601,19 +650,20 @@ mod tests {
         let mut s = 7u64;
         let (n, d) = (300, 64);
         let rows: Vec<f32> = (0..n * d).map(|_| lcg(&mut s)).collect();
-        let mut idx = NnIndex::new(rows.clone(), d);
+        let idx = NnIndex::new(rows.clone(), d);
+        let mut scratch = idx.scratch();
         assert!(idx.has_pruning());
         for _ in 0..50 {
             let h: Vec<f32> = (0..d).map(|_| lcg(&mut s)).collect();
-            assert_eq!(idx.search(&h), brute_force(&rows, d, &h));
+            assert_eq!(idx.search(&h, &mut scratch), brute_force(&rows, d, &h));
         }
         // exact copies of rows, including duplicates
         let mut rows2 = rows.clone();
         let (a, b) = rows2.split_at_mut(10 * d);
         b[..d].copy_from_slice(&a[3 * d..4 * d]);
-        let mut idx = NnIndex::new(rows2.clone(), d);
+        let idx = NnIndex::new(rows2.clone(), d);
         let q = rows2[3 * d..4 * d].to_vec();
-        assert_eq!(idx.search(&q), Some(3));
+        assert_eq!(idx.search(&q, &mut NnScratch::default()), Some(3));
         assert_eq!(brute_force(&rows2, d, &q), Some(3));
     }
 
@@ -656,16 +706,17 @@ mod timing {
             r.iter_mut().for_each(|v| *v += 0.05 * rnd());
         }
         let h = rows[17 * d..18 * d].to_vec();
-        let mut idx = NnIndex::new(rows.clone(), d);
-        let p = idx.pruner.as_mut().unwrap();
+        let idx = NnIndex::new(rows.clone(), d);
+        let mut sc = idx.scratch();
+        let p = idx.pruner.as_ref().unwrap();
         let iters = 2000;
         let t = std::time::Instant::now();
         for _ in 0..iters {
             faer::linalg::matmul::matmul(
-                MatMut::from_column_major_slice_mut(&mut p.ph, p.kp, 1),
+                MatMut::from_column_major_slice_mut(&mut sc.ph, p.kp, 1),
                 Accum::Replace,
                 MatRef::from_row_major_slice(&p.basis, d, p.kp).transpose(),
-                MatRef::from_column_major_slice(&p.centred, d, 1),
+                MatRef::from_column_major_slice(&sc.centred, d, 1),
                 1.0f64,
                 Par::Seq,
             );
@@ -677,10 +728,10 @@ mod timing {
         let t = std::time::Instant::now();
         for _ in 0..iters {
             faer::linalg::matmul::matmul(
-                MatMut::from_column_major_slice_mut(&mut p.bounds, n, 1),
+                MatMut::from_column_major_slice_mut(&mut sc.bounds, n, 1),
                 Accum::Replace,
                 MatRef::from_column_major_slice(&p.proj, n, p.kp),
-                MatRef::from_column_major_slice(&p.ph32, p.kp, 1),
+                MatRef::from_column_major_slice(&sc.ph32, p.kp, 1),
                 -2.0f32,
                 Par::Seq,
             );
@@ -691,7 +742,7 @@ mod timing {
         );
         let t = std::time::Instant::now();
         for _ in 0..iters {
-            std::hint::black_box(p.search(&rows, d, &h, n / 32));
+            std::hint::black_box(p.search(&rows, d, &h, n / 32, &mut sc));
         }
         eprintln!(
             "pruner search: {:.2} us",

@@ -1,22 +1,26 @@
-//! The apply runtime (spec §6): [`Steerer`].
+//! The apply runtime (spec §6).
+//!
+//! [`Prepared`] is everything precomputed for one artifact (gate constants, ‖w‖², the
+//! nearest-neighbour indexes); it is immutable, `Send` and `Sync`, and shares the artifact's
+//! sample matrices instead of copying them. [`Scratch`] is one caller's working memory. So one
+//! `Prepared` can serve many threads, each with its own `Scratch`; [`Steerer`] bundles one of
+//! each for the single-caller case.
 
 use crate::artifact::Artifact;
 use crate::error::Error;
-use crate::manifest::{Aggregation, Calibration, Method};
-use crate::nn::{NnIndex, SearchStats, Strategy};
+use crate::manifest::{Aggregation, Calibration};
+use crate::nn::{NnIndex, NnScratch, SearchStats, Strategy};
+use crate::step::StepMap;
+use std::sync::Arc;
 
-/// A prepared steering runtime for one artifact.
-///
-/// [`Steerer::new`] copies what the runtime needs out of the artifact and precomputes
-/// everything (gate constants, ‖w_r‖², the nearest-neighbour pruning index) and all scratch
-/// buffers; [`Steerer::apply`] then allocates nothing.
+/// The prepared, immutable runtime for one artifact. See [`Prepared::apply`].
 #[derive(Debug, Clone)]
-pub struct Steerer {
+pub struct Prepared {
     cfg: Config,
     max_token: usize,
     default_alpha: f32,
     steps: Vec<StepState>,
-    scratch: Scratch,
+    sizes: ScratchSizes,
 }
 
 #[derive(Debug, Clone)]
@@ -29,11 +33,48 @@ struct Config {
     aggregation: Aggregation,
 }
 
-#[derive(Debug, Clone)]
-struct Scratch {
+/// What a [`Scratch`] must hold for a [`Prepared`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+struct ScratchSizes {
+    tokens: usize,
+    d: usize,
+    steps: usize,
+    max_rows: usize,
+    max_subspace: usize,
+}
+
+/// One caller's working memory for [`Prepared::apply`]. Made by [`Prepared::scratch`]; a
+/// scratch made for another artifact still works (it grows once to fit).
+#[derive(Debug, Clone, Default)]
+pub struct Scratch {
     fired: Vec<bool>,
     steered: Vec<usize>,
     mean: Vec<f64>,
+    nn: NnScratch,
+    /// Statistics of the last nearest-neighbour search, per step.
+    stats: Vec<SearchStats>,
+    sizes: ScratchSizes,
+}
+
+impl Scratch {
+    /// Grows the buffers to `sizes`; free (no allocation) when they already fit.
+    fn fit(&mut self, sizes: ScratchSizes) {
+        if self.sizes == sizes {
+            return;
+        }
+        if self.fired.len() < sizes.tokens {
+            self.fired.resize(sizes.tokens, false);
+        }
+        self.steered.reserve(sizes.tokens);
+        if self.mean.len() < sizes.d {
+            self.mean.resize(sizes.d, 0.0);
+        }
+        if self.stats.len() < sizes.steps {
+            self.stats.resize(sizes.steps, SearchStats::default());
+        }
+        self.nn.fit(sizes.max_rows, sizes.d, sizes.max_subspace);
+        self.sizes = sizes;
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -41,16 +82,13 @@ struct StepState {
     gate_w: Vec<f32>,
     gate_b: f64,
     platt: (f64, f64),
-    map: StepMap,
+    map: MapState,
 }
 
 #[derive(Debug, Clone)]
-#[allow(clippy::large_enum_variant)] // one per step, never moved on the hot path
-enum StepMap {
-    Dimas {
-        index: NnIndex,
-        image: Vec<f32>,
-    },
+enum MapState {
+    /// The index shares the `source` rows; `image` is shared too.
+    Dimas { index: NnIndex, image: Arc<[f32]> },
     Shift(Vec<f32>),
     Regression {
         w: Vec<f32>,
@@ -59,6 +97,12 @@ enum StepMap {
         inv_norm2: f64,
     },
 }
+
+// One prepared runtime is meant to be shared between threads.
+const _: () = {
+    const fn shareable<T: Send + Sync>() {}
+    shareable::<Prepared>();
+};
 
 fn dot(w: &[f32], h: &[f32]) -> f64 {
     let mut acc = [0.0f64; 4];
@@ -82,59 +126,70 @@ fn dot64(w: &[f32], h: &[f64]) -> f64 {
     w.iter().zip(h).map(|(&a, &b)| f64::from(a) * b).sum()
 }
 
-impl Steerer {
-    /// Prepares a runtime for `artifact` ("prepare": precomputes norms, the NN index, scratch).
-    pub fn new(artifact: &Artifact) -> Result<Steerer, Error> {
+impl Prepared {
+    /// Prepares the runtime for `artifact`: precomputes gate constants, norms and the
+    /// nearest-neighbour indexes. Shares (does not copy) the sample matrices.
+    pub fn new(artifact: &Artifact) -> Prepared {
         let m = artifact.manifest();
         let d = artifact.hidden_size();
         let tokens = artifact.tokens().to_vec();
         let max_token = tokens.iter().copied().max().unwrap_or(0);
-        let t = m.gate.threshold;
-        let platt_boundary = (1.0 / t - 1.0).ln();
-        let mut steps = Vec::with_capacity(artifact.num_steps());
-        for s in 0..artifact.num_steps() {
-            let missing = || Error::missing_tensor(format!("step {s}: tensors missing"));
-            let step = artifact.step(s).ok_or_else(missing)?;
-            let map = match m.method {
-                Method::Dimas => {
-                    let source = step.source.and_then(|t| t.as_f32()).ok_or_else(missing)?;
-                    let image = step.image.and_then(|t| t.as_f32()).ok_or_else(missing)?;
-                    StepMap::Dimas {
-                        index: NnIndex::new(source.to_vec(), d),
-                        image: image.to_vec(),
-                    }
-                }
-                Method::MeanDifference => StepMap::Shift(step.shift.ok_or_else(missing)?.to_vec()),
-                Method::Regression => {
-                    let (w, b, s_star) = step.regression.ok_or_else(missing)?;
-                    let norm2: f64 = w.iter().map(|&v| f64::from(v) * f64::from(v)).sum();
+        let platt_boundary = (1.0 / m.gate.threshold - 1.0).ln();
+        let steps: Vec<StepState> = artifact
+            .steps()
+            .iter()
+            .map(|step| {
+                let map = match &step.map {
+                    StepMap::Dimas { source, image, .. } => MapState::Dimas {
+                        index: NnIndex::new(source.shared(), d),
+                        image: image.shared(),
+                    },
+                    StepMap::MeanDifference { shift } => MapState::Shift(shift.clone()),
                     StepMap::Regression {
-                        w: w.to_vec(),
-                        b: f64::from(b),
-                        s_star: f64::from(s_star),
-                        inv_norm2: 1.0 / norm2,
+                        weight,
+                        bias,
+                        target,
+                    } => {
+                        let norm2: f64 = weight.iter().map(|&v| f64::from(v) * f64::from(v)).sum();
+                        MapState::Regression {
+                            w: weight.clone(),
+                            b: f64::from(*bias),
+                            s_star: f64::from(*target),
+                            inv_norm2: 1.0 / norm2,
+                        }
                     }
+                };
+                let platt = step
+                    .gate
+                    .platt
+                    .map_or((0.0, 0.0), |p| (f64::from(p.a), f64::from(p.b)));
+                StepState {
+                    gate_w: step.gate.weight.clone(),
+                    gate_b: f64::from(step.gate.bias),
+                    platt,
+                    map,
                 }
-            };
-            let platt = step
-                .gate_platt
-                .map_or((0.0, 0.0), |(a, b)| (f64::from(a), f64::from(b)));
-            steps.push(StepState {
-                gate_w: step.gate_weight.to_vec(),
-                gate_b: f64::from(step.gate_bias),
-                platt,
-                map,
-            });
-        }
-        Ok(Steerer {
+            })
+            .collect();
+        let indexes = steps.iter().filter_map(|s| match &s.map {
+            MapState::Dimas { index, .. } => Some(index),
+            _ => None,
+        });
+        let (max_rows, max_subspace) = indexes.fold((0, 0), |(n, k), i| {
+            (n.max(i.len()), k.max(i.subspace_dim()))
+        });
+        let sizes = ScratchSizes {
+            tokens: tokens.len(),
+            d,
+            steps: steps.len(),
+            max_rows,
+            max_subspace,
+        };
+        Prepared {
             max_token,
             default_alpha: m.alpha as f32,
             steps,
-            scratch: Scratch {
-                fired: vec![false; tokens.len()],
-                steered: Vec::with_capacity(tokens.len()),
-                mean: vec![0.0; d],
-            },
+            sizes,
             cfg: Config {
                 d,
                 tokens,
@@ -142,7 +197,14 @@ impl Steerer {
                 platt_boundary,
                 aggregation: m.gate.aggregation,
             },
-        })
+        }
+    }
+
+    /// A scratch sized for this runtime (the only allocation an apply caller needs).
+    pub fn scratch(&self) -> Scratch {
+        let mut s = Scratch::default();
+        s.fit(self.sizes);
+        s
     }
 
     /// d.
@@ -165,10 +227,11 @@ impl Steerer {
         self.default_alpha
     }
 
-    /// Nearest-neighbour statistics of the last DiMaS search at `step` (benchmarks, tests).
-    pub fn last_search_stats(&self, step: usize) -> Option<SearchStats> {
+    /// Nearest-neighbour statistics of the last DiMaS search at `step` made with `scratch`
+    /// (benchmarks, tests); `None` for a step that is not DiMaS.
+    pub fn last_search_stats(&self, scratch: &Scratch, step: usize) -> Option<SearchStats> {
         match &self.steps.get(step)?.map {
-            StepMap::Dimas { index, .. } => Some(index.last_stats()),
+            MapState::Dimas { .. } => Some(scratch.stats.get(step).copied().unwrap_or_default()),
             _ => None,
         }
     }
@@ -177,7 +240,7 @@ impl Steerer {
     /// results never change, only the speed.
     pub fn set_nn_strategy(&mut self, strategy: Strategy) {
         for s in &mut self.steps {
-            if let StepMap::Dimas { index, .. } = &mut s.map {
+            if let MapState::Dimas { index, .. } = &mut s.map {
                 index.set_strategy(strategy);
             }
         }
@@ -185,26 +248,27 @@ impl Steerer {
 
     /// Applies step `step` to the block `hidden` (`n_tokens × d` f32, token-major) in place
     /// (spec §6). Returns the steered token positions in increasing order. On error the block is
-    /// left unchanged. Allocates nothing on success.
-    pub fn apply(
-        &mut self,
+    /// left unchanged. Allocates nothing on success once `scratch` fits (see [`Scratch`]).
+    pub fn apply<'s>(
+        &self,
+        scratch: &'s mut Scratch,
         step: usize,
         hidden: &mut [f32],
         n_tokens: usize,
         alpha: f32,
-    ) -> Result<&[usize], Error> {
+    ) -> Result<&'s [usize], Error> {
         // §6.1 checks, in order.
         if !(alpha.is_finite() && (0.0..=1.0).contains(&alpha)) {
             return Err(Error::invalid_alpha(format!(
                 "alpha = {alpha} is not a finite number in [0, 1]"
             )));
         }
-        if step >= self.steps.len() {
+        let Some(st) = self.steps.get(step) else {
             return Err(Error::step_out_of_range(format!(
                 "step {step} is out of range: the artifact has {} steps",
                 self.steps.len()
             )));
-        }
+        };
         let d = self.cfg.d;
         match n_tokens.checked_mul(d) {
             Some(len) if len == hidden.len() => {}
@@ -234,14 +298,76 @@ impl Steerer {
                 hidden.get(i).copied().unwrap_or(f32::NAN)
             )));
         }
+        scratch.fit(self.sizes);
+        run(&self.cfg, st, step, scratch, hidden, f64::from(alpha));
+        Ok(&scratch.steered)
+    }
+}
 
-        let Some(st) = self.steps.get_mut(step) else {
-            return Err(Error::step_out_of_range(format!(
-                "step {step} is out of range"
-            )));
-        };
-        run(&self.cfg, st, &mut self.scratch, hidden, f64::from(alpha));
-        Ok(&self.scratch.steered)
+/// A [`Prepared`] runtime with its own [`Scratch`]: the single-caller API.
+#[derive(Debug, Clone)]
+pub struct Steerer {
+    prepared: Prepared,
+    scratch: Scratch,
+}
+
+impl Steerer {
+    /// Prepares a runtime for `artifact` (see [`Prepared::new`]).
+    pub fn new(artifact: &Artifact) -> Steerer {
+        Steerer::from_prepared(Prepared::new(artifact))
+    }
+
+    /// Wraps a prepared runtime with a fresh scratch.
+    pub fn from_prepared(prepared: Prepared) -> Steerer {
+        let scratch = prepared.scratch();
+        Steerer { prepared, scratch }
+    }
+
+    /// The prepared runtime.
+    pub fn prepared(&self) -> &Prepared {
+        &self.prepared
+    }
+
+    /// d.
+    pub fn hidden_size(&self) -> usize {
+        self.prepared.hidden_size()
+    }
+
+    /// M.
+    pub fn num_steps(&self) -> usize {
+        self.prepared.num_steps()
+    }
+
+    /// The selected tokens T (strictly increasing).
+    pub fn tokens(&self) -> &[usize] {
+        self.prepared.tokens()
+    }
+
+    /// The manifest's default α.
+    pub fn default_alpha(&self) -> f32 {
+        self.prepared.default_alpha()
+    }
+
+    /// Nearest-neighbour statistics of the last DiMaS search at `step` (benchmarks, tests).
+    pub fn last_search_stats(&self, step: usize) -> Option<SearchStats> {
+        self.prepared.last_search_stats(&self.scratch, step)
+    }
+
+    /// See [`Prepared::set_nn_strategy`].
+    pub fn set_nn_strategy(&mut self, strategy: Strategy) {
+        self.prepared.set_nn_strategy(strategy);
+    }
+
+    /// See [`Prepared::apply`].
+    pub fn apply(
+        &mut self,
+        step: usize,
+        hidden: &mut [f32],
+        n_tokens: usize,
+        alpha: f32,
+    ) -> Result<&[usize], Error> {
+        self.prepared
+            .apply(&mut self.scratch, step, hidden, n_tokens, alpha)
     }
 }
 
@@ -262,7 +388,14 @@ fn row(hidden: &[f32], d: usize, p: usize) -> &[f32] {
     hidden.get(p * d..(p + 1) * d).unwrap_or(&[])
 }
 
-fn run(cfg: &Config, st: &mut StepState, scratch: &mut Scratch, hidden: &mut [f32], alpha: f64) {
+fn run(
+    cfg: &Config,
+    st: &StepState,
+    step: usize,
+    scratch: &mut Scratch,
+    hidden: &mut [f32],
+    alpha: f64,
+) {
     let d = cfg.d;
     scratch.steered.clear();
     let token_mean = cfg.aggregation == Aggregation::TokenMean;
@@ -313,13 +446,17 @@ fn run(cfg: &Config, st: &mut StepState, scratch: &mut Scratch, hidden: &mut [f3
     }
 
     // §6.4 maps.
-    match &mut st.map {
-        StepMap::Dimas { index, image } => {
+    match &st.map {
+        MapState::Dimas { index, image } => {
             for &p in &scratch.steered {
                 let Some(h) = hidden.get_mut(p * d..(p + 1) * d) else {
                     continue;
                 };
-                let Some(i) = index.search(h) else { continue };
+                let found = index.search(h, &mut scratch.nn);
+                if let Some(s) = scratch.stats.get_mut(step) {
+                    *s = scratch.nn.last_stats();
+                }
+                let Some(i) = found else { continue };
                 let Some(y) = image.get(i * d..(i + 1) * d) else {
                     continue;
                 };
@@ -333,7 +470,7 @@ fn run(cfg: &Config, st: &mut StepState, scratch: &mut Scratch, hidden: &mut [f3
                 }
             }
         }
-        StepMap::Shift(delta) => {
+        MapState::Shift(delta) => {
             for &p in &scratch.steered {
                 let Some(h) = hidden.get_mut(p * d..(p + 1) * d) else {
                     continue;
@@ -343,7 +480,7 @@ fn run(cfg: &Config, st: &mut StepState, scratch: &mut Scratch, hidden: &mut [f3
                     .for_each(|(v, &dv)| *v = (f64::from(*v) + alpha * f64::from(dv)) as f32);
             }
         }
-        StepMap::Regression {
+        MapState::Regression {
             w,
             b,
             s_star,

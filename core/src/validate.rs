@@ -1,121 +1,19 @@
-//! Tensor checks of spec §4.3 (structure, finiteness, values — each pass over all steps in the
-//! §4.1 table order) and deep validation of §4.4.
+//! Tensor checks of spec §4.3: structure, finiteness, values — each pass over all steps in the
+//! §4.1 table order, so the first failure in spec order decides the error. The passes turn the
+//! container's entries into typed [`Step`]s; deep validation (§4.4) is [`crate::deep`].
 
-use std::collections::BTreeMap;
+use std::sync::Arc;
 
-use faer::{Accum, MatMut, MatRef, Par};
-
-use crate::container::Container;
+use crate::container::{Container, TensorEntry};
 use crate::error::Error;
+use crate::layout::{Role, tensor_name};
 use crate::limits::Limits;
 use crate::manifest::{Calibration, Manifest, Method, Plan};
-use crate::tensor::{Dtype, Tensor};
+use crate::step::{LinearGate, Platt, Step, StepMap, StoredPlan, TargetSamples};
+use crate::tensor::{Dtype, Matrix, decode_floats};
 
-/// A tensor role of the §4.1 table, in table order.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
-pub enum Role {
-    /// `gate.weight` `[d]`
-    GateWeight,
-    /// `gate.bias` `[1]`
-    GateBias,
-    /// `gate.platt` `[2]`
-    GatePlatt,
-    /// `source` `[n, d]`
-    Source,
-    /// `image` `[n, d]`
-    Image,
-    /// `target` `[k, d]`
-    Target,
-    /// `plan.dense` `[n, k]`
-    PlanDense,
-    /// `plan.q` `[n, r]`
-    PlanQ,
-    /// `plan.r` `[k, r]`
-    PlanR,
-    /// `plan.g` `[r]`
-    PlanG,
-    /// `plan.rows` `[z]`
-    PlanRows,
-    /// `plan.cols` `[z]`
-    PlanCols,
-    /// `plan.values` `[z]`
-    PlanValues,
-    /// `shift` `[d]`
-    Shift,
-    /// `regression.weight` `[d]`
-    RegressionWeight,
-    /// `regression.bias` `[1]`
-    RegressionBias,
-    /// `regression.target` `[1]`
-    RegressionTarget,
-}
-
-impl Role {
-    /// The name suffix after `steps.{m}.`.
-    pub const fn suffix(self) -> &'static str {
-        match self {
-            Role::GateWeight => "gate.weight",
-            Role::GateBias => "gate.bias",
-            Role::GatePlatt => "gate.platt",
-            Role::Source => "source",
-            Role::Image => "image",
-            Role::Target => "target",
-            Role::PlanDense => "plan.dense",
-            Role::PlanQ => "plan.q",
-            Role::PlanR => "plan.r",
-            Role::PlanG => "plan.g",
-            Role::PlanRows => "plan.rows",
-            Role::PlanCols => "plan.cols",
-            Role::PlanValues => "plan.values",
-            Role::Shift => "shift",
-            Role::RegressionWeight => "regression.weight",
-            Role::RegressionBias => "regression.bias",
-            Role::RegressionTarget => "regression.target",
-        }
-    }
-
-    fn is_sample_matrix(self) -> bool {
-        matches!(self, Role::Source | Role::Image | Role::Target)
-    }
-}
-
-/// The full tensor name `steps.{m}.{suffix}`.
-pub fn tensor_name(step: usize, role: Role) -> String {
-    format!("steps.{step}.{}", role.suffix())
-}
-
-/// The roles present at every step for this manifest, in §4.1 table order.
-pub fn roles(manifest: &Manifest) -> Vec<Role> {
-    let mut out = vec![Role::GateWeight, Role::GateBias];
-    if manifest.gate.calibration == Calibration::Platt {
-        out.push(Role::GatePlatt);
-    }
-    match manifest.method {
-        Method::Dimas => {
-            out.push(Role::Source);
-            out.push(Role::Image);
-            if let Some(map) = &manifest.map {
-                if map.target_samples {
-                    out.push(Role::Target);
-                }
-                match map.plan {
-                    Plan::None => {}
-                    Plan::Dense => out.push(Role::PlanDense),
-                    Plan::LowRank => out.extend([Role::PlanQ, Role::PlanR, Role::PlanG]),
-                    Plan::Sparse => out.extend([Role::PlanRows, Role::PlanCols, Role::PlanValues]),
-                }
-            }
-        }
-        Method::MeanDifference => out.push(Role::Shift),
-        Method::Regression => out.extend([
-            Role::RegressionWeight,
-            Role::RegressionBias,
-            Role::RegressionTarget,
-        ]),
-    }
-    out
-}
-
+/// Dimensions fixed by earlier tensors of the same step (n by `source`, k by `target`, r by
+/// `plan.q`, z by `plan.rows`).
 #[derive(Default, Clone, Copy)]
 struct Dims {
     n: Option<u64>,
@@ -124,69 +22,291 @@ struct Dims {
     z: Option<u64>,
 }
 
-/// Runs §4.3 on a container whose manifest passed §3, and decodes the §4.1 tensors.
+/// A header entry that passed the structure checks for its role.
+struct Entry<'c> {
+    name: String,
+    tensor: &'c TensorEntry,
+}
+
+/// The entries of one step, shaped like [`Step`].
+struct StepEntries<'c> {
+    gate_weight: Entry<'c>,
+    gate_bias: Entry<'c>,
+    gate_platt: Option<Entry<'c>>,
+    map: MapEntries<'c>,
+}
+
+enum MapEntries<'c> {
+    Dimas {
+        source: Entry<'c>,
+        image: Entry<'c>,
+        target: Option<(Entry<'c>, Option<PlanEntries<'c>>)>,
+    },
+    Shift(Entry<'c>),
+    Regression {
+        weight: Entry<'c>,
+        bias: Entry<'c>,
+        target: Entry<'c>,
+    },
+}
+
+enum PlanEntries<'c> {
+    Dense(Entry<'c>),
+    LowRank {
+        q: Entry<'c>,
+        r: Entry<'c>,
+        g: Entry<'c>,
+    },
+    Sparse {
+        rows: Entry<'c>,
+        cols: Entry<'c>,
+        values: Entry<'c>,
+    },
+}
+
+/// Runs §4.3 on a container whose manifest passed §3 and returns the decoded steps.
 /// Unknown tensors are ignored (§3.5) and dropped.
-pub fn check_tensors(
+pub(crate) fn check(
     manifest: &Manifest,
     container: &Container<'_>,
     limits: &Limits,
-) -> Result<BTreeMap<String, Tensor>, Error> {
-    let d = manifest.target.hidden_size;
+) -> Result<Vec<Step>, Error> {
     let steps = usize::try_from(manifest.target.num_steps)
         .map_err(|_| Error::limit_exceeded("target.num_steps does not fit in memory"))?;
-    let roles = roles(manifest);
-    let half = manifest.allows_half_precision();
-
     // §4.3.1 structure.
-    for m in 0..steps {
-        let mut dims = Dims::default();
-        for &role in &roles {
-            let name = tensor_name(m, role);
-            let entry = container
-                .tensors
-                .get(&name)
-                .ok_or_else(|| Error::missing_tensor(format!("tensor {name:?} is missing")))?;
-            check_dtype(&name, role, entry.dtype, half)?;
-            check_shape(&name, role, &entry.shape, d, &mut dims, limits)?;
-        }
-    }
-
+    let entries = (0..steps)
+        .map(|m| structure(m, manifest, container, limits))
+        .collect::<Result<Vec<_>, _>>()?;
     // §4.3.2 finiteness (decoding as we go; §2.2 guarantees every range lies in the file).
-    let mut tensors = BTreeMap::new();
-    for m in 0..steps {
-        for &role in &roles {
-            let name = tensor_name(m, role);
-            let entry = container
-                .tensors
-                .get(&name)
-                .ok_or_else(|| Error::missing_tensor(format!("tensor {name:?} is missing")))?;
-            let shape = entry
-                .shape
-                .iter()
-                .map(|&s| usize::try_from(s))
-                .collect::<Result<Vec<usize>, _>>()
-                .map_err(|_| {
-                    Error::limit_exceeded(format!("tensor {name:?}: shape does not fit in memory"))
-                })?;
-            let tensor = Tensor::decode(entry.dtype, shape, container.bytes_of(entry)?)?;
-            if let Some(values) = tensor.as_f32() {
-                if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-                    return Err(Error::non_finite(format!(
-                        "tensor {name:?}: element {} is {}",
-                        describe_index(tensor.shape(), i),
-                        values[i]
-                    )));
-                }
-            }
-            tensors.insert(name, tensor);
-        }
-    }
-
+    let steps = entries
+        .into_iter()
+        .map(|e| decode(e, container))
+        .collect::<Result<Vec<_>, _>>()?;
     // §4.3.3 values.
-    for m in 0..steps {
-        check_step_values(m, &roles, &tensors)?;
+    for (m, step) in steps.iter().enumerate() {
+        check_values(m, step)?;
     }
-    Ok(tensors)
+    Ok(steps)
+}
+
+/// Looks up and checks (dtype, shape, limits) the entries of one step, in table order.
+struct Structure<'c, 'a> {
+    m: usize,
+    container: &'c Container<'a>,
+    d: u64,
+    half: bool,
+    limits: &'c Limits,
+    dims: Dims,
+}
+
+impl<'c> Structure<'c, '_> {
+    fn entry(&mut self, role: Role) -> Result<Entry<'c>, Error> {
+        let name = tensor_name(self.m, role);
+        let tensor = self
+            .container
+            .tensors
+            .get(&name)
+            .ok_or_else(|| Error::missing_tensor(format!("tensor {name:?} is missing")))?;
+        check_dtype(&name, role, tensor.dtype, self.half)?;
+        check_shape(
+            &name,
+            role,
+            &tensor.shape,
+            self.d,
+            &mut self.dims,
+            self.limits,
+        )?;
+        Ok(Entry { name, tensor })
+    }
+}
+
+fn structure<'c>(
+    m: usize,
+    manifest: &Manifest,
+    container: &'c Container<'_>,
+    limits: &'c Limits,
+) -> Result<StepEntries<'c>, Error> {
+    let mut s = Structure {
+        m,
+        container,
+        d: manifest.target.hidden_size,
+        half: manifest.allows_half_precision(),
+        limits,
+        dims: Dims::default(),
+    };
+    let gate_weight = s.entry(Role::GateWeight)?;
+    let gate_bias = s.entry(Role::GateBias)?;
+    let gate_platt = match manifest.gate.calibration {
+        Calibration::Platt => Some(s.entry(Role::GatePlatt)?),
+        Calibration::None => None,
+    };
+    let map = match manifest.method {
+        Method::Dimas => {
+            let source = s.entry(Role::Source)?;
+            let image = s.entry(Role::Image)?;
+            // The manifest's value rules guarantee a plan only comes with target samples.
+            let (target_samples, plan) = manifest
+                .map
+                .as_ref()
+                .map_or((false, Plan::None), |c| (c.target_samples, c.plan));
+            let target = if target_samples {
+                let samples = s.entry(Role::Target)?;
+                let plan = match plan {
+                    Plan::None => None,
+                    Plan::Dense => Some(PlanEntries::Dense(s.entry(Role::PlanDense)?)),
+                    Plan::LowRank => Some(PlanEntries::LowRank {
+                        q: s.entry(Role::PlanQ)?,
+                        r: s.entry(Role::PlanR)?,
+                        g: s.entry(Role::PlanG)?,
+                    }),
+                    Plan::Sparse => Some(PlanEntries::Sparse {
+                        rows: s.entry(Role::PlanRows)?,
+                        cols: s.entry(Role::PlanCols)?,
+                        values: s.entry(Role::PlanValues)?,
+                    }),
+                };
+                Some((samples, plan))
+            } else {
+                None
+            };
+            MapEntries::Dimas {
+                source,
+                image,
+                target,
+            }
+        }
+        Method::MeanDifference => MapEntries::Shift(s.entry(Role::Shift)?),
+        Method::Regression => MapEntries::Regression {
+            weight: s.entry(Role::RegressionWeight)?,
+            bias: s.entry(Role::RegressionBias)?,
+            target: s.entry(Role::RegressionTarget)?,
+        },
+    };
+    Ok(StepEntries {
+        gate_weight,
+        gate_bias,
+        gate_platt,
+        map,
+    })
+}
+
+/// Decodes one step's entries in table order, rejecting NaN/±Inf (§4.3.2).
+fn decode(e: StepEntries<'_>, c: &Container<'_>) -> Result<Step, Error> {
+    let gate = LinearGate {
+        weight: floats(c, &e.gate_weight)?.to_vec(),
+        bias: scalars::<1>(c, &e.gate_bias)?[0],
+        platt: match &e.gate_platt {
+            Some(p) => {
+                let [a, b] = scalars::<2>(c, p)?;
+                Some(Platt { a, b })
+            }
+            None => None,
+        },
+    };
+    let map = match e.map {
+        MapEntries::Dimas {
+            source,
+            image,
+            target,
+        } => StepMap::Dimas {
+            source: matrix(c, &source)?,
+            image: matrix(c, &image)?,
+            target: match target {
+                None => None,
+                Some((samples, plan)) => Some(TargetSamples {
+                    samples: matrix(c, &samples)?,
+                    plan: match plan {
+                        None => None,
+                        Some(PlanEntries::Dense(p)) => Some(StoredPlan::Dense(matrix(c, &p)?)),
+                        Some(PlanEntries::LowRank { q, r, g }) => Some(StoredPlan::LowRank {
+                            q: matrix(c, &q)?,
+                            r: matrix(c, &r)?,
+                            g: floats(c, &g)?.to_vec(),
+                        }),
+                        Some(PlanEntries::Sparse { rows, cols, values }) => {
+                            Some(StoredPlan::Sparse {
+                                rows: ints(c, &rows)?,
+                                cols: ints(c, &cols)?,
+                                values: floats(c, &values)?.to_vec(),
+                            })
+                        }
+                    },
+                }),
+            },
+        },
+        MapEntries::Shift(shift) => StepMap::MeanDifference {
+            shift: floats(c, &shift)?.to_vec(),
+        },
+        MapEntries::Regression {
+            weight,
+            bias,
+            target,
+        } => StepMap::Regression {
+            weight: floats(c, &weight)?.to_vec(),
+            bias: scalars::<1>(c, &bias)?[0],
+            target: scalars::<1>(c, &target)?[0],
+        },
+    };
+    Ok(Step { gate, map })
+}
+
+/// The f32 values of a float entry; `non_finite` on the first NaN/±Inf.
+fn floats(c: &Container<'_>, e: &Entry<'_>) -> Result<Arc<[f32]>, Error> {
+    let t = e.tensor;
+    let values = decode_floats(t.dtype, c.bytes_of(t)?).ok_or_else(|| {
+        Error::dtype_mismatch(format!(
+            "tensor {:?}: dtype {} is not floating point",
+            e.name, t.dtype
+        ))
+    })?;
+    if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+        return Err(Error::non_finite(format!(
+            "tensor {:?}: element {} is {}",
+            e.name,
+            describe_index(&t.shape, i),
+            values[i]
+        )));
+    }
+    Ok(values)
+}
+
+/// A float entry of shape `[N]` as an array (the shape was checked by `check_shape`).
+fn scalars<const N: usize>(c: &Container<'_>, e: &Entry<'_>) -> Result<[f32; N], Error> {
+    let values = floats(c, e)?;
+    <[f32; N]>::try_from(&values[..]).map_err(|_| {
+        Error::shape_mismatch(format!("tensor {:?}: expected {N} values", e.name))
+    })
+}
+
+/// A float entry of shape `[rows, cols]`.
+fn matrix(c: &Container<'_>, e: &Entry<'_>) -> Result<Matrix, Error> {
+    let values = floats(c, e)?;
+    let too_big =
+        || Error::limit_exceeded(format!("tensor {:?}: shape does not fit in memory", e.name));
+    let [rows, cols] = e.tensor.shape[..] else {
+        return Err(Error::shape_mismatch(format!(
+            "tensor {:?}: expected a matrix",
+            e.name
+        )));
+    };
+    let rows = usize::try_from(rows).map_err(|_| too_big())?;
+    let cols = usize::try_from(cols).map_err(|_| too_big())?;
+    Ok(Matrix::new(e.tensor.dtype, rows, cols, values))
+}
+
+/// The values of an I64 entry.
+fn ints(c: &Container<'_>, e: &Entry<'_>) -> Result<Vec<i64>, Error> {
+    let t = e.tensor;
+    if t.dtype != Dtype::I64 {
+        return Err(Error::dtype_mismatch(format!(
+            "tensor {:?}: dtype {} is not I64",
+            e.name, t.dtype
+        )));
+    }
+    Ok(c.bytes_of(t)?
+        .chunks_exact(8)
+        .map(|b| i64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]))
+        .collect())
 }
 
 fn check_dtype(name: &str, role: Role, dtype: Dtype, half: bool) -> Result<(), Error> {
@@ -323,140 +443,117 @@ fn check_shape(
     Ok(())
 }
 
-fn describe_index(shape: &[usize], flat: usize) -> String {
+fn describe_index(shape: &[u64], flat: usize) -> String {
     match shape {
-        [_, cols] if *cols > 0 => format!("[{}, {}]", flat / cols, flat % cols),
+        [_, cols] if *cols > 0 => {
+            let flat = flat as u64;
+            format!("[{}, {}]", flat / cols, flat % cols)
+        }
         _ => format!("[{flat}]"),
     }
 }
 
-fn get(tensors: &BTreeMap<String, Tensor>, m: usize, role: Role) -> Result<&Tensor, Error> {
-    let name = tensor_name(m, role);
-    tensors
-        .get(&name)
-        .ok_or_else(|| Error::missing_tensor(format!("tensor {name:?} is missing")))
-}
-
-fn f32s(tensors: &BTreeMap<String, Tensor>, m: usize, role: Role) -> Result<&[f32], Error> {
-    get(tensors, m, role)?.as_f32().ok_or_else(|| {
-        Error::dtype_mismatch(format!(
-            "tensor {:?} is not floating point",
-            tensor_name(m, role)
-        ))
-    })
-}
-
-fn i64s(tensors: &BTreeMap<String, Tensor>, m: usize, role: Role) -> Result<&[i64], Error> {
-    get(tensors, m, role)?.as_i64().ok_or_else(|| {
-        Error::dtype_mismatch(format!("tensor {:?} is not I64", tensor_name(m, role)))
-    })
-}
-
-fn rows_of(tensors: &BTreeMap<String, Tensor>, m: usize, role: Role) -> Result<usize, Error> {
-    get(tensors, m, role)?
-        .shape()
-        .first()
-        .copied()
-        .ok_or_else(|| {
-            Error::shape_mismatch(format!("tensor {:?} has rank 0", tensor_name(m, role)))
-        })
-}
-
-fn check_step_values(
-    m: usize,
-    roles: &[Role],
-    tensors: &BTreeMap<String, Tensor>,
-) -> Result<(), Error> {
-    for &role in roles {
-        match role {
-            Role::RegressionWeight => {
-                let w = f32s(tensors, m, role)?;
-                let norm2: f64 = w.iter().map(|&v| f64::from(v) * f64::from(v)).sum();
-                if norm2 == 0.0 {
-                    return Err(Error::invalid_value(format!(
-                        "tensor {:?}: ‖w‖² = 0 (the regression direction is undefined)",
-                        tensor_name(m, role)
-                    )));
-                }
-            }
-            Role::PlanDense | Role::PlanQ | Role::PlanR | Role::PlanValues => {
-                let v = f32s(tensors, m, role)?;
-                if let Some(i) = v.iter().position(|&x| x < 0.0) {
-                    return Err(Error::invalid_value(format!(
-                        "tensor {:?}: plan entry {} is negative ({})",
-                        tensor_name(m, role),
-                        describe_index(get(tensors, m, role)?.shape(), i),
-                        v[i]
-                    )));
-                }
-            }
-            Role::PlanG => {
-                let v = f32s(tensors, m, role)?;
-                if let Some(i) = v.iter().position(|&x| x <= 0.0) {
-                    return Err(Error::invalid_value(format!(
-                        "tensor {:?}: entry [{i}] is {} (must be > 0)",
-                        tensor_name(m, role),
-                        v[i]
-                    )));
-                }
-            }
-            Role::PlanRows | Role::PlanCols => {
-                let bound = if role == Role::PlanRows {
-                    rows_of(tensors, m, Role::Source)?
-                } else {
-                    rows_of(tensors, m, Role::Target)?
-                };
-                let v = i64s(tensors, m, role)?;
-                if let Some(i) = v
-                    .iter()
-                    .position(|&x| usize::try_from(x).map_or(true, |x| x >= bound))
-                {
-                    return Err(Error::invalid_value(format!(
-                        "tensor {:?}: index [{i}] = {} is outside [0, {bound})",
-                        tensor_name(m, role),
-                        v[i]
-                    )));
-                }
-            }
-            _ => {}
-        }
-        // Row mass, once the last plan tensor of the step has passed.
-        if matches!(role, Role::PlanDense | Role::PlanG | Role::PlanValues) {
-            let mass = row_mass(m, role, tensors)?;
-            if let Some(i) = mass.iter().position(|&s| s == 0.0) {
+/// §4.3.3 on one decoded step.
+fn check_values(m: usize, step: &Step) -> Result<(), Error> {
+    match &step.map {
+        StepMap::Regression { weight, .. } => {
+            let norm2: f64 = weight.iter().map(|&v| f64::from(v) * f64::from(v)).sum();
+            if norm2 == 0.0 {
                 return Err(Error::invalid_value(format!(
-                    "step {m}: source row {i} has plan mass Σ_j P_ij = 0"
+                    "tensor {:?}: ‖w‖² = 0 (the regression direction is undefined)",
+                    tensor_name(m, Role::RegressionWeight)
                 )));
             }
         }
+        StepMap::Dimas {
+            source,
+            target:
+                Some(TargetSamples {
+                    samples,
+                    plan: Some(plan),
+                }),
+            ..
+        } => check_plan(m, plan, source.rows(), samples.rows())?,
+        _ => {}
     }
     Ok(())
 }
 
-/// Σ_j P_ij for every source row, in f64.
-fn row_mass(m: usize, last: Role, tensors: &BTreeMap<String, Tensor>) -> Result<Vec<f64>, Error> {
-    let n = rows_of(tensors, m, Role::Source)?;
-    let k = rows_of(tensors, m, Role::Target)?;
+fn no_negative(m: usize, role: Role, values: &[f32], shape: &[u64]) -> Result<(), Error> {
+    match values.iter().position(|&x| x < 0.0) {
+        Some(i) => Err(Error::invalid_value(format!(
+            "tensor {:?}: plan entry {} is negative ({})",
+            tensor_name(m, role),
+            describe_index(shape, i),
+            values[i]
+        ))),
+        None => Ok(()),
+    }
+}
+
+fn matrix_shape(x: &Matrix) -> [u64; 2] {
+    [x.rows() as u64, x.cols() as u64]
+}
+
+fn indices_below(m: usize, role: Role, indices: &[i64], bound: usize) -> Result<(), Error> {
+    match indices
+        .iter()
+        .position(|&x| usize::try_from(x).map_or(true, |x| x >= bound))
+    {
+        Some(i) => Err(Error::invalid_value(format!(
+            "tensor {:?}: index [{i}] = {} is outside [0, {bound})",
+            tensor_name(m, role),
+            indices[i]
+        ))),
+        None => Ok(()),
+    }
+}
+
+/// The plan rules of §4.3.3 in table order, then the row mass.
+fn check_plan(m: usize, plan: &StoredPlan, n: usize, k: usize) -> Result<(), Error> {
+    match plan {
+        StoredPlan::Dense(p) => no_negative(m, Role::PlanDense, p.values(), &matrix_shape(p))?,
+        StoredPlan::LowRank { q, r, g } => {
+            no_negative(m, Role::PlanQ, q.values(), &matrix_shape(q))?;
+            no_negative(m, Role::PlanR, r.values(), &matrix_shape(r))?;
+            if let Some(i) = g.iter().position(|&x| x <= 0.0) {
+                return Err(Error::invalid_value(format!(
+                    "tensor {:?}: entry [{i}] is {} (must be > 0)",
+                    tensor_name(m, Role::PlanG),
+                    g[i]
+                )));
+            }
+        }
+        StoredPlan::Sparse { rows, cols, values } => {
+            indices_below(m, Role::PlanRows, rows, n)?;
+            indices_below(m, Role::PlanCols, cols, k)?;
+            no_negative(m, Role::PlanValues, values, &[values.len() as u64])?;
+        }
+    }
+    if let Some(i) = row_mass(plan, n).iter().position(|&s| s == 0.0) {
+        return Err(Error::invalid_value(format!(
+            "step {m}: source row {i} has plan mass Σ_j P_ij = 0"
+        )));
+    }
+    Ok(())
+}
+
+/// Σ_j P_ij for each of the `n` source rows, in f64.
+pub(crate) fn row_mass(plan: &StoredPlan, n: usize) -> Vec<f64> {
     let mut mass = vec![0.0f64; n];
-    match last {
-        Role::PlanDense => {
-            let p = f32s(tensors, m, Role::PlanDense)?;
-            if k > 0 {
-                for (s, row) in mass.iter_mut().zip(p.chunks_exact(k)) {
+    match plan {
+        StoredPlan::Dense(p) => {
+            if p.cols() > 0 {
+                for (s, row) in mass.iter_mut().zip(p.values().chunks_exact(p.cols())) {
                     *s = row.iter().map(|&v| f64::from(v)).sum();
                 }
             }
         }
-        Role::PlanG => {
-            let (q, r, g) = (
-                f32s(tensors, m, Role::PlanQ)?,
-                f32s(tensors, m, Role::PlanR)?,
-                f32s(tensors, m, Role::PlanG)?,
-            );
+        StoredPlan::LowRank { q, r, g } => {
             let rank = g.len();
             let mut col = vec![0.0f64; rank];
             if rank > 0 {
-                for row in r.chunks_exact(rank) {
+                for row in r.values().chunks_exact(rank) {
                     for (c, &v) in col.iter_mut().zip(row) {
                         *c += f64::from(v);
                     }
@@ -464,200 +561,18 @@ fn row_mass(m: usize, last: Role, tensors: &BTreeMap<String, Tensor>) -> Result<
                 for (c, &gl) in col.iter_mut().zip(g) {
                     *c /= f64::from(gl);
                 }
-                for (s, row) in mass.iter_mut().zip(q.chunks_exact(rank)) {
+                for (s, row) in mass.iter_mut().zip(q.values().chunks_exact(rank)) {
                     *s = row.iter().zip(&col).map(|(&a, &b)| f64::from(a) * b).sum();
                 }
             }
         }
-        _ => {
-            let (rows, vals) = (
-                i64s(tensors, m, Role::PlanRows)?,
-                f32s(tensors, m, Role::PlanValues)?,
-            );
-            for (&i, &v) in rows.iter().zip(vals) {
+        StoredPlan::Sparse { rows, values, .. } => {
+            for (&i, &v) in rows.iter().zip(values) {
                 if let Some(s) = usize::try_from(i).ok().and_then(|i| mass.get_mut(i)) {
                     *s += f64::from(v);
                 }
             }
         }
     }
-    Ok(mass)
-}
-
-/// Deep validation (§4.4): when a plan and target samples are stored, the images must equal
-/// the barycentric projection B_i = Σ_j P_ij t_j / Σ_j P_ij (computed in f64) within
-/// |Y_ij − B_ij| ≤ ε(1 + |B_ij|), ε = 1e-4 (F32 images), 1e-3 (F16), 8e-3 (BF16).
-pub fn check_deep(manifest: &Manifest, tensors: &BTreeMap<String, Tensor>) -> Result<(), Error> {
-    let Some(map) = manifest
-        .map
-        .as_ref()
-        .filter(|_| manifest.method == Method::Dimas)
-    else {
-        return Ok(());
-    };
-    if map.plan == Plan::None || !map.target_samples {
-        return Ok(());
-    }
-    let d = usize::try_from(manifest.target.hidden_size)
-        .map_err(|_| Error::limit_exceeded("hidden size does not fit in memory"))?;
-    let steps = usize::try_from(manifest.target.num_steps)
-        .map_err(|_| Error::limit_exceeded("num_steps does not fit in memory"))?;
-    for m in 0..steps {
-        let image_t = get(tensors, m, Role::Image)?;
-        let eps = match image_t.dtype() {
-            Dtype::F16 => 1e-3,
-            Dtype::BF16 => 8e-3,
-            _ => 1e-4,
-        };
-        let image = f32s(tensors, m, Role::Image)?;
-        let target = f32s(tensors, m, Role::Target)?;
-        let n = rows_of(tensors, m, Role::Source)?;
-        let k = rows_of(tensors, m, Role::Target)?;
-        let last = match map.plan {
-            Plan::Dense => Role::PlanDense,
-            Plan::LowRank => Role::PlanG,
-            _ => Role::PlanValues,
-        };
-        let mass = row_mass(m, last, tensors)?;
-        let target64: Vec<f64> = target.iter().map(|&v| f64::from(v)).collect();
-        let t_mat = MatRef::from_row_major_slice(&target64, k, d);
-        // Process source rows in blocks to bound memory: B_block = P_block · T.
-        const BLOCK: usize = 256;
-        let mut bary = vec![0.0f64; BLOCK.min(n) * d];
-        match map.plan {
-            Plan::Dense | Plan::LowRank => {
-                // For low-rank, P = Q diag(1/g) Rᵀ: precompute W = diag(1/g) Rᵀ T (r × d).
-                let low_rank = if map.plan == Plan::LowRank {
-                    let (q, r, g) = (
-                        f32s(tensors, m, Role::PlanQ)?,
-                        f32s(tensors, m, Role::PlanR)?,
-                        f32s(tensors, m, Role::PlanG)?,
-                    );
-                    let rank = g.len();
-                    let r64: Vec<f64> = r.iter().map(|&v| f64::from(v)).collect();
-                    let mut w = vec![0.0f64; rank * d];
-                    faer::linalg::matmul::matmul(
-                        MatMut::from_row_major_slice_mut(&mut w, rank, d),
-                        Accum::Replace,
-                        MatRef::from_row_major_slice(&r64, k, rank).transpose(),
-                        t_mat,
-                        1.0,
-                        Par::Seq,
-                    );
-                    for (row, &gl) in w.chunks_exact_mut(d.max(1)).zip(g) {
-                        let inv = 1.0 / f64::from(gl);
-                        row.iter_mut().for_each(|v| *v *= inv);
-                    }
-                    Some((q, rank, w))
-                } else {
-                    None
-                };
-                let dense = if low_rank.is_none() {
-                    Some(f32s(tensors, m, Role::PlanDense)?)
-                } else {
-                    None
-                };
-                let mut start = 0;
-                while start < n {
-                    let rows = BLOCK.min(n - start);
-                    let bad =
-                        || Error::shape_mismatch(format!("step {m}: plan shape inconsistent"));
-                    let out_slice = bary.get_mut(..rows * d).ok_or_else(bad)?;
-                    let out = MatMut::from_row_major_slice_mut(out_slice, rows, d);
-                    if let Some((q, rank, w)) = &low_rank {
-                        let qb: Vec<f64> = q
-                            .get(start * rank..(start + rows) * rank)
-                            .ok_or_else(bad)?
-                            .iter()
-                            .map(|&v| f64::from(v))
-                            .collect();
-                        faer::linalg::matmul::matmul(
-                            out,
-                            Accum::Replace,
-                            MatRef::from_row_major_slice(&qb, rows, *rank),
-                            MatRef::from_row_major_slice(w, *rank, d),
-                            1.0,
-                            Par::Seq,
-                        );
-                    } else if let Some(p) = dense {
-                        let pb: Vec<f64> = p
-                            .get(start * k..(start + rows) * k)
-                            .ok_or_else(bad)?
-                            .iter()
-                            .map(|&v| f64::from(v))
-                            .collect();
-                        faer::linalg::matmul::matmul(
-                            out,
-                            Accum::Replace,
-                            MatRef::from_row_major_slice(&pb, rows, k),
-                            t_mat,
-                            1.0,
-                            Par::Seq,
-                        );
-                    }
-                    compare_block(m, start, rows, d, eps, &bary, image, &mass)?;
-                    start += rows;
-                }
-            }
-            _ => {
-                let rows_idx = i64s(tensors, m, Role::PlanRows)?;
-                let cols_idx = i64s(tensors, m, Role::PlanCols)?;
-                let vals = f32s(tensors, m, Role::PlanValues)?;
-                let mut full = vec![0.0f64; n * d];
-                for ((&i, &j), &v) in rows_idx.iter().zip(cols_idx).zip(vals) {
-                    let (Ok(i), Ok(j)) = (usize::try_from(i), usize::try_from(j)) else {
-                        continue;
-                    };
-                    let (Some(dst), Some(src)) = (
-                        full.get_mut(i * d..(i + 1) * d),
-                        target64.get(j * d..(j + 1) * d),
-                    ) else {
-                        continue;
-                    };
-                    let v = f64::from(v);
-                    for (a, &b) in dst.iter_mut().zip(src) {
-                        *a += v * b;
-                    }
-                }
-                compare_block(m, 0, n, d, eps, &full, image, &mass)?;
-            }
-        }
-    }
-    Ok(())
-}
-
-// The negated comparison is deliberate: NaN must fail.
-#[allow(clippy::too_many_arguments, clippy::neg_cmp_op_on_partial_ord)]
-fn compare_block(
-    m: usize,
-    start: usize,
-    rows: usize,
-    d: usize,
-    eps: f64,
-    weighted: &[f64],
-    image: &[f32],
-    mass: &[f64],
-) -> Result<(), Error> {
-    for r in 0..rows {
-        let i = start + r;
-        let s = mass.get(i).copied().unwrap_or(0.0);
-        let (Some(b_row), Some(y_row)) = (
-            weighted.get(r * d..(r + 1) * d),
-            image.get(i * d..(i + 1) * d),
-        ) else {
-            return Err(Error::image_mismatch(format!(
-                "step {m}: row {i} out of range"
-            )));
-        };
-        for (j, (&w, &y)) in b_row.iter().zip(y_row).enumerate() {
-            let b = w / s;
-            let y = f64::from(y);
-            if !((y - b).abs() <= eps * (1.0 + b.abs())) {
-                return Err(Error::image_mismatch(format!(
-                    "tensor \"steps.{m}.image\": element [{i}, {j}] is {y}, the barycentric projection of the plan gives {b} (tolerance {eps}·(1 + |B|))"
-                )));
-            }
-        }
-    }
-    Ok(())
+    mass
 }

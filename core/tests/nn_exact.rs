@@ -1,22 +1,8 @@
 //! The pruned nearest-neighbour search equals brute force exactly.
 #![allow(clippy::unwrap_used, clippy::panic, clippy::expect_used)]
 
-use steermap::nn::{NnIndex, Strategy, brute_force};
-
-struct Rng(u64);
-impl Rng {
-    fn u(&mut self) -> f64 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (self.0 >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn normal(&mut self) -> f32 {
-        let (a, b) = (self.u().max(1e-300), self.u());
-        ((-2.0 * a.ln()).sqrt() * (2.0 * std::f64::consts::PI * b).cos()) as f32
-    }
-}
+use steermap::nn::{NnIndex, NnScratch, Strategy, brute_force};
+use steermap::synth::Rng;
 
 /// Low-rank (rank r, decaying spectrum) plus isotropic noise, with an offset mean.
 fn structured(rng: &mut Rng, n: usize, d: usize, r: usize, noise: f32) -> Vec<f32> {
@@ -42,21 +28,22 @@ fn structured(rng: &mut Rng, n: usize, d: usize, r: usize, noise: f32) -> Vec<f3
 /// Checks every strategy against brute force; returns the mean exact evaluations of `Auto`.
 fn check(rows: &[f32], d: usize, queries: &[Vec<f32>]) -> usize {
     let mut idx = NnIndex::new(rows.to_vec(), d);
+    let mut scratch = idx.scratch();
     let mut evals = 0;
     for q in queries {
         let want = brute_force(rows, d, q);
         for strategy in [Strategy::GemvFilter, Strategy::BruteForce, Strategy::Auto] {
             idx.set_strategy(strategy);
-            assert_eq!(idx.search(q), want, "{strategy:?}");
+            assert_eq!(idx.search(q, &mut scratch), want, "{strategy:?}");
         }
-        evals += idx.last_stats().exact_evaluations;
+        evals += scratch.last_stats().exact_evaluations;
     }
     evals / queries.len().max(1)
 }
 
 #[test]
 fn isotropic_random() {
-    let mut rng = Rng(1);
+    let mut rng = Rng::new(1);
     for (n, d) in [(64, 48), (500, 64), (1500, 200)] {
         let rows: Vec<f32> = (0..n * d).map(|_| rng.normal()).collect();
         let queries: Vec<Vec<f32>> = (0..40)
@@ -68,12 +55,12 @@ fn isotropic_random() {
 
 #[test]
 fn structured_low_rank() {
-    let mut rng = Rng(2);
+    let mut rng = Rng::new(2);
     let (n, d) = (3000, 256);
     let rows = structured(&mut rng, n, d, 8, 0.05);
     let mut queries: Vec<Vec<f32>> = Vec::new();
     // fresh samples from the same distribution
-    let fresh = structured(&mut Rng(99), 60, d, 8, 0.05);
+    let fresh = structured(&mut Rng::new(99), 60, d, 8, 0.05);
     queries.extend(fresh.chunks_exact(d).map(<[f32]>::to_vec));
     // perturbed copies of source rows
     for i in (0..n).step_by(97) {
@@ -81,17 +68,17 @@ fn structured_low_rank() {
         q.iter_mut().for_each(|v| *v += 0.01 * rng.normal());
         queries.push(q);
     }
-    let mut idx = NnIndex::new(rows.clone(), d);
+    let idx = NnIndex::new(rows.clone(), d);
     assert!(idx.has_pruning());
     let avg = check(&rows, d, &queries);
     // the pruning must actually prune on structured data
     assert!(avg < n / 4, "average exact evaluations {avg} of {n}");
-    let _ = idx.search(&queries[0]);
+    let _ = idx.search(&queries[0], &mut idx.scratch());
 }
 
 #[test]
 fn ties_duplicates_and_exact_copies() {
-    let mut rng = Rng(3);
+    let mut rng = Rng::new(3);
     let (n, d) = (400, 64);
     let mut rows = structured(&mut rng, n, d, 4, 0.1);
     // duplicate rows: 10 == 200 == 399
@@ -113,8 +100,8 @@ fn ties_duplicates_and_exact_copies() {
         }
     }
     check(&rows, d, &queries);
-    let mut idx = NnIndex::new(rows.clone(), d);
-    assert_eq!(idx.search(&r10), Some(10));
+    let idx = NnIndex::new(rows.clone(), d);
+    assert_eq!(idx.search(&r10, &mut NnScratch::default()), Some(10));
 }
 
 #[test]
@@ -124,7 +111,10 @@ fn degenerate_data() {
     let rows = vec![1.5f32; 100 * d];
     let q = vec![0.0f32; d];
     check(&rows, d, std::slice::from_ref(&q));
-    assert_eq!(NnIndex::new(rows, d).search(&q), Some(0));
+    assert_eq!(
+        NnIndex::new(rows, d).search(&q, &mut NnScratch::default()),
+        Some(0)
+    );
     // exactly rank-1 data with integer coordinates (many exact ties)
     let rows: Vec<f32> = (0..200)
         .flat_map(|i| (0..d).map(move |j| ((i % 7) * (j % 3)) as f32))
@@ -134,7 +124,7 @@ fn degenerate_data() {
         .collect();
     check(&rows, d, &queries);
     // huge and tiny scales fall back to or stay exact
-    let mut rng = Rng(4);
+    let mut rng = Rng::new(4);
     for scale in [1e-20f32, 1e-3, 1e15, 1e18] {
         let rows: Vec<f32> = (0..100 * d).map(|_| rng.normal() * scale).collect();
         let queries: Vec<Vec<f32>> = (0..5)
@@ -146,7 +136,7 @@ fn degenerate_data() {
 
 #[test]
 fn far_queries_and_small_sets() {
-    let mut rng = Rng(5);
+    let mut rng = Rng::new(5);
     for (n, d) in [(1, 64), (2, 64), (63, 64), (64, 47), (80, 1), (100, 3)] {
         let rows: Vec<f32> = (0..n * d).map(|_| rng.normal()).collect();
         let queries: Vec<Vec<f32>> = (0..10)

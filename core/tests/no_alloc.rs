@@ -1,4 +1,4 @@
-//! `Steerer::apply` allocates nothing on success (after `Steerer::new`).
+//! `Prepared::apply` and `Steerer::apply` allocate nothing on success (after preparing).
 #![allow(clippy::unwrap_used, clippy::panic, clippy::expect_used)]
 #![allow(unsafe_code)]
 
@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use steermap::manifest::{Aggregation, Method};
 use steermap::nn::Strategy;
-use steermap::{ArtifactBuilder, Steerer};
+use steermap::{ArtifactBuilder, Prepared, Steerer};
 
 struct Counting;
 static ALLOCS: AtomicUsize = AtomicUsize::new(0);
@@ -66,7 +66,22 @@ fn apply_does_not_allocate() {
                 }
             }
         }
-        let mut s = Steerer::new(&b.build().unwrap()).unwrap();
+        let artifact = b.build().unwrap();
+        // The shared runtime with a caller-owned scratch.
+        let prepared = Prepared::new(&artifact);
+        let mut scratch = prepared.scratch();
+        let mut h: Vec<f32> = (0..5 * d).map(|_| rnd()).collect();
+        let before = ALLOCS.load(Ordering::SeqCst);
+        for m in [0, 1, 0, 1] {
+            let steered = prepared.apply(&mut scratch, m, &mut h, 5, 0.5).unwrap();
+            assert_eq!(steered.len(), 3);
+        }
+        assert_eq!(
+            ALLOCS.load(Ordering::SeqCst) - before,
+            0,
+            "{method:?} {agg:?} Prepared::apply allocated"
+        );
+        let mut s = Steerer::new(&artifact);
         for strategy in [Strategy::Auto, Strategy::GemvFilter, Strategy::BruteForce] {
             s.set_nn_strategy(strategy);
             let mut h: Vec<f32> = (0..5 * d).map(|_| rnd()).collect();
@@ -95,7 +110,7 @@ fn apply_on_a_fresh_thread_does_not_allocate() {
         .collect();
     let mut b = ArtifactBuilder::new(Method::Dimas, d, 1, &[0]);
     b.gate(0, vec![0.0; d], 1.0).dimas(0, rows.clone(), rows);
-    let mut s = Steerer::new(&b.build().unwrap()).unwrap();
+    let mut s = Steerer::new(&b.build().unwrap());
     std::thread::scope(|scope| {
         scope
             .spawn(|| {

@@ -64,14 +64,11 @@ fn spec() -> impl Strategy<Value = Spec> {
         )
 }
 
-struct Rng(u64);
+/// Test values from the shared generator: uniform in [-2, 2), strictly positive, vectors.
+struct Rng(steermap::synth::Rng);
 impl Rng {
     fn f(&mut self) -> f32 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((self.0 >> 40) as f32 / (1u64 << 24) as f32) * 4.0 - 2.0
+        2.0 * self.0.uniform()
     }
     fn pos(&mut self) -> f32 {
         self.f().abs() + 0.01
@@ -82,7 +79,7 @@ impl Rng {
 }
 
 fn build(s: &Spec) -> ArtifactBuilder {
-    let mut r = Rng(s.seed);
+    let mut r = Rng(steermap::synth::Rng::new(s.seed));
     let mut b = ArtifactBuilder::new(s.method, s.d, s.m, &s.tokens);
     {
         let man = b.manifest_mut();
@@ -163,13 +160,18 @@ proptest! {
         let artifact = build(&s).build().unwrap();
         let bytes = artifact.to_bytes().unwrap();
         let back = Artifact::from_bytes(&bytes).unwrap();
+        prop_assert!(safetensors::SafeTensors::deserialize(&bytes).is_ok());
         prop_assert_eq!(back.manifest(), artifact.manifest());
-        prop_assert_eq!(back.tensors(), artifact.tensors());
+        prop_assert_eq!(back.steps(), artifact.steps());
+        prop_assert_eq!(
+            back.named_tensors().collect::<Vec<_>>(),
+            artifact.named_tensors().collect::<Vec<_>>()
+        );
         prop_assert_eq!(back.manifest_json(), artifact.manifest_json());
         let again = back.to_bytes().unwrap();
         prop_assert_eq!(&again, &bytes);
         // the runtime prepares on any valid artifact
-        let mut st = Steerer::new(&back).unwrap();
+        let mut st = Steerer::new(&back);
         let n_tokens = s.tokens.iter().max().unwrap() + 1;
         let mut h = vec![0.25f32; n_tokens * s.d];
         st.apply(0, &mut h, n_tokens, s.alpha as f32).unwrap();
@@ -188,9 +190,11 @@ proptest! {
         }
         match Artifact::from_bytes(&mutated) {
             Ok(a) => {
+                // Differential check: whatever we accept, the safetensors crate accepts too.
+                prop_assert!(safetensors::SafeTensors::deserialize(&mutated).is_ok());
                 // still a valid artifact: the whole pipeline must work
                 let _ = a.validate_deep();
-                let mut st = Steerer::new(&a).unwrap();
+                let mut st = Steerer::new(&a);
                 let d = st.hidden_size();
                 let n_tokens = st.tokens().iter().max().unwrap() + 1;
                 let mut h = vec![0.5f32; n_tokens * d];

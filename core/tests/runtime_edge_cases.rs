@@ -33,7 +33,7 @@ fn steerer(method: Method) -> Steerer {
             }
         }
     }
-    Steerer::new(&b.build().unwrap()).unwrap()
+    Steerer::new(&b.build().unwrap())
 }
 
 fn check_err(
@@ -192,7 +192,7 @@ fn aggregation_modes() {
                 b.shift(0, vec![0.0, 1.0]);
             }
         }
-        Steerer::new(&b.build().unwrap()).unwrap()
+        Steerer::new(&b.build().unwrap())
     };
     // fires on tokens 0 and 3 only; token 4 is outside T.
     let block = vec![1.0f32, 0.0, -1.0, 0.0, -2.0, 0.0, 0.5, 0.0, 9.0, 0.0];
@@ -236,7 +236,7 @@ fn platt_threshold_boundary() {
     b.gate(0, vec![1.0], 0.0)
         .platt(0, -1.0, 0.0)
         .shift(0, vec![1.0]);
-    let mut s = Steerer::new(&b.build().unwrap()).unwrap();
+    let mut s = Steerer::new(&b.build().unwrap());
     let mut h = vec![1.3f32];
     assert!(s.apply(0, &mut h, 1, 1.0).unwrap().is_empty());
     let mut h = vec![1.5f32];
@@ -250,7 +250,7 @@ fn gate_not_firing_skips_search_and_leaves_block() {
     let mut b = ArtifactBuilder::new(Method::Dimas, d, 1, &[0]);
     let src: Vec<f32> = (0..200 * d).map(|_| lcg(&mut st)).collect();
     b.gate(0, vec![0.0; d], -1.0).dimas(0, src.clone(), src);
-    let mut s = Steerer::new(&b.build().unwrap()).unwrap();
+    let mut s = Steerer::new(&b.build().unwrap());
     let block: Vec<f32> = (0..d).map(|_| lcg(&mut st)).collect();
     let mut h = block.clone();
     assert!(s.apply(0, &mut h, 1, 1.0).unwrap().is_empty());

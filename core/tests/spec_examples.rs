@@ -10,7 +10,7 @@ fn a1_dimas_nearest_neighbour_and_interpolation() {
     b.gate(0, vec![1.0, 0.0], 0.0)
         .dimas(0, vec![1.0, 0.0, 3.0, 0.0], vec![0.0, 1.0, 0.0, 3.0]);
     let artifact = b.build().unwrap();
-    let mut s = Steerer::new(&artifact).unwrap();
+    let mut s = Steerer::new(&artifact);
 
     let mut h = vec![2.9f32, 0.2];
     let steered = s.apply(0, &mut h, 1, 0.5).unwrap().to_vec();
@@ -31,7 +31,7 @@ fn majority_artifact() -> Steerer {
     let mut b = ArtifactBuilder::new(Method::MeanDifference, 1, 1, &[0, 1, 2]);
     b.manifest_mut().gate.aggregation = Aggregation::Majority;
     b.gate(0, vec![1.0], 0.0).shift(0, vec![10.0]);
-    Steerer::new(&b.build().unwrap()).unwrap()
+    Steerer::new(&b.build().unwrap())
 }
 
 #[test]
@@ -52,7 +52,7 @@ fn a3_regression() {
     // gate always fires: w = 0, b = 1
     b.gate(0, vec![0.0, 0.0], 1.0)
         .regression(0, vec![0.0, 2.0], 1.0, 0.0);
-    let mut s = Steerer::new(&b.build().unwrap()).unwrap();
+    let mut s = Steerer::new(&b.build().unwrap());
     let mut h = vec![5.0f32, 1.0];
     assert_eq!(s.apply(0, &mut h, 1, 1.0).unwrap(), &[0]);
     assert_eq!(h, vec![5.0, -0.5]);
@@ -69,7 +69,7 @@ fn a4_platt() {
     b.gate(0, vec![1.0], 0.0)
         .platt(0, -2.0, 0.5)
         .shift(0, vec![1.0]);
-    let mut s = Steerer::new(&b.build().unwrap()).unwrap();
+    let mut s = Steerer::new(&b.build().unwrap());
     let mut h = vec![0.3f32];
     assert_eq!(s.apply(0, &mut h, 1, 1.0).unwrap(), &[0]);
     let mut h = vec![0.2f32];

@@ -343,8 +343,8 @@ fn unknown_tensors_and_fields_ignored() {
         .provenance
         .insert("anything".into(), serde_json::json!([1, {"x": null}]));
     let a = b.build().unwrap();
-    assert!(a.tensor("steps.0.extra").is_none());
-    assert_eq!(a.tensors().len(), 8);
+    assert!(!a.named_tensors().any(|(name, _)| name == "steps.0.extra"));
+    assert_eq!(a.named_tensors().count(), 8);
 }
 
 #[test]

@@ -13,10 +13,7 @@
 use std::time::Instant;
 
 fn read_f32(path: &str) -> Vec<f32> {
-    let b = std::fs::read(path).unwrap_or_else(|e| panic!("{path}: {e}"));
-    b.chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect()
+    steermap::f32s_from_le(&std::fs::read(path).unwrap_or_else(|e| panic!("{path}: {e}")))
 }
 
 fn main() {
@@ -27,8 +24,7 @@ fn main() {
     let bytes = std::fs::read(&a[2]).unwrap();
     let artifact = steermap::Artifact::from_bytes(&bytes)
         .unwrap_or_else(|e| panic!("{}: {e}", e.code().as_str()));
-    let mut st =
-        steermap::Steerer::new(&artifact).unwrap_or_else(|e| panic!("{}: {e}", e.code().as_str()));
+    let mut st = steermap::Steerer::new(&artifact);
     let inputs = read_f32(&a[3]);
     let n_tokens: usize = a[4].parse().unwrap();
     let alpha: f32 = a[5].parse().unwrap();

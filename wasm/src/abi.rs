@@ -133,7 +133,7 @@ pub extern "C" fn steermap_load(ptr: usize, len: usize, deep: u32) -> usize {
                 if deep != 0 {
                     a.validate_deep()?;
                 }
-                steermap::Steerer::new(&a)
+                Ok(steermap::Steerer::new(&a))
             }),
         };
         match steerer {
@@ -274,12 +274,7 @@ fn apply_inner(
     let hidden_bytes = hidden_len
         .checked_mul(4)
         .ok_or_else(|| bad("hidden_len overflows".into()))?;
-    let mut hidden: Vec<f32> = s
-        .bytes(hidden_ptr, hidden_bytes)
-        .map_err(bad)?
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect();
+    let mut hidden = steermap::f32s_from_le(s.bytes(hidden_ptr, hidden_bytes).map_err(bad)?);
     s.bytes_mut(steered_ptr, n_sel * 4).map_err(bad)?; // checked before any change is made
     let st = s
         .steerers

@@ -207,11 +207,12 @@ impl Artifact {
         Ok(())
     }
 
-    /// Builds the runtime state used to apply the artifact.
-    pub fn prepare(&self) -> Result<Steerer, JsValue> {
-        steermap::Steerer::new(&self.inner)
-            .map(|inner| Steerer { inner })
-            .map_err(|e| js_error(&e))
+    /// Builds the runtime state used to apply the artifact. The runtime shares the artifact's
+    /// sample matrices (no copy), so the artifact stays usable (`toBytes`, `manifest`).
+    pub fn prepare(&self) -> Steerer {
+        Steerer {
+            inner: steermap::Steerer::new(&self.inner),
+        }
     }
 
     /// The artifact serialised again (canonical bytes, spec §9).
@@ -312,6 +313,24 @@ impl Steerer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The TypeScript `SteermapErrorCode` union lists exactly the §8 codes of the core, in order.
+    #[test]
+    fn ts_error_code_union_is_the_catalogue() {
+        // `TS_TYPES` itself is consumed by `#[wasm_bindgen]`, so read it from this file.
+        let source = include_str!("lib.rs");
+        let start = source
+            .find(concat!("export type ", "SteermapErrorCode ="))
+            .expect("union declared");
+        let union = &source[start..];
+        let union = &union[..union.find(';').expect("union ends")];
+        let codes: Vec<&str> = union.split('"').skip(1).step_by(2).collect();
+        let expected: Vec<&str> = steermap::ErrorCode::ALL
+            .iter()
+            .map(|c| c.as_str())
+            .collect();
+        assert_eq!(codes, expected);
+    }
 
     #[test]
     fn index_arg_rejects_non_indices() {

@@ -1,0 +1,7 @@
+//! One module per subcommand.
+
+pub mod apply;
+pub mod bench;
+pub mod conformance;
+pub mod inspect;
+pub mod validate;

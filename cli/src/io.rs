@@ -1,0 +1,61 @@
+//! File access shared by the subcommands: bounded reads, atomic writes, artifact loading.
+
+use std::io::Write;
+use std::path::Path;
+
+use steermap::{Artifact, Error, Limits};
+
+/// Reads a file, enforcing `max_file_bytes` before reading (§7).
+pub fn read_file(path: &Path, limits: &Limits) -> Result<Vec<u8>, Error> {
+    let meta =
+        std::fs::metadata(path).map_err(|e| Error::io(format!("{}: {e}", path.display())))?;
+    if meta.len() > limits.max_file_bytes {
+        return Err(Error::limit_exceeded(format!(
+            "{}: file is {} bytes, max_file_bytes is {}",
+            path.display(),
+            meta.len(),
+            limits.max_file_bytes
+        )));
+    }
+    std::fs::read(path).map_err(|e| Error::io(format!("{}: {e}", path.display())))
+}
+
+/// Prefixes an error message with the file it is about.
+pub fn in_file(path: &Path, e: Error) -> Error {
+    Error::new(e.code(), format!("{}: {}", path.display(), e.message()))
+}
+
+/// Reads and validates an artifact with the default limits.
+pub fn load_artifact(path: &Path) -> Result<Artifact, Error> {
+    let limits = Limits::default();
+    let bytes = read_file(path, &limits)?;
+    Artifact::from_bytes_with_limits(&bytes, &limits).map_err(|e| in_file(path, e))
+}
+
+/// Writes `bytes` to a temporary file next to `path`, syncs it and renames it over `path`.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), Error> {
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let name = path
+        .file_name()
+        .ok_or_else(|| Error::io(format!("{}: not a file path", path.display())))?;
+    let tmp = dir.join(format!(
+        ".{}.tmp-{}",
+        name.to_string_lossy(),
+        std::process::id()
+    ));
+    let io = |e: std::io::Error| Error::io(format!("{}: {e}", path.display()));
+    let result = (|| {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    if result.is_err() {
+        // Best effort: the temporary file is ours and useless after a failure.
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result.map_err(io)
+}
