@@ -49,6 +49,72 @@ def _count(x, n, what) -> int:
     return k
 
 
+def _suite_rows(data: StepData, keep, suite, info: dict):
+    rows = keep.copy()
+    if suite is not None:
+        sid = data.suite_id(suite)
+        rows &= data.suite_index == sid
+        info["suite"] = sid
+    return rows
+
+
+def _episodes_per_task(data: StepData, rows, train_episodes):
+    """Per task of ``rows``: its first ``train_episodes`` episodes (by index) train, the rest test."""
+    ep, task_ix = data.episode_index, data.task_index
+    train = np.zeros(data.num_rows, dtype=bool)
+    test = np.zeros(data.num_rows, dtype=bool)
+    for t in np.unique(task_ix[rows]):
+        sel = rows & (task_ix == t)
+        eps = np.unique(ep[sel])
+        if len(eps) < 2:
+            raise ExportError(
+                "unknown_split", f"task {int(t)} has {len(eps)} episode(s); held-out episodes need at least 2"
+            )
+        k = _count(train_episodes, len(eps), "train_episodes")
+        train |= sel & np.isin(ep, eps[:k])
+        test |= sel & np.isin(ep, eps[k:])
+    return train, test
+
+
+def _episodes_of_one_task(data: StepData, keep, task, train_episodes, info: dict):
+    if task is None:
+        raise ExportError("unknown_split", "episodes-one-task needs task=<task_index>")
+    rows = keep & (data.task_index == int(task))
+    if not rows.any():
+        raise ExportError("unknown_split", f"task {task} has no (successful) rows")
+    masks = _episodes_per_task(data, rows, train_episodes)
+    info["task"] = int(task)
+    return masks
+
+
+def _held_out_tasks(data: StepData, rows, train_tasks, info: dict):
+    """Tasks of ``rows`` sorted by id: the first ``train_tasks`` (or the listed ones) train, the rest test."""
+    task_ix = data.task_index
+    tasks = np.unique(task_ix[rows])
+    if len(tasks) < 2:
+        raise ExportError("unknown_split", f"held-out tasks need at least 2 tasks, found {len(tasks)}")
+    if isinstance(train_tasks, (list, tuple, np.ndarray)):
+        tr = np.asarray([int(t) for t in train_tasks])
+        unknown = sorted(set(tr.tolist()) - set(tasks.tolist()))
+        if unknown or len(tr) == 0 or len(set(tr.tolist())) >= len(tasks):
+            raise ExportError("unknown_split", f"train_tasks {tr.tolist()} must be a proper subset of {tasks.tolist()}")
+    else:
+        tr = tasks[: _count(train_tasks, len(tasks), "train_tasks")]
+    info["train_tasks"] = [int(t) for t in tr]
+    info["test_tasks"] = [int(t) for t in np.setdiff1d(tasks, tr)]
+    return rows & np.isin(task_ix, tr), rows & ~np.isin(task_ix, tr)
+
+
+def _cross_suite(data: StepData, keep, train_suite, test_suite, info: dict):
+    if train_suite is None or test_suite is None:
+        raise ExportError("unknown_split", "cross-suite needs train_suite and test_suite")
+    a, b = data.suite_id(train_suite), data.suite_id(test_suite)
+    if a == b:
+        raise ExportError("unknown_split", "cross-suite needs two different suites")
+    info["train_suite"], info["test_suite"] = a, b
+    return keep & (data.suite_index == a), keep & (data.suite_index == b)
+
+
 def make_split(
     data: StepData,
     setting: str = "all",
@@ -78,72 +144,18 @@ def make_split(
         raise ExportError("unknown_split", f"unknown split {setting!r}; known: {', '.join(SETTINGS)} (or 1-4)")
     n = data.num_rows
     keep = data.episode_successful() if success_only else np.ones(n, dtype=bool)
-    ep, task_ix = data.episode_index, data.task_index
+    ep = data.episode_index
     info = {"setting": setting, "success_only": bool(success_only)}
-
-    def per_task_episode_split(rows):
-        train = np.zeros(n, dtype=bool)
-        test = np.zeros(n, dtype=bool)
-        for t in np.unique(task_ix[rows]):
-            sel = rows & (task_ix == t)
-            eps = np.unique(ep[sel])
-            if len(eps) < 2:
-                raise ExportError(
-                    "unknown_split", f"task {int(t)} has {len(eps)} episode(s); held-out episodes need at least 2"
-                )
-            k = _count(train_episodes, len(eps), "train_episodes")
-            train |= sel & np.isin(ep, eps[:k])
-            test |= sel & np.isin(ep, eps[k:])
-        return train, test
-
     if setting == "all":
         train, test = keep.copy(), np.zeros(n, dtype=bool)
     elif setting == "episodes-one-task":
-        if task is None:
-            raise ExportError("unknown_split", "episodes-one-task needs task=<task_index>")
-        rows = keep & (task_ix == int(task))
-        if not rows.any():
-            raise ExportError("unknown_split", f"task {task} has no (successful) rows")
-        train, test = per_task_episode_split(rows)
-        info["task"] = int(task)
+        train, test = _episodes_of_one_task(data, keep, task, train_episodes, info)
     elif setting == "episodes-suite":
-        rows = keep.copy()
-        if suite is not None:
-            sid = data.suite_id(suite)
-            rows &= data.suite_index == sid
-            info["suite"] = sid
-        train, test = per_task_episode_split(rows)
+        train, test = _episodes_per_task(data, _suite_rows(data, keep, suite, info), train_episodes)
     elif setting == "tasks-suite":
-        rows = keep.copy()
-        if suite is not None:
-            sid = data.suite_id(suite)
-            rows &= data.suite_index == sid
-            info["suite"] = sid
-        tasks = np.unique(task_ix[rows])
-        if len(tasks) < 2:
-            raise ExportError("unknown_split", f"held-out tasks need at least 2 tasks, found {len(tasks)}")
-        if isinstance(train_tasks, (list, tuple, np.ndarray)):
-            tr = np.asarray([int(t) for t in train_tasks])
-            unknown = sorted(set(tr.tolist()) - set(tasks.tolist()))
-            if unknown or len(tr) == 0 or len(set(tr.tolist())) >= len(tasks):
-                raise ExportError(
-                    "unknown_split", f"train_tasks {tr.tolist()} must be a proper subset of {tasks.tolist()}"
-                )
-        else:
-            tr = tasks[: _count(train_tasks, len(tasks), "train_tasks")]
-        train = rows & np.isin(task_ix, tr)
-        test = rows & ~np.isin(task_ix, tr)
-        info["train_tasks"] = [int(t) for t in tr]
-        info["test_tasks"] = [int(t) for t in np.setdiff1d(tasks, tr)]
-    else:  # cross-suite
-        if train_suite is None or test_suite is None:
-            raise ExportError("unknown_split", "cross-suite needs train_suite and test_suite")
-        a, b = data.suite_id(train_suite), data.suite_id(test_suite)
-        if a == b:
-            raise ExportError("unknown_split", "cross-suite needs two different suites")
-        train = keep & (data.suite_index == a)
-        test = keep & (data.suite_index == b)
-        info["train_suite"], info["test_suite"] = a, b
+        train, test = _held_out_tasks(data, _suite_rows(data, keep, suite, info), train_tasks, info)
+    else:
+        train, test = _cross_suite(data, keep, train_suite, test_suite, info)
     if not train.any():
         raise ExportError("too_few_samples", f"split {setting!r} leaves no training rows (after success filtering)")
     info["train_rows"] = int(train.sum())
