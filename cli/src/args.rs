@@ -104,4 +104,3 @@ pub enum Command {
         alpha: Option<f32>,
     },
 }
-

@@ -335,3 +335,32 @@ fn conformance_dir() {
     assert!(lines[0].contains("wrong"));
     assert_eq!(lines[1], "1 passed, 1 failed");
 }
+
+/// The CLI convention: `error[<code>]: <message>` on stderr and exit 1 for a steermap error,
+/// exit 2 (clap) for usage errors; the help lists every §8 code with its meaning.
+#[test]
+fn error_convention_and_generated_code_table() {
+    let o = run(&["inspect", "/nonexistent/artifact.steer.safetensors"]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = stderr(&o);
+    assert!(
+        err.starts_with("error[io]: ") && err.lines().count() == 1,
+        "{err}"
+    );
+    let o = run(&["frobnicate"]);
+    assert_eq!(o.status.code(), Some(2));
+    let o = run(&["apply", "x", "--alpha"]);
+    assert_eq!(o.status.code(), Some(2));
+    for args in [&["--help"][..], &["validate", "--help"][..]] {
+        let o = run(args);
+        assert!(o.status.success());
+        let help = stdout(&o);
+        for code in steermap::ErrorCode::ALL {
+            let line = help
+                .lines()
+                .find(|l| l.split_whitespace().next() == Some(code.as_str()))
+                .unwrap_or_else(|| panic!("{code} missing from {args:?}"));
+            assert!(line.ends_with(code.description()), "{line}");
+        }
+    }
+}

@@ -7,12 +7,12 @@ use serde_json::{Map, Value};
 use crate::artifact::Artifact;
 use crate::container;
 use crate::error::Error;
+use crate::layout::{Role, tensor_name};
 use crate::manifest::{
     ActivationDtype, Aggregation, Calibration, Direction, FORMAT, FORMAT_VERSION, Feature, Gate,
     GateKind, Manifest, MapConfig, Method, Plan, Target,
 };
 use crate::tensor::{Dtype, Tensor};
-use crate::layout::{Role, tensor_name};
 
 /// Builds an artifact step by step. [`ArtifactBuilder::build`] validates it exactly as a reader
 /// would; [`ArtifactBuilder::to_bytes_unchecked`] writes whatever was put in (for producing

@@ -76,4 +76,3 @@ impl Role {
 pub(crate) fn tensor_name(step: usize, role: Role) -> String {
     format!("steps.{step}.{}", role.suffix())
 }
-

@@ -48,25 +48,6 @@ impl Default for Limits {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn defaults_match_spec_section_7() {
-        let l = Limits::default();
-        assert_eq!(l.max_file_bytes, 4 * 1024 * 1024 * 1024);
-        assert_eq!(l.max_header_bytes, 16 * 1024 * 1024);
-        assert_eq!(l.max_manifest_bytes, 1024 * 1024);
-        assert_eq!(l.max_hidden_size, 65536);
-        assert_eq!(l.max_num_steps, 1024);
-        assert_eq!(l.max_tokens, 4096);
-        assert_eq!(l.max_token_index, 65536);
-        assert_eq!(l.max_samples, 1048576);
-        assert_eq!(l.max_rank, 65536);
-    }
-}
-
 /// Deepest nesting of JSON objects and arrays accepted in a header or manifest, the outermost
 /// value being level 1 (spec §2.2.4, §3.1). Fixed by the spec, not configurable.
 pub const MAX_JSON_DEPTH: usize = 64;
@@ -86,4 +67,23 @@ pub(crate) fn json_too_deep(value: &serde_json::Value) -> bool {
         stack.extend(children.into_iter().map(|c| (c, depth + 1)));
     }
     false
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_match_spec_section_7() {
+        let l = Limits::default();
+        assert_eq!(l.max_file_bytes, 4 * 1024 * 1024 * 1024);
+        assert_eq!(l.max_header_bytes, 16 * 1024 * 1024);
+        assert_eq!(l.max_manifest_bytes, 1024 * 1024);
+        assert_eq!(l.max_hidden_size, 65536);
+        assert_eq!(l.max_num_steps, 1024);
+        assert_eq!(l.max_tokens, 4096);
+        assert_eq!(l.max_token_index, 65536);
+        assert_eq!(l.max_samples, 1048576);
+        assert_eq!(l.max_rank, 65536);
+    }
 }

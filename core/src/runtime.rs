@@ -88,7 +88,10 @@ struct StepState {
 #[derive(Debug, Clone)]
 enum MapState {
     /// The index shares the `source` rows; `image` is shared too.
-    Dimas { index: NnIndex, image: Arc<[f32]> },
+    Dimas {
+        index: NnIndex,
+        image: Arc<[f32]>,
+    },
     Shift(Vec<f32>),
     Regression {
         w: Vec<f32>,

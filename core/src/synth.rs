@@ -103,7 +103,8 @@ pub fn dimas(
     m.target.layer = None;
     m.feature.tau = 0.1;
     m.alpha = 1.0;
-    m.provenance.insert("exporter".into(), "steermap::synth".into());
+    m.provenance
+        .insert("exporter".into(), "steermap::synth".into());
     m.provenance
         .insert("created_at".into(), "1970-01-01T00:00:00Z".into());
     m.provenance.insert(
@@ -116,7 +117,10 @@ pub fn dimas(
     for s in 0..steps {
         let (w, bias) = match gate {
             GateMode::Always => ((0..d).map(|_| rng.uniform() * 1e-3).collect(), 10.0),
-            GateMode::Mixed => ((0..d).map(|j| if j == 0 { 1.0 } else { 0.0 }).collect(), 0.0),
+            GateMode::Mixed => (
+                (0..d).map(|j| if j == 0 { 1.0 } else { 0.0 }).collect(),
+                0.0,
+            ),
         };
         let mut source = rng.uniform_vec(n * d);
         if gate == GateMode::Mixed {
@@ -188,6 +192,10 @@ mod tests {
             assert_eq!(GateMode::from_name(gate.as_str()), Some(gate));
         }
         let mut r = Rng::new(1);
-        assert!((0..1000).map(|_| r.uniform()).all(|u| (-1.0..1.0).contains(&u)));
+        assert!(
+            (0..1000)
+                .map(|_| r.uniform())
+                .all(|u| (-1.0..1.0).contains(&u))
+        );
     }
 }

@@ -273,9 +273,8 @@ fn floats(c: &Container<'_>, e: &Entry<'_>) -> Result<Arc<[f32]>, Error> {
 /// A float entry of shape `[N]` as an array (the shape was checked by `check_shape`).
 fn scalars<const N: usize>(c: &Container<'_>, e: &Entry<'_>) -> Result<[f32; N], Error> {
     let values = floats(c, e)?;
-    <[f32; N]>::try_from(&values[..]).map_err(|_| {
-        Error::shape_mismatch(format!("tensor {:?}: expected {N} values", e.name))
-    })
+    <[f32; N]>::try_from(&values[..])
+        .map_err(|_| Error::shape_mismatch(format!("tensor {:?}: expected {N} values", e.name)))
 }
 
 /// A float entry of shape `[rows, cols]`.

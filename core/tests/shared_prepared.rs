@@ -30,8 +30,14 @@ fn two_threads_share_one_prepared_runtime() {
             (h, steered.to_vec())
         })
         .collect();
-    assert!(expected.iter().any(|(_, s)| !s.is_empty()), "the gate never fired");
-    assert!(expected.iter().any(|(_, s)| s.is_empty()), "the gate always fired");
+    assert!(
+        expected.iter().any(|(_, s)| !s.is_empty()),
+        "the gate never fired"
+    );
+    assert!(
+        expected.iter().any(|(_, s)| s.is_empty()),
+        "the gate always fired"
+    );
 
     let prepared = Prepared::new(&artifact);
     let run = |offset: usize| {
@@ -60,7 +66,9 @@ fn two_threads_share_one_prepared_runtime() {
             let (want_h, want_s) = &expected[i];
             assert_eq!(&steered, want_s, "block {i}");
             assert!(
-                h.iter().zip(want_h).all(|(a, b)| a.to_bits() == b.to_bits()),
+                h.iter()
+                    .zip(want_h)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
                 "block {i} differs"
             );
         }

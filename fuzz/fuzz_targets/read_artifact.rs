@@ -1,5 +1,7 @@
-//! Feeds arbitrary bytes to `Artifact::from_bytes`; on success prepares a `Steerer`, checks the
-//! artifact round-trips and applies every step to blocks derived from the input.
+//! Feeds arbitrary bytes to `Artifact::from_bytes`; on success checks that the `safetensors`
+//! crate accepts the same bytes (our §2.2 checks are a superset of its own), prepares a
+//! `Steerer`, checks the artifact round-trips and applies every step to blocks derived from the
+//! input.
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
@@ -9,15 +11,20 @@ fuzz_target!(|data: &[u8]| {
     let Ok(artifact) = Artifact::from_bytes(data) else {
         return;
     };
+    // The crate reads dimensions as usize, so on 32-bit targets it may reject a spec-valid
+    // zero-size tensor with a dimension ≥ 2³²; the property holds on 64-bit targets.
+    #[cfg(target_pointer_width = "64")]
+    assert!(
+        safetensors::SafeTensors::deserialize(data).is_ok(),
+        "steermap accepted a file the safetensors crate rejects"
+    );
     let _ = artifact.validate_deep();
     let bytes = artifact
         .to_bytes()
         .expect("a valid artifact can be written");
     let again = Artifact::from_bytes(&bytes).expect("written artifacts read back");
     assert_eq!(again.manifest(), artifact.manifest());
-    let Ok(mut steerer) = Steerer::new(&artifact) else {
-        return;
-    };
+    let mut steerer = Steerer::new(&artifact);
     let d = steerer.hidden_size();
     let n_tokens = steerer.tokens().iter().max().map_or(1, |t| t + 1);
     let Some(len) = n_tokens.checked_mul(d).filter(|&l| l <= 1 << 22) else {

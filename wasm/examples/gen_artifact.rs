@@ -11,7 +11,8 @@
 use steermap::synth::{self, GateMode};
 
 fn main() {
-    let usage = "usage: gen_artifact OUT [--n N --d D --steps M --tokens 0,1 --seed S --gate always|mixed]";
+    let usage =
+        "usage: gen_artifact OUT [--n N --d D --steps M --tokens 0,1 --seed S --gate always|mixed]";
     let (mut n, mut d, mut steps, mut seed) = (3500usize, 720usize, 10usize, 1u64);
     let (mut tokens, mut gate, mut out) = (vec![0usize], GateMode::Always, None);
     let mut args = std::env::args().skip(1);
@@ -22,7 +23,12 @@ fn main() {
             "--d" => d = val().parse().expect("--d"),
             "--steps" => steps = val().parse().expect("--steps"),
             "--seed" => seed = val().parse().expect("--seed"),
-            "--tokens" => tokens = val().split(',').map(|t| t.parse().expect("--tokens")).collect(),
+            "--tokens" => {
+                tokens = val()
+                    .split(',')
+                    .map(|t| t.parse().expect("--tokens"))
+                    .collect()
+            }
             "--gate" => gate = GateMode::from_name(&val()).expect("--gate always|mixed"),
             s if !s.starts_with("--") => out = Some(s.to_owned()),
             s => panic!("unknown option {s}; {usage}"),

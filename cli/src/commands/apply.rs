@@ -43,8 +43,8 @@ fn read_block(
     let dtype = Dtype::from_name(&view.dtype().to_string())
         .filter(|d| matches!(d, Dtype::F32 | Dtype::F16 | Dtype::BF16))
         .ok_or_else(not_float)?;
-    let tensor = Tensor::from_le_bytes(dtype, shape.to_vec(), view.data())
-        .map_err(|e| in_file(input, e))?;
+    let tensor =
+        Tensor::from_le_bytes(dtype, shape.to_vec(), view.data()).map_err(|e| in_file(input, e))?;
     let values = tensor.as_f32().ok_or_else(not_float)?.to_vec();
     Ok((values, block))
 }
@@ -103,7 +103,10 @@ pub fn run(
         for c in 0..block.calls {
             let start = c * call_len;
             let call = values.get_mut(start..start + call_len).ok_or_else(|| {
-                Error::hidden_size_mismatch(format!("{}: tensor {name:?} is too short", input.display()))
+                Error::hidden_size_mismatch(format!(
+                    "{}: tensor {name:?} is too short",
+                    input.display()
+                ))
             })?;
             let steered = steerer.apply(m, call, block.n_tokens, alpha).map_err(|e| {
                 Error::new(

@@ -5,7 +5,7 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use steermap::synth::Rng;
-use steermap::{Error, StepMap, Steerer};
+use steermap::{Error, Steerer, StepMap};
 
 use crate::io::load_artifact;
 
