@@ -97,9 +97,7 @@ def load_artifact(path: str | Path) -> Artifact:
             def read(suffix: str, m: int = m) -> np.ndarray:
                 return _tensor(handle, path, f"steps.{m}.{suffix}")
 
-            step = Step(
-                gate_weight=read("gate.weight").tolist(), gate_bias=float(read("gate.bias")[0])
-            )
+            step = Step(gate_weight=read("gate.weight").tolist(), gate_bias=float(read("gate.bias")[0]))
             if platt:
                 a, b = read("gate.platt").tolist()
                 step.platt = (a, b)

@@ -59,14 +59,11 @@ def check_case(case: dict, oracle=closed_form) -> CaseOutcome:
         outcome.calls += 1
         where = f"{case['id']} call {i} (step {call['step']}, alpha {call['alpha']})"
         try:
-            got, steered = oracle.apply(
-                artifact, call["step"], call["hidden"], call["n_tokens"], call.get("alpha")
-            )
+            got, steered = oracle.apply(artifact, call["step"], call["hidden"], call["n_tokens"], call.get("alpha"))
         except oracle.CallError as error:
             if error.code != call.get("error"):
                 outcome.mismatches.append(
-                    f"{where}: oracle raises {error.code}, vector says "
-                    f"{call.get('error', 'success')}"
+                    f"{where}: oracle raises {error.code}, vector says {call.get('error', 'success')}"
                 )
             else:
                 outcome.error_calls += 1
@@ -84,17 +81,13 @@ def check_case(case: dict, oracle=closed_form) -> CaseOutcome:
             outcome.mismatches.append(f"{where}: alpha 0 but the stored block differs (§6.5)")
         # §6.5 asks for exact bits at α = 0 (and for dimas at α = 1), signed zeros included,
         # which the §10.3 tolerance cannot see.
-        exact_bits_required = call["alpha"] == 0.0 or (
-            call["alpha"] == 1.0 and artifact.manifest["method"] == "dimas"
-        )
+        exact_bits_required = call["alpha"] == 0.0 or (call["alpha"] == 1.0 and artifact.manifest["method"] == "dimas")
         ok = matches(got, expected, atol, rtol)
         if exact_bits_required and got.tobytes() != expected.tobytes():
             outcome.mismatches.append(f"{where}: not bit-identical, as §6.5 requires")
         elif not ok.all():
             j = int(np.flatnonzero(~ok)[0])
-            outcome.mismatches.append(
-                f"{where}: element {j} oracle {got[j]!r}, vector {expected[j]!r}"
-            )
+            outcome.mismatches.append(f"{where}: element {j} oracle {got[j]!r}, vector {expected[j]!r}")
         elif got.tobytes() == expected.tobytes():
             outcome.bit_identical += 1
         else:

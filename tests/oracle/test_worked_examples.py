@@ -122,9 +122,7 @@ EXAMPLES = [
         method="dimas",
         aggregation="majority",
         tokens=[0, 1, 2],
-        steps=[
-            gate([1, 0], 0) | {"source": rows([[1, 0], [3, 0]]), "image": rows([[0, 1], [0, 3]])}
-        ],
+        steps=[gate([1, 0], 0) | {"source": rows([[1, 0], [3, 0]]), "image": rows([[0, 1], [0, 3]])}],
         calls=[
             Call(
                 block=[[1, 1], [-1, 0], [3, 2], [8, 8]],
@@ -150,9 +148,7 @@ EXAMPLES = [
         method="dimas",
         aggregation="token-mean",
         tokens=[0, 1],
-        steps=[
-            gate([1, 0], 0) | {"source": rows([[1, 0], [3, 0]]), "image": rows([[0, 1], [0, 3]])}
-        ],
+        steps=[gate([1, 0], 0) | {"source": rows([[1, 0], [3, 0]]), "image": rows([[0, 1], [0, 3]])}],
         calls=[
             Call(
                 block=[[3, 0.5], [-1, 0.5]],
@@ -412,11 +408,7 @@ def manifest_for(example: Example) -> dict:
 
 def write_artifact(example: Example, directory: Path) -> Path:
     path = directory / f"{example.name}.steer.safetensors"
-    tensors = {
-        f"steps.{m}.{name}": tensor
-        for m, step in enumerate(example.steps)
-        for name, tensor in step.items()
-    }
+    tensors = {f"steps.{m}.{name}": tensor for m, step in enumerate(example.steps) for name, tensor in step.items()}
     manifest_text = json.dumps(manifest_for(example), sort_keys=True, separators=(",", ":"))
     save_file(tensors, str(path), metadata={"steermap": manifest_text})
     return path
