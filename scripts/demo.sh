@@ -6,7 +6,7 @@
 # steered rollouts at alpha 0.5 and an alpha sweep, check native == reference on every steered
 # call, and write out/paper-demo/report.md with PNG plots (~9 minutes after setup).
 #   scripts/demo.sh [OUT_DIR] [--quick]
-# The synthetic-data demo (seconds, no LeRobot): .venv/bin/python -m steermap_export.demo
+# The synthetic-data example (seconds, no LeRobot): .venv/bin/python examples/synthetic/run.py
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
