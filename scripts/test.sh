@@ -28,6 +28,13 @@ regen_vectors_and_diff() {
   rm -rf "$tmp"; echo "vectors regenerate byte-identically"
 }
 
+ruff_checks() {
+  .venv/bin/ruff check python-export examples tests && .venv/bin/ruff format --check python-export examples tests
+}
+
+stage "cargo fmt --check" cargo fmt --all --check
+stage "cargo clippy (-D warnings)" cargo clippy --workspace --all-targets --quiet -- -D warnings
+stage "ruff check + ruff format --check" ruff_checks
 stage "cargo test (workspace)" cargo test --workspace --release --quiet
 stage "native conformance (steermap conformance spec/vectors)" "$STEERMAP" conformance spec/vectors
 stage "vectors are reproducible" regen_vectors_and_diff
