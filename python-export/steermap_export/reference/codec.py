@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import stat
 import tempfile
 
 import numpy as np
@@ -69,16 +70,45 @@ def decode(data: bytes | bytearray | memoryview, limits: Limits = Limits()) -> A
     return Artifact(manifest, tensors)
 
 
+_READ_CHUNK = 1 << 20
+
+
+def _read_bounded(fh, limit: int, size_hint: int | None) -> bytes:
+    """At most ``limit + 1`` bytes of ``fh``: never more buffer than the file holds (plus a chunk).
+
+    A regular file is read in one call sized by its ``stat`` size (+ 1, to see a file that grew);
+    anything else (pipe, character device) in bounded chunks, stopping once past ``limit``.
+    """
+    first = _READ_CHUNK if size_hint is None else size_hint + 1
+    data = fh.read(min(first, limit + 1))
+    if len(data) < min(first, limit + 1) and size_hint is not None:
+        return data  # a regular file, read to its end in one call
+    if not data or len(data) > limit:
+        return data
+    buf = bytearray(data)
+    del data
+    while len(buf) <= limit:
+        chunk = fh.read(min(_READ_CHUNK, limit + 1 - len(buf)))
+        if not chunk:
+            break
+        buf += chunk
+    return bytes(buf)
+
+
 def read_file(path, limits: Limits = Limits()) -> Artifact:
-    """Read and decode a file; ``max_file_bytes`` is checked before reading."""
+    """Read and decode a file; ``max_file_bytes`` is checked before reading (``stat`` for a
+    regular file) and while reading (anything else), so no more than the file holds, and never
+    more than ``max_file_bytes + 1`` bytes, is read into memory."""
     try:
-        size = os.stat(path).st_size
-        if size > limits.max_file_bytes:
-            raise SteermapError(
-                ErrorCode.LIMIT_EXCEEDED, f"file is {size} bytes, max_file_bytes is {limits.max_file_bytes}"
-            )
         with open(path, "rb") as fh:
-            data = fh.read(limits.max_file_bytes + 1)
+            st = os.fstat(fh.fileno())
+            regular = stat.S_ISREG(st.st_mode)
+            if regular and st.st_size > limits.max_file_bytes:
+                raise SteermapError(
+                    ErrorCode.LIMIT_EXCEEDED,
+                    f"file is {st.st_size} bytes, max_file_bytes is {limits.max_file_bytes}",
+                )
+            data = _read_bounded(fh, limits.max_file_bytes, st.st_size if regular else None)
     except OSError as e:
         raise SteermapError(ErrorCode.IO, f"cannot read {os.fspath(path)}: {e}") from None
     if len(data) > limits.max_file_bytes:
