@@ -108,6 +108,52 @@ DEFAULT_HOOKS = {
 DEFAULT_TOKENS = {"smolvla": ([0], "per-token"), "pi05": (list(range(10)), "majority")}
 
 
+#: The largest legacy file read (the input bound; the authors' files are a few MB to a few hundred MB).
+MAX_LEGACY_BYTES = 4 * 1024**3
+#: Array elements a conversion may materialise beyond one per byte of the file: a legacy file
+#: stores every element in at least two bytes, so shared references can never justify more.
+_ELEMENT_SLACK = 1 << 20
+#: The same budget for an in-memory dict passed to convert_legacy (no file to size it by).
+_OBJECT_ELEMENTS = 1 << 28
+_MAX_STEPS = 1024  # spec §7 max_num_steps
+_MAX_STR = 64
+_TORCH_LEGACY_MAGIC = 0x1950A86A20F9469CFC6C  # the first pickle of a pre-1.6 torch.save file
+
+
+def _fail(msg: str) -> ExportError:
+    return ExportError("legacy_format", msg)
+
+
+def _describe(x) -> str:
+    """A short, bounded description of a legacy value (never the repr of a container)."""
+    if isinstance(x, str):
+        return repr(x[:_MAX_STR]) + ("..." if len(x) > _MAX_STR else "")
+    if isinstance(x, (bool, float, np.floating)) or (isinstance(x, (int, np.integer)) and abs(int(x)) < 10**18):
+        return repr(x)
+    return f"a {type(x).__name__}"
+
+
+def _short(e: BaseException) -> str:
+    try:
+        text = str(e)
+    except Exception:  # noqa: BLE001 - str() of a hostile exception argument
+        text = ""
+    text = text.splitlines()[0] if text else ""
+    return f"{type(e).__name__}: {text[:200]}" if text else type(e).__name__
+
+
+def _py3_name(module: str, name: str, proto: int) -> tuple[str, str]:
+    """Protocol <= 2 pickles name Python 2 modules (``__builtin__``, ``copy_reg``): map them as
+    ``pickle.Unpickler(fix_imports=True)`` does, so the allow-list and messages see Python 3 names."""
+    if proto < 3:
+        import _compat_pickle
+
+        if (module, name) in _compat_pickle.NAME_MAPPING:
+            return _compat_pickle.NAME_MAPPING[(module, name)]
+        module = _compat_pickle.IMPORT_MAPPING.get(module, module)
+    return module, name
+
+
 def _resolve(module: str, name: str):
     import importlib
 
@@ -122,23 +168,85 @@ def _resolve(module: str, name: str):
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)  # numpy.core.* aliases on numpy 2
-            return getattr(importlib.import_module(module), name)
+            obj = getattr(importlib.import_module(module), name)
     except (ImportError, AttributeError) as e:
         raise ExportError("legacy_format", f"cannot import allowed class {module}.{name}: {e}") from None
+    return _GUARDS.get(name, lambda f: f)(obj)
+
+
+def _guard_reconstruct(fn):
+    """numpy's ``_reconstruct(cls, shape, dtype)`` allocates ``shape`` before ``__setstate__``
+    fills it; numpy's own pickles always pass ``(0,)``. Anything else is refused unallocated."""
+
+    def _reconstruct(cls, shape, dtype, *rest):
+        dims = shape if isinstance(shape, tuple) else (shape,)
+        if len(dims) > 32 or not all(isinstance(v, int) and 0 <= v <= 1 for v in dims):
+            raise _fail(f"numpy array reconstructed with shape {_describe(shape)}; numpy pickles use (0,)")
+        return fn(cls, shape, dtype, *rest)
+
+    _reconstruct.__module__, _reconstruct.__qualname__ = fn.__module__, fn.__qualname__
+    return _reconstruct
+
+
+def _guard_encode(fn):
+    """``_codecs.encode`` is only how protocol 2 spells bytes: ``encode(str, 'latin1')``."""
+
+    def encode(obj, encoding="utf-8", errors="strict"):
+        if not isinstance(obj, str) or encoding not in ("latin1", "latin-1") or errors != "strict":
+            raise _fail("pickle calls _codecs.encode other than as encode(str, 'latin1')")
+        return fn(obj, encoding)
+
+    encode.__module__, encode.__qualname__ = fn.__module__, fn.__qualname__
+    return encode
+
+
+_GUARDS = {"_reconstruct": _guard_reconstruct, "encode": _guard_encode}
+
+_PUT_OPS = frozenset({"PUT", "BINPUT", "LONG_BINPUT"})
+
+
+def _scan_pickle(data: bytes, what: str) -> None:
+    """Walk the opcodes without executing them: reject what would make the unpickler allocate
+    more than the stream holds (a memo index far beyond the opcodes seen, a byte string longer
+    than the stream) and streams that do not end in STOP."""
+    import pickletools
+
+    ops = 0
+    try:
+        for op, arg, _pos in pickletools.genops(io.BytesIO(data)):
+            ops += 1
+            if op.name in _PUT_OPS and not 0 <= int(arg) <= ops:
+                raise _fail(f"{what}: pickle memo index {int(arg)} after {ops} opcodes (hostile memo)")
+    except ExportError:
+        raise
+    except Exception as e:  # noqa: BLE001 - genops raises ValueError / others on malformed streams
+        raise _fail(f"{what} is not a well-formed pickle: {_short(e)}") from None
 
 
 class RestrictedUnpickler(pickle.Unpickler):
     """``pickle.Unpickler`` whose ``find_class`` only resolves :data:`ALLOWED_GLOBALS`."""
 
     def find_class(self, module, name):
-        return _resolve(module, name)
+        return _resolve(*_py3_name(module, name, getattr(self, "proto", 5)))
 
     def persistent_load(self, pid):
         raise ExportError("legacy_format", "pickle uses persistent ids (a torch file?); it needs torch.load")
 
 
+def _unpickle(fh, what: str):
+    try:
+        return RestrictedUnpickler(fh).load()
+    except ExportError:
+        raise
+    except Exception as e:  # noqa: BLE001 - incl. RecursionError, MemoryError, UnpicklingError, LookupError
+        raise _fail(f"{what} is not a loadable pickle: {_short(e)}") from None
+
+
 def restricted_loads(data: bytes):
-    return RestrictedUnpickler(io.BytesIO(data)).load()
+    """Unpickle ``data`` with :class:`RestrictedUnpickler` after an opcode scan; every failure is
+    an ``ExportError`` (``unsafe_pickle`` for a global outside the allow-list, else ``legacy_format``)."""
+    _scan_pickle(data, "legacy pickle")
+    return _unpickle(io.BytesIO(data), "legacy pickle")
 
 
 def _torch_safe_globals():
@@ -150,61 +258,247 @@ def _torch_safe_globals():
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", DeprecationWarning)  # numpy.core.* aliases on numpy 2
-                objs.append(getattr(importlib.import_module(module), name))
+                obj = getattr(importlib.import_module(module), name)
         except (ImportError, AttributeError):
             continue
+        if name in _GUARDS:  # registered under the name the pickle uses
+            objs.append((_GUARDS[name](obj), f"{module}.{name}"))
+        else:
+            objs.append(obj)
     return objs
 
 
-def load_legacy(path):
-    """Load a legacy DiMaS file (torch zip/legacy format, or plain pickle) without unsafe unpickling.
+def _read_input(p: Path) -> bytes:
+    """The file's bytes, bounded by :data:`MAX_LEGACY_BYTES` (stat first; chunks for pipes)."""
+    import os
+    import stat
 
-    Returns ``(obj, fmt)`` with ``fmt`` in {"torch", "pickle"}.
-    """
-    p = Path(path)
     try:
-        raw = p.read_bytes()
+        with open(p, "rb") as fh:
+            st = os.fstat(fh.fileno())
+            regular = stat.S_ISREG(st.st_mode)
+            if regular and st.st_size > MAX_LEGACY_BYTES:
+                raise ExportError("legacy_format", f"{str(p)!r} is {st.st_size} bytes, over {MAX_LEGACY_BYTES}")
+            chunks, total = [], 0
+            want = st.st_size + 1 if regular else 1 << 20
+            while total <= MAX_LEGACY_BYTES:
+                b = fh.read(min(want, MAX_LEGACY_BYTES + 1 - total))
+                if not b:
+                    break
+                chunks.append(b)
+                total += len(b)
+                want = 1 << 20
     except OSError as e:
         raise ExportError("input_io", f"cannot read {str(p)!r}: {e}") from None
-    if zipfile.is_zipfile(io.BytesIO(raw)):
-        fmt = "torch"
-    else:
-        try:
-            return restricted_loads(raw), "pickle"
-        except ExportError as e:
-            if e.code != "legacy_format":
-                raise
-            fmt = "torch"  # pre-1.6 torch serialization (persistent ids)
-        except (pickle.UnpicklingError, EOFError, ValueError, TypeError) as e:
-            raise ExportError("legacy_format", f"{str(p)!r} is neither a torch file nor a pickle: {e}") from None
+    if total > MAX_LEGACY_BYTES:
+        raise ExportError("legacy_format", f"{str(p)!r} is over {MAX_LEGACY_BYTES} bytes")
+    return chunks[0] if len(chunks) == 1 else b"".join(chunks)
+
+
+def _check_zip(raw: bytes, name: str) -> None:
+    """A torch.save zip: non-empty, a data.pkl, stored (uncompressed) members within the file."""
+    try:
+        with zipfile.ZipFile(io.BytesIO(raw)) as zf:
+            infos = zf.infolist()
+            if not infos:
+                raise _fail(f"{name} is an empty zip archive, not a torch.save file")
+            if not any(i.filename == "data.pkl" or i.filename.endswith("/data.pkl") for i in infos):
+                raise _fail(f"{name} is a zip archive without data.pkl, not a torch.save file")
+            total = 0
+            for i in infos:
+                if i.compress_type != zipfile.ZIP_STORED or i.file_size != i.compress_size:
+                    raise _fail(
+                        f"{name}: zip member {i.filename[:_MAX_STR]!r} is compressed; torch.save stores members "
+                        "uncompressed (refusing to inflate it)"
+                    )
+                total += i.file_size
+            if total > len(raw):
+                raise _fail(f"{name}: zip members claim {total} bytes, more than the {len(raw)}-byte file")
+            pkl = next(i for i in infos if i.filename == "data.pkl" or i.filename.endswith("/data.pkl"))
+            data = zf.read(pkl)
+    except ExportError:
+        raise
+    except Exception as e:  # noqa: BLE001 - zipfile raises BadZipFile, ValueError, ...
+        raise _fail(f"{name} is not a readable zip archive: {_short(e)}") from None
+    _scan_pickle(data, f"{name} (data.pkl)")
+
+
+def _torch_load(raw: bytes, name: str):
+    import re
+
     try:
         import torch
     except ImportError:
         raise ExportError(
-            "missing_dependency", f"{str(p)!r} is a torch file; reading it needs torch (pip install torch)"
+            "missing_dependency", f"{name} is a torch file; reading it needs torch (pip install torch)"
         ) from None
     try:
         with torch.serialization.safe_globals(_torch_safe_globals()):
-            obj = torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as e:
-        raise ExportError("unsafe_pickle", f"torch.load(weights_only=True) refused {str(p)!r}: {e}") from None
+            return torch.load(io.BytesIO(raw), map_location="cpu", weights_only=True)
     except ExportError:
         raise
+    except pickle.UnpicklingError as e:
+        msg = str(e)
+        bad = re.search(r"GLOBAL (\S+) was not an allowed global", msg) or re.search(
+            r"whose module (\S+) is blocked", msg
+        )
+        if bad:
+            raise ExportError(
+                "unsafe_pickle",
+                f"torch file {name} references {bad.group(1)}, which is not on the allow-list "
+                "(see steermap_export.fit.legacy.ALLOWED_GLOBALS); refusing to load it",
+            ) from None
+        inner = msg.split("WeightsUnpickler error:", 1)[-1].strip().split("\n\n", 1)[0].strip()
+        raise _fail(f"cannot load torch file {name}: {inner[:300]}") from None
     except Exception as e:  # noqa: BLE001 - torch raises many types for malformed files
-        raise ExportError("legacy_format", f"cannot load torch file {str(p)!r}: {type(e).__name__}: {e}") from None
-    return obj, fmt
+        raise _fail(f"cannot load torch file {name}: {_short(e)}") from None
 
 
-def _np(x, what):
-    if hasattr(x, "detach"):  # torch tensor
-        x = x.detach().cpu().float().numpy()
-    a = np.asarray(x)
-    if a.dtype.kind not in "fiu":
-        raise ExportError("legacy_format", f"{what} is not a numeric array (got {type(x).__name__})")
-    return a.astype(np.float64)
+def load_legacy(path, raw: bytes | None = None):
+    """Load a legacy DiMaS file (torch zip/legacy format, or plain pickle) without unsafe unpickling.
+
+    Returns ``(obj, fmt)`` with ``fmt`` in {"torch", "torch-legacy", "pickle"}. Every failure is
+    an ``ExportError``: ``unsafe_pickle`` (a global outside the allow-list), ``legacy_format``
+    (anything else), ``input_io``, ``missing_dependency``.
+    """
+    p = Path(path)
+    if raw is None:
+        raw = _read_input(p)
+    name = repr(str(p))
+    if raw[:4] == b"PK\x03\x04" or raw[:4] == b"PK\x05\x06" or zipfile.is_zipfile(io.BytesIO(raw)):
+        _check_zip(raw, name)
+        return _torch_load(raw, name), "torch"
+    fh = io.BytesIO(raw)
+    _scan_pickle(raw, name)  # the first pickle of the stream
+    first = _unpickle(fh, name)
+    if type(first) is int and first == _TORCH_LEGACY_MAGIC and fh.tell() < len(raw):
+        return _torch_load(raw, name), "torch-legacy"  # pre-1.6 torch.save: magic, version, sys info, data
+    return first, "pickle"
 
 
-def _classifier(obj, m):
+class _Budget:
+    """Array elements the conversion may still materialise (see :data:`_ELEMENT_SLACK`)."""
+
+    def __init__(self, elements: int) -> None:
+        self.left = elements
+
+    def take(self, n: int, what: str) -> None:
+        if n > self.left:
+            raise _fail(f"{what}: {n} elements is more than the file can hold (hostile shared references?)")
+        self.left -= n
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
+
+
+def _list_shape(x, what: str, budget: _Budget, max_ndim: int, expect=None) -> tuple[int, ...]:
+    """Shape of a rectangular nested list of numbers, found level by level (no recursion, shared
+    references counted once per use, checked against ``budget`` before a level is expanded)."""
+    shape: list[int] = []
+    level = [x]
+    while level and isinstance(level[0], (list, tuple)):
+        if len(shape) == max_ndim:
+            raise _fail(f"{what} is nested deeper than {max_ndim} levels")
+        width = len(level[0])
+        if expect is not None and width != expect[len(shape)]:
+            raise _fail(f"{what} has {width} entries at level {len(shape)}, expected {expect[len(shape)]}")
+        budget.take(len(level) * width, what)
+        nxt = []
+        for item in level:
+            if not isinstance(item, (list, tuple)) or len(item) != width:
+                raise _fail(f"{what} is a ragged nested list")
+            nxt.extend(item)
+        shape.append(width)
+        level = nxt
+    if not all(_is_number(v) for v in level):
+        raise _fail(f"{what} holds non-numeric entries")
+    return tuple(shape)
+
+
+def _np(x, what, budget: _Budget | None = None, ndim: int = 2, shape=None):
+    """``x`` (ndarray, torch tensor or nested list) as an f64 array of ``ndim`` dimensions (and
+    ``shape`` if given); shape and size are checked (against ``budget``) before anything is
+    converted or expanded."""
+    budget = budget or _Budget(_OBJECT_ELEMENTS)
+
+    def check_shape(got):
+        if shape is not None and tuple(got) != tuple(shape):
+            raise _fail(f"{what} has shape {tuple(got)}, expected {tuple(shape)}")
+
+    if hasattr(x, "detach") and hasattr(x, "numel"):  # torch tensor
+        if x.dim() != ndim:
+            raise _fail(f"{what} is a tensor of {x.dim()} dimensions, expected {ndim}")
+        check_shape(x.shape)
+        budget.take(int(x.numel()), what)
+        if not (x.dtype.is_floating_point or str(x.dtype).startswith(("torch.int", "torch.uint"))):
+            raise _fail(f"{what} is not a numeric tensor ({x.dtype})")
+        return x.detach().cpu().double().numpy().copy()
+    if isinstance(x, np.ndarray):
+        if x.ndim != ndim:
+            raise _fail(f"{what} has {x.ndim} dimensions, expected {ndim}")
+        check_shape(x.shape)
+        budget.take(int(x.size), what)
+        if x.dtype.kind not in "fiu":
+            raise _fail(f"{what} is not a numeric array (dtype {x.dtype})")
+        return x.astype(np.float64)
+    if isinstance(x, (list, tuple)):
+        got = _list_shape(x, what, budget, ndim, shape)
+        if len(got) != ndim:
+            raise _fail(f"{what} is a nested list of {len(got)} levels, expected {ndim}")
+        try:
+            return np.asarray(x, dtype=np.float64).reshape(got)
+        except (OverflowError, ValueError, TypeError) as e:
+            raise _fail(f"{what}: {_short(e)}") from None
+    raise _fail(f"{what} is not a numeric array (got {type(x).__name__})")
+
+
+def _real(x, what: str) -> float:
+    """A legacy scalar (Python / numpy / 0-d or 1-element array or tensor) as a finite float."""
+    if hasattr(x, "detach") and hasattr(x, "numel"):
+        if x.numel() != 1 or not x.dtype.is_floating_point:
+            raise _fail(f"{what} is not a scalar (a tensor of {x.numel()} elements)")
+        x = float(x.detach().cpu().reshape(-1)[0])
+    elif isinstance(x, np.ndarray):
+        if x.size != 1 or x.dtype.kind not in "fiu":
+            raise _fail(f"{what} is not a scalar (an array of {x.size} elements)")
+        x = x.reshape(-1)[0]
+    if not _is_number(x):
+        raise _fail(f"{what} is {_describe(x)}, not a number")
+    try:
+        v = float(x)
+    except OverflowError:
+        raise _fail(f"{what} overflows a float") from None
+    if not np.isfinite(v):
+        raise _fail(f"{what} is not finite")
+    return v
+
+
+def _short_str(x, what: str) -> str | None:
+    if x is None:
+        return None
+    if not isinstance(x, str) or len(x) > _MAX_STR:
+        raise _fail(f"{what} is {_describe(x)}, expected a short string")
+    return x
+
+
+def _layer_num(x) -> int | None:
+    if x is None:
+        return None
+    if not isinstance(x, (int, np.integer)) or isinstance(x, (bool, np.bool_)) or not 0 <= int(x) < 1 << 20:
+        raise _fail(f"layer_num is {_describe(x)}, expected a layer index")
+    return int(x)
+
+
+def _svc_array(d: dict, keys, what: str, budget: _Budget, ndim: int) -> np.ndarray:
+    for k in keys:
+        if k in d:
+            return _np(d[k], f"{what}.{k}", budget, ndim)
+    raise _fail(f"{what} lacks {keys[0]} (not a fitted SVC)")
+
+
+def _classifier(obj, m, budget: _Budget | None = None):
+    what = f"classifiers[{m}]"
     if isinstance(obj, (bytes, bytearray)):
         obj = restricted_loads(bytes(obj))
     try:
@@ -214,24 +508,32 @@ def _classifier(obj, m):
     if not isinstance(obj, SVC):
         raise ExportError(
             "legacy_format",
-            f"classifiers[{m}] is a {type(obj).__name__}; only SVC(kernel='linear', probability=True) "
+            f"{what} is a {type(obj).__name__}; only SVC(kernel='linear', probability=True) "
             "gates (mode='classifier') can be converted",
         )
-    if getattr(obj, "kernel", None) != "linear":
-        raise ExportError(
-            "legacy_format", f"classifiers[{m}] has kernel {obj.kernel!r}; only linear gates are supported"
-        )
-    classes = list(getattr(obj, "classes_", []))
-    if len(classes) != 2:
-        raise ExportError("legacy_format", f"classifiers[{m}] is not a binary classifier (classes {classes})")
-    # the libsvm Platt parameters live in _probA/_probB (probA_/probB_ are deprecated views of them)
-    probA = np.asarray(obj.__dict__["_probA"] if "_probA" in obj.__dict__ else getattr(obj, "probA_", [])).reshape(-1)
-    probB = np.asarray(obj.__dict__["_probB"] if "_probB" in obj.__dict__ else getattr(obj, "probB_", [])).reshape(-1)
-    if probA.size != 1 or probB.size != 1:
-        raise ExportError("legacy_format", f"classifiers[{m}] has no Platt model (fitted without probability=True)")
-    w = np.asarray(obj.coef_, dtype=np.float64).reshape(-1)
-    b = float(np.asarray(obj.intercept_).reshape(-1)[0])
-    return w, b, float(probA[0]), float(probB[0])
+    d = obj.__dict__  # read the fitted state directly: no property runs on unvalidated attributes
+    kernel = d.get("kernel")
+    if kernel != "linear":
+        raise _fail(f"{what} has kernel {_describe(kernel)}; only linear gates are supported")
+    if d.get("_sparse", False) is not False:
+        raise _fail(f"{what} was fitted on sparse input; only dense SVCs are supported")
+    classes = _svc_array(d, ("classes_",), what, budget, 1)
+    if classes.shape != (2,):
+        raise _fail(f"{what} is not a binary classifier ({classes.shape[0]} classes)")
+    sv = _svc_array(d, ("support_vectors_",), what, budget, 2)
+    dual = _svc_array(d, ("dual_coef_",), what, budget, 2)
+    if dual.shape != (1, sv.shape[0]):
+        raise _fail(f"{what}: dual coefficients {dual.shape} do not match {sv.shape[0]} support vectors")
+    intercept = _svc_array(d, ("intercept_",), what, budget, 1)
+    # the libsvm Platt parameters live in _probA/_probB (probA_/probB_ in old scikit-learn)
+    probA = _svc_array(d, ("_probA", "probA_"), what, budget, 1) if ("_probA" in d or "probA_" in d) else None
+    probB = _svc_array(d, ("_probB", "probB_"), what, budget, 1) if ("_probB" in d or "probB_" in d) else None
+    if probA is None or probB is None or probA.size != 1 or probB.size != 1:
+        raise ExportError("legacy_format", f"{what} has no Platt model (fitted without probability=True)")
+    if intercept.size != 1:
+        raise _fail(f"{what} has {intercept.size} intercepts, expected 1")
+    w = (dual @ sv).reshape(-1)  # = SVC.coef_ (BaseSVC._get_coef, binary)
+    return w, float(intercept[0]), float(probA[0]), float(probB[0])
 
 
 def _infer_feature(path: str | None):
@@ -243,37 +545,49 @@ def _infer_feature(path: str | None):
     return None, None
 
 
-def _read_legacy(src) -> tuple[dict, str | None, str, str | None]:
-    """(legacy dict, path, format, sha256) of a path or an already loaded dict."""
+_STEP_LISTS = ("classifiers", "ot_couplings", "ot_Xs", "ot_Xt")
+
+
+def _read_legacy(src) -> tuple[dict, str | None, str, str | None, _Budget]:
+    """(legacy dict, path, format, sha256, element budget) of a path or an already loaded dict."""
     if not isinstance(src, (str, Path)):
-        obj, path, fmt, sha = src, None, "object", None
+        obj, path, fmt, sha, budget = src, None, "object", None, _Budget(_OBJECT_ELEMENTS)
     else:
         path = str(src)
-        try:
-            sha = hashlib.sha256(Path(src).read_bytes()).hexdigest()
-        except OSError as e:
-            raise ExportError("input_io", f"cannot read {path!r}: {e}") from None
-        obj, fmt = load_legacy(src)
+        raw = _read_input(Path(src))
+        sha = hashlib.sha256(raw).hexdigest()
+        budget = _Budget(len(raw) + _ELEMENT_SLACK)
+        obj, fmt = load_legacy(src, raw)
+        del raw
     if not isinstance(obj, dict):
         raise ExportError("legacy_format", f"legacy file holds a {type(obj).__name__}, expected a dict")
-    need = ("classifiers", "ot_couplings", "ot_Xs", "ot_Xt", "low_thresh", "high_thresh")
+    need = ("low_thresh", "high_thresh") + _STEP_LISTS
     missing = [k for k in need if k not in obj]
     if missing:
         raise ExportError("legacy_format", f"legacy dict lacks {missing}; is this an FM_steering_vecs_OT_*.pt file?")
-    if obj.get("mode", "classifier") != "classifier":
-        raise ExportError("legacy_format", f"mode {obj.get('mode')!r}: only mode='classifier' files have a usable gate")
-    return obj, path, fmt, sha
+    mode = obj.get("mode", "classifier")
+    if not isinstance(mode, str) or mode != "classifier":
+        raise ExportError("legacy_format", f"mode {_describe(mode)}: only mode='classifier' files have a usable gate")
+    for k in _STEP_LISTS:
+        if not isinstance(obj[k], (list, tuple)):
+            raise _fail(f"{k} is {_describe(obj[k])}, expected a list with one entry per step")
+    return obj, path, fmt, sha, budget
 
 
 def _num_steps(obj: dict) -> int:
-    cps = list(obj["ot_couplings"])
+    cps = obj["ot_couplings"]
     filled = [not isinstance(c, int) for c in cps]
     M = filled.index(False) if False in filled else len(cps)
     if M == 0 or any(filled[M:]):
+        first_gap = filled.index(False) if False in filled else M
         raise ExportError(
-            "legacy_format", f"ot_couplings must be filled for steps 0..M-1 without gaps (filled: {filled})"
+            "legacy_format",
+            f"ot_couplings must be filled for steps 0..M-1 without gaps ({sum(filled)} of {len(filled)} "
+            f"filled, first unfilled at {first_gap})",
         )
-    if any(len(list(obj[k])) < M for k in ("classifiers", "ot_Xs", "ot_Xt")):
+    if M > _MAX_STEPS:
+        raise _fail(f"{M} steps, more than max_num_steps {_MAX_STEPS}")
+    if any(len(obj[k]) < M for k in ("classifiers", "ot_Xs", "ot_Xt")):
         raise ExportError("legacy_format", "classifiers / ot_Xs / ot_Xt are shorter than ot_couplings")
     return M
 
@@ -296,13 +610,16 @@ def _legacy_target(t: TargetBinding, layer_num) -> ResolvedTarget:
     )
 
 
-def _convert_step(obj: dict, m: int, direction: str, storage: StorageConfig, d: int | None):
+def _convert_step(obj: dict, m: int, direction: str, storage: StorageConfig, d: int | None, budget=None):
     """(gate + map tensors, coupling row-sum error, n_source, n_target, d) of step ``m``."""
-    w, b, A, B = _classifier(obj["classifiers"][m], m)
-    C = _np(obj["ot_couplings"][m], f"ot_couplings[{m}]")
-    Xs, Xt = _np(obj["ot_Xs"][m], f"ot_Xs[{m}]"), _np(obj["ot_Xt"][m], f"ot_Xt[{m}]")
-    if C.ndim != 2 or Xs.ndim != 2 or Xt.ndim != 2 or C.shape != (len(Xs), len(Xt)) or Xs.shape[1] != Xt.shape[1]:
-        raise ExportError("legacy_format", f"step {m}: coupling {C.shape} does not match Xs {Xs.shape} x Xt {Xt.shape}")
+    w, b, A, B = _classifier(obj["classifiers"][m], m, budget)
+    Xs, Xt = _np(obj["ot_Xs"][m], f"ot_Xs[{m}]", budget), _np(obj["ot_Xt"][m], f"ot_Xt[{m}]", budget)
+    if Xs.shape[1] != Xt.shape[1] or not len(Xs) or not len(Xt):
+        raise ExportError(
+            "legacy_format", f"step {m}: Xs {Xs.shape} and Xt {Xt.shape} are not two sample sets of one size"
+        )
+    # the coupling's shape is checked before it is converted (shared-reference rows are never expanded)
+    C = _np(obj["ot_couplings"][m], f"ot_couplings[{m}]", budget, shape=(len(Xs), len(Xt)))
     d = Xs.shape[1] if d is None else d
     if Xs.shape[1] != d or w.shape != (d,):
         raise ExportError("legacy_format", f"step {m}: hidden size differs (Xs {Xs.shape[1]}, gate {w.shape}, d {d})")
@@ -324,7 +641,8 @@ def _convert_step(obj: dict, m: int, direction: str, storage: StorageConfig, d: 
 
 
 def _legacy_provenance(obj: dict, path, fmt, sha, row_err, n_src, n_tgt) -> dict:
-    layer_num = obj.get("layer_num")
+    """Only validated fields of the legacy dict reach the provenance (never a free-form object)."""
+    layer_num = _layer_num(obj.get("layer_num"))
     return {
         "exporter": EXPORTER,
         "exporter_version": __version__,
@@ -332,12 +650,12 @@ def _legacy_provenance(obj: dict, path, fmt, sha, row_err, n_src, n_tgt) -> dict
             "file": Path(path).name if path else None,
             "sha256": sha,
             "format": fmt,
-            "mode": obj.get("mode"),
-            "kernel": obj.get("kernel"),
-            "layer_num": layer_num if isinstance(layer_num, (int, np.integer)) else None,
+            "mode": _short_str(obj.get("mode"), "mode"),
+            "kernel": _short_str(obj.get("kernel"), "kernel"),
+            "layer_num": layer_num,
             "authors_hook": f"model.vlm_with_expert.layer_hooks.1.{layer_num}" if layer_num is not None else None,
-            "low_quantile": obj.get("low_quantile", 0.25),
-            "high_quantile": obj.get("high_quantile", 0.75),
+            "low_quantile": _real(obj.get("low_quantile", 0.25), "low_quantile"),
+            "high_quantile": _real(obj.get("high_quantile", 0.75), "high_quantile"),
             "coupling_row_sum_max_error": row_err,
             "note": "images are exact barycentric projections; the authors' high->low rule used the "
             "unnormalised coupling rows (n * Q diag(1/g) R^T), equal up to coupling_row_sum_max_error",
@@ -381,22 +699,31 @@ def convert_legacy(
         raise ExportError("invalid_argument", f"direction must be one of {DIRECTIONS}, got {direction!r}")
     if not target.policy_id or not target.policy_type:
         raise ExportError("invalid_argument", "convert_legacy needs policy_id and policy_type")
-    obj, path, fmt, sha = _read_legacy(src)
+    try:
+        return _convert(src, direction, target, storage, feature, feature_definition, alpha)
+    except ExportError:
+        raise
+    except (RecursionError, MemoryError, ValueError, TypeError, LookupError, AttributeError, OverflowError) as e:
+        # a last resort: every known path raises its own legacy_format error first
+        raise _fail(f"legacy file has an unexpected layout: {_short(e)}") from None
+
+
+def _convert(src, direction, target, storage, feature, feature_definition, alpha):
+    obj, path, fmt, sha, budget = _read_legacy(src)
     M = _num_steps(obj)
-    resolved = _legacy_target(target, obj.get("layer_num"))
+    resolved = _legacy_target(target, _layer_num(obj.get("layer_num")))
     if feature is None:
         feature, fdef = _infer_feature(path)
         feature_definition = feature_definition or fdef
         if feature is None:
             raise ExportError("invalid_argument", "feature name is required (cannot infer it from the file name)")
-    q_low, q_high = float(obj["low_thresh"]), float(obj["high_thresh"])
-    lq = obj.get("low_quantile", 0.25)
-    tau = float(lq)
+    q_low, q_high = _real(obj["low_thresh"], "low_thresh"), _real(obj["high_thresh"], "high_thresh")
+    tau = _real(obj.get("low_quantile", 0.25), "low_quantile")
     if not 0 < tau <= 0.5:
-        raise ExportError("legacy_format", f"low_quantile {lq!r} is not a valid tau in (0, 0.5]")
+        raise ExportError("legacy_format", f"low_quantile {tau!r} is not a valid tau in (0, 0.5]")
     tensors, d, row_err, n_src, n_tgt = {}, None, [], [], []
     for m in range(M):
-        t, err, ns, nt, d = _convert_step(obj, m, direction, storage, d)
+        t, err, ns, nt, d = _convert_step(obj, m, direction, storage, d, budget)
         tensors |= t
         row_err.append(err)
         n_src.append(ns)
