@@ -205,37 +205,45 @@ _GUARDS = {"_reconstruct": _guard_reconstruct, "encode": _guard_encode}
 _PUT_OPS = frozenset({"PUT", "BINPUT", "LONG_BINPUT"})
 
 
-def _scan_pickle(data: bytes, what: str) -> None:
+def _scan_pickle(data: bytes, what: str) -> int:
     """Walk the opcodes without executing them: reject what would make the unpickler allocate
     more than the stream holds (a memo index far beyond the opcodes seen, a byte string longer
-    than the stream) and streams that do not end in STOP."""
+    than the stream) and streams that do not end in STOP. Returns the protocol (0 without PROTO)."""
     import pickletools
 
-    ops = 0
+    ops, proto = 0, 0
     try:
         for op, arg, _pos in pickletools.genops(io.BytesIO(data)):
             ops += 1
+            if ops == 1 and op.name == "PROTO":
+                proto = int(arg)
             if op.name in _PUT_OPS and not 0 <= int(arg) <= ops:
                 raise _fail(f"{what}: pickle memo index {int(arg)} after {ops} opcodes (hostile memo)")
     except ExportError:
         raise
     except Exception as e:  # noqa: BLE001 - genops raises ValueError / others on malformed streams
         raise _fail(f"{what} is not a well-formed pickle: {_short(e)}") from None
+    return proto
 
 
 class RestrictedUnpickler(pickle.Unpickler):
     """``pickle.Unpickler`` whose ``find_class`` only resolves :data:`ALLOWED_GLOBALS`."""
 
+    #: the stream's protocol (set by :func:`restricted_loads` from its scan; < 3 maps Python 2 names)
+    protocol = 5
+
     def find_class(self, module, name):
-        return _resolve(*_py3_name(module, name, getattr(self, "proto", 5)))
+        return _resolve(*_py3_name(module, name, self.protocol))
 
     def persistent_load(self, pid):
         raise ExportError("legacy_format", "pickle uses persistent ids (a torch file?); it needs torch.load")
 
 
-def _unpickle(fh, what: str):
+def _unpickle(fh, what: str, protocol: int):
     try:
-        return RestrictedUnpickler(fh).load()
+        u = RestrictedUnpickler(fh)
+        u.protocol = protocol
+        return u.load()
     except ExportError:
         raise
     except Exception as e:  # noqa: BLE001 - incl. RecursionError, MemoryError, UnpicklingError, LookupError
@@ -245,8 +253,8 @@ def _unpickle(fh, what: str):
 def restricted_loads(data: bytes):
     """Unpickle ``data`` with :class:`RestrictedUnpickler` after an opcode scan; every failure is
     an ``ExportError`` (``unsafe_pickle`` for a global outside the allow-list, else ``legacy_format``)."""
-    _scan_pickle(data, "legacy pickle")
-    return _unpickle(io.BytesIO(data), "legacy pickle")
+    proto = _scan_pickle(data, "legacy pickle")
+    return _unpickle(io.BytesIO(data), "legacy pickle", proto)
 
 
 def _torch_safe_globals():
@@ -369,8 +377,8 @@ def load_legacy(path, raw: bytes | None = None):
         _check_zip(raw, name)
         return _torch_load(raw, name), "torch"
     fh = io.BytesIO(raw)
-    _scan_pickle(raw, name)  # the first pickle of the stream
-    first = _unpickle(fh, name)
+    proto = _scan_pickle(raw, name)  # the first pickle of the stream
+    first = _unpickle(fh, name, proto)
     if type(first) is int and first == _TORCH_LEGACY_MAGIC and fh.tell() < len(raw):
         return _torch_load(raw, name), "torch-legacy"  # pre-1.6 torch.save: magic, version, sys info, data
     return first, "pickle"
@@ -612,7 +620,6 @@ def _legacy_target(t: TargetBinding, layer_num) -> ResolvedTarget:
 
 def _convert_step(obj: dict, m: int, direction: str, storage: StorageConfig, d: int | None, budget=None):
     """(gate + map tensors, coupling row-sum error, n_source, n_target, d) of step ``m``."""
-    w, b, A, B = _classifier(obj["classifiers"][m], m, budget)
     Xs, Xt = _np(obj["ot_Xs"][m], f"ot_Xs[{m}]", budget), _np(obj["ot_Xt"][m], f"ot_Xt[{m}]", budget)
     if Xs.shape[1] != Xt.shape[1] or not len(Xs) or not len(Xt):
         raise ExportError(
@@ -620,6 +627,7 @@ def _convert_step(obj: dict, m: int, direction: str, storage: StorageConfig, d: 
         )
     # the coupling's shape is checked before it is converted (shared-reference rows are never expanded)
     C = _np(obj["ot_couplings"][m], f"ot_couplings[{m}]", budget, shape=(len(Xs), len(Xt)))
+    w, b, A, B = _classifier(obj["classifiers"][m], m, budget)
     d = Xs.shape[1] if d is None else d
     if Xs.shape[1] != d or w.shape != (d,):
         raise ExportError("legacy_format", f"step {m}: hidden size differs (Xs {Xs.shape[1]}, gate {w.shape}, d {d})")
