@@ -5,6 +5,7 @@ The package's own tests have theirs in python-export/tests/conftest.py.
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import pytest
@@ -12,6 +13,12 @@ import pytest
 from steermap_export.native import find_cli
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+_PACKAGE_TESTS = str(REPO_ROOT / "python-export" / "tests")
+if _PACKAGE_TESTS not in sys.path:  # the skip policy lives with the package's test helpers
+    sys.path.insert(0, _PACKAGE_TESTS)
+
+#: under CI a skip fails the run unless declared in python-export/tests/helpers/skip_policy.py
+pytest_plugins = ["helpers.skip_policy"]
 
 
 @pytest.fixture(scope="session")

@@ -12,6 +12,9 @@ import pytest
 
 from helpers import EXAMPLES, REPO_ROOT, steermap_cli
 
+#: under CI a skip fails the run unless declared in helpers/skip_policy.py (tests/conftest.py loads it too)
+pytest_plugins = ["helpers.skip_policy"]
+
 if str(EXAMPLES) not in sys.path:  # the examples (paper_demo) are tested as packages
     sys.path.insert(0, str(EXAMPLES))
 
@@ -23,10 +26,10 @@ def repo_root() -> Path:
 
 @pytest.fixture(scope="session")
 def steermap_bin() -> Path:
-    """The Rust CLI; skips the test when it is not built."""
+    """The Rust CLI; fails (not skips) the test when it is not built."""
     p = steermap_cli()
     if p is None:
-        pytest.skip("Rust CLI not built (scripts/setup.sh or cargo build --release; or set STEERMAP_CLI)")
+        pytest.fail("the Rust CLI is not built: scripts/setup.sh or cargo build --release (or set STEERMAP_CLI)")
     return p
 
 

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 import steermap_export.fit.methods as fitmod
-from helpers.export import save_artifact, small_data
+from helpers.export import rust_cross_check, small_data
 from steermap_export.cli import main
-from steermap_export.data import save_input
+from steermap_export.data import load_input, save_input
 from steermap_export.reference import read_file, validate_deep
 
 
@@ -62,7 +62,7 @@ def input_file(tmp_path_factory):
         ],
     ],
 )
-def test_fit_command(input_file, tmp_path, args, capsys):
+def test_fit_command(input_file, tmp_path, args, capsys, steermap_bin):
     out = tmp_path / "a.steer.safetensors"
     rc = main(
         [
@@ -86,7 +86,7 @@ def test_fit_command(input_file, tmp_path, args, capsys):
     assert art.manifest["target"]["policy_id"] == "test/policy"
     assert art.manifest["provenance"]["created_at"] == "2025-01-01T00:00:00Z"
     assert "wrote" in capsys.readouterr().out
-    save_artifact("cli-" + "-".join(a.strip("-") for a in args if not a.startswith("{"))[:60], art)
+    rust_cross_check(steermap_bin, art, tmp_path / "rust", load_input(input_file).hidden)
 
 
 def test_fit_bad_input_exit_code_and_message(input_file, tmp_path, capsys):

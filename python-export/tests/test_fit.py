@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from helpers.export import save_artifact, small_data, train_tails
+from helpers.export import rust_cross_check, small_data, train_tails
 from steermap_export.fit import fit_artifact, write_artifact
 from steermap_export.fit.gate import fit_gate
 from steermap_export.fit.splits import make_split
@@ -40,6 +40,43 @@ def test_gate_matches_sklearn_predict_proba(data):
     margin = np.abs(p_sk - 0.5) > 1e-4
     assert np.array_equal(((A32 * (held @ w32 + b32) + B32) < 0)[margin], (p_sk > 0.5)[margin])
     assert 0.8 < gate.oof_accuracy <= 1.0 and 0.8 < gate.train_accuracy <= 1.0
+
+
+def test_gate_is_the_papers_svm_and_platt_sigmoid(data):
+    """The paper's hyperparameters, pinned independently of the model the gate wraps: the weights are a
+    freshly fitted ``SVC(kernel="linear", C=0.1)``'s (libsvm, deterministic), and (A, B) are Platt's
+    sigmoid fitted here (scipy, Platt's smoothed targets) to out-of-fold decision values of the same
+    SVM over 5 stratified folds (shuffled, seed 0)."""
+    from scipy.optimize import minimize
+    from sklearn.model_selection import StratifiedKFold, cross_val_predict
+    from sklearn.svm import SVC
+
+    rows, phi, ql, qh, low, high = train_tails(data)
+    X = np.asarray(data.hidden[0], np.float64)[rows]
+    Xs, Xt = X[high], X[low]
+    gate = fit_gate(Xs, Xt, oof_accuracy=False)
+    XX = np.concatenate([Xs, Xt])
+    y = np.r_[np.ones(len(Xs)), np.zeros(len(Xt))]
+    svm = SVC(kernel="linear", C=0.1).fit(XX, y)
+    np.testing.assert_allclose(gate.weight, svm.coef_[0], rtol=1e-9, atol=1e-12)
+    assert gate.bias == pytest.approx(svm.intercept_[0], rel=1e-9, abs=1e-12)
+    folds = StratifiedKFold(n_splits=5, shuffle=True, random_state=0)
+    s = cross_val_predict(SVC(kernel="linear", C=0.1), XX, y, cv=folds, method="decision_function")
+    n1, n0 = y.sum(), len(y) - y.sum()
+    t = np.where(y == 1, (n1 + 1) / (n1 + 2), 1 / (n0 + 2))
+
+    def nll(ab):
+        z = ab[0] * s + ab[1]  # p = 1 / (1 + exp(z))
+        return float(np.sum(t * np.logaddexp(0, z) + (1 - t) * np.logaddexp(0, -z)))
+
+    A, B = minimize(
+        nll,
+        [0.0, np.log((n0 + 1) / (n1 + 1))],
+        method="Nelder-Mead",
+        options={"xatol": 1e-10, "fatol": 1e-12, "maxiter": 4000},
+    ).x
+    assert pytest.approx(A, rel=1e-3, abs=1e-4) == gate.A and pytest.approx(B, rel=1e-3, abs=1e-4) == gate.B
+    assert gate.A < 0  # the source side (larger decision values) gets the larger probability
 
 
 def test_artifact_gate_fires_on_source_both_directions(data):
@@ -100,7 +137,7 @@ def test_generalisation_splits(data):
 
 
 # ------------------------------------------------------------------ transport
-def test_emd_equal_sizes_images_are_the_assigned_targets(data, tmp_path):
+def test_emd_equal_sizes_images_are_the_assigned_targets(data, tmp_path, steermap_bin):
     from scipy.optimize import linear_sum_assignment
 
     rows, phi, ql, qh, low, high = train_tails(data)
@@ -114,7 +151,7 @@ def test_emd_equal_sizes_images_are_the_assigned_targets(data, tmp_path):
     r, c = linear_sum_assignment(C)
     np.testing.assert_array_equal(img[r], tgt[c])  # a permutation: every image IS its assigned target
     assert back.manifest["map"]["plan"] == "sparse" and len(back.tensors["steps.0.plan.rows"]) == k
-    save_artifact("fit-dimas-emd-decrease", art)
+    rust_cross_check(steermap_bin, art, tmp_path, data.hidden)
 
 
 def _lowrank_reference(Xs, Xt, params):
@@ -125,7 +162,7 @@ def _lowrank_reference(Xs, Xt, params):
 
 
 @pytest.mark.parametrize("direction", ["decrease", "increase"])
-def test_pot_lowrank_reproduces_pot_and_paper_orientation(data, direction):
+def test_pot_lowrank_reproduces_pot_and_paper_orientation(data, direction, tmp_path, steermap_bin):
     rows, phi, ql, qh, low, high = train_tails(data)
     art = fit_artifact(
         data,
@@ -152,10 +189,10 @@ def test_pot_lowrank_reproduces_pot_and_paper_orientation(data, direction):
     np.testing.assert_allclose(art.f64("steps.1.image"), expect, rtol=1e-5, atol=1e-5)
     prov = art.manifest["provenance"]["solver"]
     assert prov["name"] == "pot-lowrank" and prov["params"]["reg"] == 1e-4 and len(prov["iterations"]) == 2
-    save_artifact(f"fit-dimas-lowrank-{direction}", art)
+    rust_cross_check(steermap_bin, art, tmp_path, data.hidden)
 
 
-def test_sinkhorn_dense_plan_and_apply(data):
+def test_sinkhorn_dense_plan_and_apply(data, tmp_path, steermap_bin):
     art = fit_artifact(
         data,
         solver="sinkhorn",
@@ -175,9 +212,9 @@ def test_sinkhorn_dense_plan_and_apply(data):
     assert steered == [] and np.array_equal(out[0], h)
     h1 = art.f32("steps.1.source")[0]
     out, steered = st.apply(1, h1[None], 1, 1.0)
-    if steered:
-        np.testing.assert_array_equal(out[0], art.f32("steps.1.image")[0])
-    save_artifact("fit-dimas-sinkhorn-increase-f16", art)
+    assert steered == [0], "the gate must fire on a stored source row (its own training tail)"
+    np.testing.assert_array_equal(out[0], art.f32("steps.1.image")[0])
+    rust_cross_check(steermap_bin, art, tmp_path, data.hidden)
 
 
 def test_dimas_apply_alpha_interpolates(data):
@@ -195,7 +232,7 @@ def test_dimas_apply_alpha_interpolates(data):
 
 
 # ------------------------------------------------------------------ baselines
-def test_mean_difference_matches_formula(data):
+def test_mean_difference_matches_formula(data, tmp_path, steermap_bin):
     rows, phi, ql, qh, low, high = train_tails(data)
     for direction, src, tgt in (("decrease", high, low), ("increase", low, high)):
         art = fit_artifact(data, method="mean-difference", direction=direction, gate_oof_accuracy=False)
@@ -205,11 +242,11 @@ def test_mean_difference_matches_formula(data):
             np.testing.assert_allclose(
                 art.f64(f"steps.{m}.shift"), X[tgt].mean(0) - X[src].mean(0), rtol=1e-5, atol=1e-6
             )
-        save_artifact(f"fit-mean-difference-{direction}", art)
+        rust_cross_check(steermap_bin, art, tmp_path / direction, data.hidden)
 
 
 @pytest.mark.parametrize("standardize", [False, True])
-def test_regression_matches_formula(data, standardize):
+def test_regression_matches_formula(data, standardize, tmp_path, steermap_bin):
     from sklearn.linear_model import Ridge
     from sklearn.pipeline import make_pipeline
     from sklearn.preprocessing import StandardScaler
@@ -240,8 +277,7 @@ def test_regression_matches_formula(data, standardize):
             break
     else:
         pytest.fail("gate never fired")
-    if not standardize:
-        save_artifact("fit-regression-decrease", art)
+    rust_cross_check(steermap_bin, art, tmp_path, data.hidden)
 
 
 def test_write_read_roundtrip_and_determinism(data, tmp_path):

@@ -8,7 +8,8 @@ import warnings
 import numpy as np
 import pytest
 
-from helpers.export import save_artifact, small_data
+from helpers.export import rust_cross_check, small_data
+from helpers.skip_policy import require
 from steermap_export.data.features import speed
 from steermap_export.errors import ExportError
 from steermap_export.fit.legacy import RestrictedUnpickler, convert_legacy, load_legacy, restricted_loads
@@ -53,8 +54,12 @@ def build_legacy_dict(data, numItermax=100, classifiers_as_bytes=False):
     }
 
 
-def paper_apply(obj, m, h, direction, alpha):
-    """The authors' apply rule (utils_internals.apply_steering_ot_flow_matching_with_classifier_*)."""
+def paper_apply(obj, m, h, direction, alpha, normalise_rows=False):
+    """The authors' apply rule (utils_internals.apply_steering_ot_flow_matching_with_classifier_*).
+
+    Returns (output, fired, p_fast, s): ``s`` is the used coupling row's sum (decrease) or 1.
+    ``normalise_rows``: divide the coupling row by its sum first (what a spec artifact stores: its
+    plan rows are probability vectors), so the image is an exact barycentre."""
     clf = obj["classifiers"][m]
     if isinstance(clf, bytes):
         clf = pickle.loads(clf)
@@ -62,18 +67,21 @@ def paper_apply(obj, m, h, direction, alpha):
         warnings.simplefilter("ignore", FutureWarning)
         prob_fast = clf.predict_proba(h.reshape(1, -1).astype(np.float64))[0][1]
     coupling, Xs, Xt = (np.asarray(obj[k][m], np.float64) for k in ("ot_couplings", "ot_Xs", "ot_Xt"))
+    s = 1.0
     if direction == "decrease":
         if prob_fast < 0.5:
-            return h, False, prob_fast
+            return h, False, prob_fast, s
         i = ((Xs - h) ** 2).sum(1).argmin()
-        y = coupling[i] @ Xt
+        row = coupling[i]
+        s = float(row.sum())
+        y = (row / s if normalise_rows else row) @ Xt
     else:
         if prob_fast >= 0.5:
-            return h, False, prob_fast
+            return h, False, prob_fast, s
         j = ((Xt - h) ** 2).sum(1).argmin()
         col = coupling[:, j]
         y = (col / col.sum()) @ Xs
-    return (1 - alpha) * h + alpha * y, True, prob_fast
+    return (1 - alpha) * h + alpha * y, True, prob_fast, s
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +94,7 @@ def legacy(tmp_path_factory):
 
 
 @pytest.mark.parametrize("direction", ["decrease", "increase"])
-def test_converted_artifact_applies_like_the_paper(legacy, direction):
+def test_converted_artifact_applies_like_the_paper(legacy, direction, tmp_path, steermap_bin):
     data, obj, path = legacy
     art = convert_legacy(
         path,
@@ -100,16 +108,16 @@ def test_converted_artifact_applies_like_the_paper(legacy, direction):
     man = art.manifest
     assert man["target"]["hook"] == "model.vlm_with_expert.lm_expert.layers.14" and man["target"]["layer"] == 14
     assert man["feature"]["name"] == "speed" and man["feature"]["q_low"] == obj["low_thresh"]
-    row_err = max(man["provenance"]["legacy_source"]["coupling_row_sum_max_error"])
     st = Steerer(art)
     rng = np.random.default_rng(0)
     n_fired = n_checked = 0
+    gaps = []  # decrease: |authors' un-normalised output - converted output|
     for m in range(data.num_steps):
         X = np.asarray(data.hidden[m], np.float32)
         # test points: the stored states themselves and perturbed frames
         pts = np.concatenate([X, X[rng.integers(0, len(X), 100)] + 0.3 * rng.normal(size=(100, X.shape[1]))])
         for h in pts.astype(np.float32):
-            ref, fired, p = paper_apply(obj, m, h.astype(np.float64), direction, 0.5)
+            ref, fired, p, _ = paper_apply(obj, m, h.astype(np.float64), direction, 0.5, normalise_rows=True)
             if abs(p - 0.5) < 6e-3:  # libsvm's iterative pairwise coupling is within ~5e-3 of the sigmoid
                 continue
             out, steered = st.apply(m, h[None], 1, 0.5)
@@ -117,11 +125,21 @@ def test_converted_artifact_applies_like_the_paper(legacy, direction):
             assert bool(steered) == fired
             if fired:
                 n_fired += 1
-                # NN on f32 stored sources = the authors' NN; images exact barycentres
-                tol = 1e-5 if direction == "increase" else 1e-5 + row_err * np.abs(ref).max()
-                np.testing.assert_allclose(out[0], ref, rtol=0, atol=tol)
+                # NN on f32 stored sources = the authors' NN; images exact barycentres of the
+                # row-normalised coupling (f32 storage: ~1e-7 relative at |values| < 10)
+                np.testing.assert_allclose(out[0], ref, rtol=0, atol=1e-5)
+                if direction == "decrease":
+                    raw, _, _, s = paper_apply(obj, m, h.astype(np.float64), direction, 0.5)
+                    # the authors' rule uses the un-normalised row: its output differs by
+                    # alpha (s - 1) times the barycentre, exactly
+                    bary = (ref - 0.5 * h) / 0.5
+                    np.testing.assert_allclose(raw - out[0], 0.5 * (s - 1) * bary, rtol=0, atol=1e-5)
+                    gaps.append(np.abs(raw - out[0]).max())
     assert n_fired > 20 and n_checked > 300
-    save_artifact(f"legacy-{direction}", art)
+    if direction == "decrease":  # numItermax=100 leaves the low-rank Dykstra unconverged: rows sum != 1
+        assert max(gaps) > 1e-3, max(gaps)
+    # the converted artifact reaches the Rust runtime too: validate --deep, apply = reference
+    rust_cross_check(steermap_bin, art, tmp_path, data.hidden)
 
 
 def test_classifiers_as_pickled_bytes(tmp_path):
@@ -172,7 +190,7 @@ def test_legacy_format_errors(tmp_path, legacy):
 
 
 def test_torch_file_with_weights_only(tmp_path, legacy):
-    torch = pytest.importorskip("torch")
+    torch = require("torch")
     data, obj, _ = legacy
     tobj = dict(obj)
     for k in ("ot_couplings", "ot_Xs", "ot_Xt"):

@@ -9,11 +9,10 @@ import os
 import numpy as np
 import pytest
 
+from helpers.skip_policy import require
+
 os.environ.setdefault("MUJOCO_GL", "egl")
-torch = pytest.importorskip("torch")
-pytest.importorskip("lerobot")
-pytest.importorskip("mujoco")
-pytest.importorskip("matplotlib")
+torch = require("torch", "lerobot", "mujoco", "matplotlib")
 
 from helpers.artifacts import write_always_on_artifact  # noqa: E402
 from steermap_export.data.features import episode_speed, episode_z_displacement  # noqa: E402
@@ -40,10 +39,39 @@ def test_feature_definitions():
     assert PROMPTS["slower"] == " Do this slowly." and PROMPTS["higher"] == " Do this at high height."
 
 
-def test_steered_eval_end_to_end(smolvla, tmp_path):
+def _upward_velocity_target(policy):
+    """A last-layer hidden state whose velocity pushes the end effector up, and that velocity.
+
+    The SmolVLA adapter steers layer -1 just before the expert's final norm; the velocity is
+    ``action_out_proj(norm(h))``. With every chunk token replaced by ``y`` at every denoising step,
+    the velocity is one constant ``c = action_out_proj(norm(y))`` and the Euler integral
+    (``x <- x - v / M``, M steps, from noise) ends at ``noise - c``: every executed action is
+    N(0, 1) noise minus ``c`` (identity normalisation stats). ``y`` ∝ −(norm weight ⊙ W[dz]) makes
+    ``c_z`` as negative as the norm allows."""
+    model = policy.model
+    norm = model.vlm_with_expert.lm_expert.norm
+    w_z = model.action_out_proj.weight[2].detach()
+    y = -(norm.weight.detach() * w_z)
+    y = y / y.norm() * 10.0
+    with torch.no_grad():
+        c = model.action_out_proj(norm(y[None, None, :].float()))[0, 0].numpy().astype(np.float64)
+    return y.numpy(), c
+
+
+def test_steered_eval_moves_speed_the_constructed_way(smolvla, tmp_path):
+    """Effect, not range: an artifact built to add a constant upward velocity makes every episode faster,
+    every executed action is noise - c (mean dz = -c_z), and the reported p-value is the paired t-test
+    of the per-episode values (recomputed here with scipy)."""
+    from scipy import stats as sps
+
+    from steermap_export.lerobot.adapters import get_adapter
+
     policy, pre, post = smolvla
+    y, c = _upward_velocity_target(policy)
+    assert c[2] < -2.0, c  # a velocity far outside the noise's scale (|N(0, 1)| ~ 1)
+    chunk = get_adapter(policy).chunk_size(policy)
     art = write_always_on_artifact(
-        tmp_path / "md.steer.safetensors", policy, layer=-2, method="mean-difference", shift=2.0
+        tmp_path / "up.steer.safetensors", policy, layer=-1, tokens=list(range(chunk)), n_source=1, target=y
     )
     plan = load_steering(policy, art, alpha=1.0)
     env = TabletopEnv("reach", max_episode_steps=10)
@@ -64,22 +92,36 @@ def test_steered_eval_end_to_end(smolvla, tmp_path):
         env.close()
     out = tmp_path / "eval"
     stats = json.loads((out / "stats.json").read_text())
-    names = [c["name"] for c in stats["conditions"]]
+    names = [x["name"] for x in stats["conditions"]]
     assert names == ["baseline", "steered(alpha=1)", "prompt:slower"]
-    base, steered, prompt = stats["conditions"]
-    assert base["p_value"] is None and base["n_episodes"] == 4
-    assert 0.0 <= steered["p_value"] <= 1.0 and 0.0 <= prompt["p_value"] <= 1.0
-    assert steered["delta_mean"] != 0.0 and steered["gate_fire_rate"] == 1.0
-    assert 0.0 <= steered["success_rate"] <= 1.0 and prompt["task_suffix"] == " Do this slowly."
+    base_s, steered_s, prompt_s = stats["conditions"]
+    eps = res["episodes"]
+    base_v = np.array([episode_speed(e.actions) for e in eps["baseline"]])
+    steer_v = np.array([episode_speed(e.actions) for e in eps["steered(alpha=1)"]])
+    prompt_v = np.array([episode_speed(e.actions) for e in eps["prompt:slower"]])
+    # the constructed effect: executed actions are noise - c, frame by frame
+    a = np.concatenate([e.actions for e in eps["steered(alpha=1)"]]).astype(np.float64)
+    n = len(a)
+    assert n == 4 * 10
+    noise = a[:, :7] + c[:7]
+    assert abs(noise.mean(0)).max() < 5 / np.sqrt(n), noise.mean(0)  # N(0, 1): within 5 sigma of 0
+    assert noise.std(0).min() > 0.5 and noise.std(0).max() < 1.6, noise.std(0)
+    assert (steer_v > base_v).all(), (base_v, steer_v)  # every paired episode is faster
+    assert steered_s["delta_mean"] == pytest.approx(steer_v.mean() - base_v.mean(), rel=1e-9)
+    # the p-values are the paired t-test on these per-episode values
+    assert base_s["p_value"] is None and base_s["n_episodes"] == 4
+    assert steered_s["p_value"] == pytest.approx(sps.ttest_rel(steer_v, base_v).pvalue, rel=1e-9)
+    assert steered_s["p_value"] < 0.01
+    assert prompt_s["p_value"] == pytest.approx(sps.ttest_rel(prompt_v, base_v).pvalue, rel=1e-9)
+    assert steered_s["gate_fire_rate"] == 1.0 and prompt_s["task_suffix"] == " Do this slowly."
     assert (out / "speed.png").read_bytes()[:8] == PNG_MAGIC
     rows = (out / "episodes.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + 3 * 4
     log = [json.loads(x) for x in (out / "gate_log.jsonl").read_text().splitlines()]
-    assert len(log) == sum(len(ep.frames) for ep in res["episodes"]["steered(alpha=1)"])
+    assert len(log) == sum(len(ep.frames) for ep in eps["steered(alpha=1)"])
     assert all(len(e["fired"]) == policy.config.num_steps and all(e["fired"]) for e in log)
     # same seeds, same noise: the baseline episodes are reproducible
-    b = res["episodes"]["baseline"]
-    assert [ep.seed for ep in b] == [s for _, s in runs]
+    assert [ep.seed for ep in eps["baseline"]] == [s for _, s in runs]
 
 
 def test_cli_record_and_eval(smolvla, tmp_path):

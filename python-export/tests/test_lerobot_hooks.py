@@ -1,13 +1,17 @@
-"""Capture and steering hooks on a tiny stock SmolVLA and on pi0.5's expert stack (offline)."""
+"""Capture and steering hooks on a tiny stock SmolVLA and on a hand-assembled pi0.5 expert stack (offline).
+
+The ``test_pi05_expert_stack_*`` tests run on ``helpers/tiny_pi05.py`` (LeRobot's Gemma expert
+layers and ``denoise_step`` inside a stand-in policy), not on LeRobot's ``PI05Policy``; the stock
+policy is tested (opt-in, it is ~4 B parameters) in test_lerobot_pi05_stock.py."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
-pytest.importorskip("lerobot")
-pytest.importorskip("transformers")
+from helpers.skip_policy import require
+
+torch = require("torch", "lerobot", "transformers")
 
 from helpers.artifacts import write_always_on_artifact  # noqa: E402
 from helpers.tiny_pi05 import build_tiny_pi05_policy  # noqa: E402
@@ -218,7 +222,10 @@ def pi05():
     return build_tiny_pi05_policy(hidden=32, layers=3, chunk_size=50, n_action_steps=10)
 
 
-def test_pi05_capture_equals_layer_output(pi05):
+def test_pi05_expert_stack_capture_equals_layer_output(pi05):
+    """On the hand-assembled pi0.5 stand-in (helpers/tiny_pi05.py: LeRobot's Gemma expert layers and
+    ``denoise_step``, no PaliGemma prefix, not ``PI05Policy``): captures equal the layer's own output.
+    The stock policy: test_lerobot_pi05_stock.py."""
     policy = pi05
     state = torch.randn(1, 8, generator=torch.Generator().manual_seed(0))
     noise = _noise(policy)
@@ -256,7 +263,9 @@ def test_pi05_capture_equals_layer_output(pi05):
             assert torch.equal(v, vel[m]), m
 
 
-def test_pi05_steering_majority_and_alpha0(pi05, tmp_path):
+def test_pi05_expert_stack_steering_majority_and_alpha0(pi05, tmp_path):
+    """On the pi0.5 stand-in (helpers/tiny_pi05.py, not ``PI05Policy``): alpha 0 is the identity, the
+    majority gate steers tokens 0..9 together, steering changes the chunk."""
     policy = pi05
     adapter = get_adapter(policy)
     assert adapter.policy_type == "pi05" and adapter.default_tokens(policy) == list(range(10))

@@ -8,10 +8,10 @@ import subprocess
 import numpy as np
 import pytest
 
+from helpers.skip_policy import require
+
 os.environ.setdefault("MUJOCO_GL", "egl")
-torch = pytest.importorskip("torch")
-pytest.importorskip("lerobot")
-pytest.importorskip("mujoco")
+torch = require("torch", "lerobot", "mujoco")
 
 from steermap_export.lerobot import ExpertHooks  # noqa: E402
 from steermap_export.lerobot.dataset_io import load_step_data  # noqa: E402
@@ -149,10 +149,16 @@ def test_recorded_dataset_fits_a_valid_artifact(smolvla, recorded, fitted):
     assert plan.layer == 2
 
 
-def test_fitted_artifact_passes_the_rust_validator(fitted, steermap_bin):
-    _, path = fitted
+def test_fitted_artifact_passes_the_rust_validator_and_applies_like_the_reference(fitted, steermap_bin, tmp_path):
+    """An artifact fitted from a recorded LeRobotDataset: ``steermap validate --deep`` and ``steermap
+    apply`` on its own recorded activations equal the Python reference."""
+    from helpers.export import rust_cross_check
+    from steermap_export.reference import read_file
+
+    data, path = fitted
     res = subprocess.run([str(steermap_bin), "validate", str(path)], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stdout + res.stderr
+    rust_cross_check(steermap_bin, read_file(path), tmp_path, data.hidden)
 
 
 def test_record_a_steered_run_logs_the_gate(smolvla, tmp_path):
@@ -185,7 +191,8 @@ def test_record_a_steered_run_logs_the_gate(smolvla, tmp_path):
     assert fired[tokens < 2].all() and not fired[tokens >= 2].any()  # only the artifact's tokens
 
 
-def test_record_pi05_expert_rollout(tmp_path):
+def test_record_pi05_expert_stack_rollout(tmp_path):
+    """Recording on the hand-assembled pi0.5 stand-in (helpers/tiny_pi05.py, not ``PI05Policy``)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from helpers.tiny_pi05 import build_tiny_pi05_policy

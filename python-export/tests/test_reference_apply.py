@@ -201,11 +201,18 @@ def test_default_alpha_and_gate_none_strict():
 
 
 def test_half_precision_sources_are_used_as_converted():
-    rng = np.random.default_rng(3)
-    a = synth.dimas_artifact(rng, d=4, ns=[5], tokens=[0], dtypes=("bf16", "f16", "f32"), target_samples=True, ks=[3])
-    s = Steerer(decode(encode(a)))
-    X = a.f32("steps.0.source")
-    h = X[2] + np.float32(0.01)
-    out, steered = s.apply(0, h, 1, 1.0)
-    if steered:
-        assert np.array_equal(out[0], a.f32("steps.0.image")[2])
+    """The nearest-neighbour search runs on the stored (rounded) bf16 sources, not on the values
+    before conversion: the query is nearer source 0 before rounding and source 1 after."""
+    src = np.array([[1.0035, 0.0], [1.0195, 0.0]], np.float32)  # bf16 (spacing 2^-7 at 1): 1.0, 1.015625
+    img = np.array([[-7.0, 0.0], [7.0, 0.0]], np.float32)
+    a = Artifact(
+        man(method="dimas", half=True),
+        builder.gate_tensors(0, [0, 0], [1]) | builder.dimas_tensors(0, src, img, dtype="bf16"),
+    )
+    back = decode(encode(a))
+    np.testing.assert_array_equal(back.f32("steps.0.source")[:, 0], [1.0, 1.015625])
+    h = np.array([[1.0105, 0.0]], np.float32)
+    assert np.abs(src - h).sum(1).argmin() == 0  # before rounding: source 0
+    out, steered = Steerer(back).apply(0, h, 1, 1.0)
+    assert steered == [0]
+    np.testing.assert_array_equal(out[0], [7.0, 0.0])  # after rounding: source 1's image

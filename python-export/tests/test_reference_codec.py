@@ -252,7 +252,7 @@ def artifacts(draw):
     )
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(artifacts(), st.integers(0, 2**32 - 1))
 def test_random_artifacts_round_trip_and_apply(a, seed):
     data = encode(a)

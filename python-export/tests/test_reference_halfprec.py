@@ -6,7 +6,8 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from steermap_export.reference.halfprec import BF16Array, bf16_bits_to_f32, f32_to_bf16_bits
+from steermap_export.reference import Artifact, builder, decode, encode, synth
+from steermap_export.reference.halfprec import BF16Array, bf16_bits_to_f32, f32_to_bf16_bits, to_half
 
 
 def test_bf16_all_patterns_round_trip():
@@ -19,13 +20,22 @@ def test_bf16_all_patterns_round_trip():
     assert np.isnan(bf16_bits_to_f32(f32_to_bf16_bits(f[~finite]))).all()
 
 
-def test_f16_all_patterns_exact():
+def test_f16_all_patterns_exact_through_the_reference():
+    """Every finite f16 bit pattern survives the reference's f16 path exactly: ``to_half`` (storage),
+    the container encoder/decoder, and ``Artifact.f32`` (the value the runtime computes with),
+    against numpy's IEEE binary16 conversion; -0.0 and subnormals included."""
     bits = np.arange(1 << 16, dtype=np.uint32).astype(np.uint16)
     h = bits.view(np.float16)
-    f = h.astype(np.float32)
-    ok = ~np.isnan(h)
-    assert np.array_equal(f[ok].astype(np.float16).view(np.uint16), bits[ok])
-    assert np.array_equal(f[ok].astype(np.float64), h[ok].astype(np.float64))
+    fin = np.isfinite(h)
+    vals = h[fin].astype(np.float32)  # numpy: exact binary16 -> binary32
+    assert np.array_equal(to_half(vals, "f16").view(np.uint16), bits[fin])
+    src = vals.reshape(-1, 2)
+    man = synth.manifest(d=2, M=1, tokens=[0], method="dimas", half=True)
+    a = Artifact(man, builder.gate_tensors(0, [0, 0], [1]) | builder.dimas_tensors(0, src, src[::-1], dtype="f16"))
+    back = decode(encode(a))
+    assert np.array_equal(np.asarray(back.tensors["steps.0.source"]).view(np.uint16).reshape(-1), bits[fin])
+    assert np.array_equal(back.f32("steps.0.source").reshape(-1).view(np.uint32), vals.view(np.uint32))
+    assert np.array_equal(back.f32("steps.0.image").view(np.uint32), src[::-1].view(np.uint32))
 
 
 def test_bf16_round_to_nearest_even():

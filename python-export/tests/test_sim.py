@@ -1,16 +1,19 @@
-"""The offline MuJoCo tabletop: gymnasium API, seeding, scripted success, speed, LeRobot plugin."""
+"""The offline MuJoCo tabletop: gymnasium API, seeding, scripted success, speed, LeRobot plugin.
+
+(The step time is a benchmark, not a test: ``python-export/benchmarks/sim_step.py``.)"""
 
 from __future__ import annotations
 
 import os
-import time
 
 import numpy as np
 import pytest
 
+from helpers.skip_policy import require
+
 os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported (it picks its GL backend at import)
-pytest.importorskip("mujoco")
-gym = pytest.importorskip("gymnasium")
+require("mujoco")
+gym = require("gymnasium")
 
 from steermap_export.sim import GYM_IDS, N_INIT_STATES, TASK_NAMES, TabletopEnv, init_state  # noqa: E402
 
@@ -81,16 +84,6 @@ def test_slow_expert_is_slower_and_episodes_truncate():
         e.close()
 
 
-def test_step_is_fast(env):
-    env.reset(seed=0)
-    env.step(env.expert_action())
-    t = time.perf_counter()
-    for _ in range(50):
-        env.step(env.expert_action())
-    per_step = (time.perf_counter() - t) / 50
-    assert per_step < 0.02, per_step  # ~1 ms on 2 shared cores (physics + one 64x64 render)
-
-
 def test_gym_registration():
     assert set(GYM_IDS) == set(TASK_NAMES)
     e = gym.make(GYM_IDS["lift"])
@@ -103,7 +96,7 @@ def test_gym_registration():
 
 
 def test_lerobot_env_plugin():
-    pytest.importorskip("lerobot")
+    require("lerobot")
     from lerobot.envs.factory import make_env, make_env_config
     from lerobot.envs.utils import env_to_policy_features, preprocess_observation
 
@@ -128,7 +121,7 @@ def test_lerobot_env_plugin():
 
 
 def test_scripted_demos_dataset(tmp_path):
-    pytest.importorskip("lerobot")
+    require("lerobot")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from steermap_export.sim.demonstrations import collect

@@ -21,12 +21,16 @@ def write_always_on_artifact(
     seed: int = 0,
     adapter: PolicyAdapter | None = None,
     created_at: str = "2026-01-01T00:00:00Z",
+    target: np.ndarray | None = None,
 ) -> Path:
     """An artifact whose gate always fires (w = 0, b = 1, no calibration).
 
     ``dimas``: random source rows, images = source + ``shift`` (every coordinate);
     ``mean-difference``: shift vector of ``shift``. Enough to check that steering
     reaches the real residual stream; not a fitted artifact.
+
+    ``target`` (dimas only, shape (d,)): every image is this vector, so at alpha 1 every steered
+    token's hidden state becomes exactly ``target`` (a constructed, known effect).
     """
     from steermap_export.reference import Artifact, builder, write_file
 
@@ -60,7 +64,10 @@ def write_always_on_artifact(
         tensors |= builder.gate_tensors(m, np.zeros(d), [1.0])
         if method == "dimas":
             src = rng.standard_normal((n_source, d)).astype(np.float32)
-            tensors |= builder.dimas_tensors(m, src, src + np.float32(shift))
+            images = (
+                src + np.float32(shift) if target is None else np.tile(np.asarray(target, np.float32), (n_source, 1))
+            )
+            tensors |= builder.dimas_tensors(m, src, images)
         elif method == "mean-difference":
             tensors[f"steps.{m}.shift"] = np.full(d, shift, dtype=np.float32)
         else:
