@@ -11,6 +11,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import struct
 import subprocess
 import sys
@@ -71,10 +72,11 @@ def _shared_rows(rows: int, width: int) -> bytes:
 
 
 def _laughs(levels: int, width: int = 10) -> bytes:
-    """Billion laughs: level i is a list of ``width`` references to level i-1 (memo slots)."""
+    """Billion laughs: level i is a list of ``width`` references to level i-1 (memo slots);
+    leaves only the top level on the stack (``width ** levels`` strings when expanded)."""
     out = _u("lol") + b"q\x00"
     for i in range(1, levels + 1):
-        out += b"(" + b"h" + bytes([i - 1]) * 1 + (b"h" + bytes([i - 1])) * (width - 1) + b"l" + b"q" + bytes([i])
+        out += b"0(" + (b"h" + bytes([i - 1])) * width + b"lq" + bytes([i])  # POP MARK BINGETs LIST BINPUT
     return out
 
 
@@ -84,6 +86,61 @@ def _deep_list(depth: int) -> bytes:
 
 def _cyclic_list() -> bytes:
     return b"]q\x00h\x00a"  # L = []; L.append(L)
+
+
+def _valid_with(**fragments: bytes) -> bytes:
+    """The pickle of a valid small legacy dict (real SVC gate) whose ``fragments`` fields are
+    replaced by raw opcode fragments; they come last, so their memo slots shadow nothing used later (protocol 3: no frames)."""
+    import pickle
+
+    obj = _small_legacy()
+    for k in fragments:
+        obj.pop(k)
+    for k in fragments:
+        obj[k] = f"@@{k}@@"
+    data = pickle.dumps(obj, protocol=3)  # no FRAME opcodes, so the stream can be spliced
+    for k, frag in fragments.items():
+        text = f"@@{k}@@".encode()
+        marker = re.compile(re.escape(b"X" + struct.pack("<I", len(text)) + text) + b"(q.|r....)", re.S)
+        data, n = marker.subn(lambda _m, frag=frag: frag, data)  # BINUNICODE + BINPUT -> fragment
+        assert n == 1
+    return data
+
+
+VALID_HOSTILE = {
+    # a coupling of 200000 references to one 1000-wide row (expanded: 1.6 GB of f64)
+    "valid-shared-rows-coupling": lambda: _valid_with(
+        ot_couplings=b"](" + _shared_rows(200_000, 1000) + b"e",
+        ot_Xs=b"](" + _shared_rows(200_000, 3) + b"e",
+        ot_Xt=b"](" + _shared_rows(1000, 3) + b"e",
+    ),
+    "valid-laughs-in-kernel": lambda: _valid_with(kernel=_laughs(9)),
+    "valid-laughs-in-layer": lambda: _valid_with(layer_num=_laughs(9)),
+    "valid-laughs-in-quantile": lambda: _valid_with(high_quantile=_laughs(9)),
+    "valid-deep-coupling": lambda: _valid_with(ot_couplings=b"](" + _deep_list(100_000) + b"e"),
+    "valid-cyclic-coupling": lambda: _valid_with(ot_couplings=b"](" + _cyclic_list() + b"e"),
+    "valid-thresh-is-list": lambda: _valid_with(low_thresh=b"]"),
+    "valid-kernel-is-int": lambda: _valid_with(kernel=b"K\x01"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(VALID_HOSTILE))
+def test_hostile_fields_in_an_otherwise_valid_file(tmp_path, name):
+    pytest.importorskip("sklearn")
+    p = _write(tmp_path, name, VALID_HOSTILE[name]())
+    t0 = time.monotonic()
+    with pytest.raises(ExportError) as ei:
+        convert_legacy(p, "decrease", **KW)
+    assert time.monotonic() - t0 < 10, name
+    assert ei.value.code == "legacy_format", (name, ei.value.message)
+
+
+def test_valid_with_control(tmp_path):
+    """The splicing helper itself yields a convertible file when the fragment is benign."""
+    pytest.importorskip("sklearn")
+    p = _write(tmp_path, "control", _valid_with(kernel=_u("linear"), layer_num=b"K\x0e"))
+    art = convert_legacy(p, "decrease", **KW)
+    assert art.manifest["provenance"]["legacy_source"]["kernel"] == "linear"
 
 
 HOSTILE = {
@@ -355,15 +412,17 @@ def _child(path, sklearn: bool = False) -> dict:
 WORST = ["memo-index", "shared-rows-coupling", "laughs-in-kernel", "laughs-in-layer", "codec-chain", "reconstruct-1tib"]
 
 
-@pytest.mark.parametrize("name", WORST + ["zip-bomb"])
+@pytest.mark.parametrize("name", WORST + ["zip-bomb", "valid-shared-rows-coupling", "valid-laughs-in-kernel"])
 def test_worst_files_peak_memory(tmp_path, name):
     if name == "zip-bomb":
         pytest.importorskip("torch")
         data = HOSTILE_ZIP[name]()
+    elif name in VALID_HOSTILE:
+        data = VALID_HOSTILE[name]()
     else:
         data = HOSTILE[name]
     p = _write(tmp_path, name, data)
-    out = _child(p, sklearn=name == "shared-rows-coupling")
+    out = _child(p, sklearn=name == "shared-rows-coupling" or name in VALID_HOSTILE)
     assert out.get("code") in ("legacy_format", "unsafe_pickle"), out
     assert out["peak_growth"] <= 4 * len(data) + SLACK, (name, len(data), out)
     assert out["seconds"] < 10, out
