@@ -5,7 +5,8 @@
 #      or of another version),
 #   2. cargo build --release --target wasm32-unknown-unknown with SIMD (simd128) enabled,
 #   3. wasm-bindgen → wasm/pkg/node (--target nodejs) and wasm/pkg/web (--target web), with
-#      TypeScript declarations,
+#      TypeScript declarations and a package.json each marking its module system (the npm package
+#      wasm/package.json ships both; `npm pack wasm` makes the tarball),
 #   4. builds the native examples used by the tests and the benchmark (gen_artifact,
 #      native_apply) and the npm test dependencies of tests/wasm (npm ci, when missing),
 #   5. prints the module size (raw / gzip -9) and the number of SIMD (v128) instructions.
@@ -57,6 +58,8 @@ for t in nodejs web; do
   rm -rf "$dir"
   "$WB" --target "$t" --typescript --remove-name-section --remove-producers-section --out-dir "$dir" "$RAW"
   [ -f "$dir/steermap_wasm.d.ts" ] || die "no TypeScript declarations in $dir"
+  # The npm package (wasm/package.json) ships both builds: mark each one's module system.
+  printf '{ "type": "%s" }\n' "$([ "$t" = nodejs ] && echo commonjs || echo module)" > "$dir/package.json"
 done
 
 say "native examples (gen_artifact, native_apply) for tests and benchmark"
