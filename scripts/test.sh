@@ -39,7 +39,7 @@ stage "cargo test (workspace)" cargo test --workspace --release --quiet
 stage "native conformance (steermap conformance spec/vectors)" "$STEERMAP" conformance spec/vectors
 stage "vectors are reproducible" regen_vectors_and_diff
 stage "reference conformance (Python)" "$PY" -m steermap_export.reference.conformance spec/vectors
-stage "pytest (python-export, tests/)" "$PY" -m pytest -q -p no:cacheprovider python-export/tests tests
+stage "pytest (python-export, tests/)" "$PY" -m pytest -q -rs -p no:cacheprovider python-export/tests tests
 stage "wasm conformance (Node + Chromium)" node --test tests/wasm/
 
 printf '\n'
