@@ -29,7 +29,7 @@ regen_vectors_and_diff() {
 }
 
 ruff_checks() {
-  .venv/bin/ruff check python-export examples tests && .venv/bin/ruff format --check python-export examples tests
+  .venv/bin/ruff check python-export examples tests scripts && .venv/bin/ruff format --check python-export examples tests scripts
 }
 
 stage "cargo fmt --check" cargo fmt --all --check
