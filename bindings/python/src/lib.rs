@@ -159,7 +159,10 @@ fn load(py: Python<'_>, data: &Bound<'_, PyAny>) -> PyResult<PyArtifact> {
         let slice = b.as_bytes();
         py.detach(|| Artifact::from_bytes(slice))
     } else {
-        let owned: Vec<u8> = match py.import("builtins")?.getattr("bytes")?.call1((data,)) {
+        // Any buffer (bytearray, memoryview, ...): one copy, through memoryview (which, unlike
+        // bytes(), refuses an int).
+        let view = py.import("builtins")?.getattr("memoryview")?.call1((data,));
+        let owned: Vec<u8> = match view.and_then(|v| v.call_method0("tobytes")) {
             Ok(b) => b.cast::<PyBytes>()?.as_bytes().to_vec(),
             Err(_) => {
                 return Err(PyTypeError::new_err(format!(

@@ -1,0 +1,74 @@
+"""Type stubs of the compiled module ``steermap._native`` (re-exported by ``steermap``)."""
+
+import os
+from collections.abc import Buffer
+from typing import Any, final
+
+import numpy as np
+import numpy.typing as npt
+
+__version__: str
+
+#: A block: a C-contiguous, writeable numpy array or torch CPU tensor of float32 (float16 and
+#: bfloat16 are converted), steered in place.
+Block = npt.NDArray[np.float32] | npt.NDArray[np.float16] | Any
+
+def load(data: Buffer) -> Artifact:
+    """Reads and fully validates an artifact from bytes (spec §2–§4.3, limits §7)."""
+
+def read_file(path: str | os.PathLike[str]) -> Artifact:
+    """Reads and fully validates an artifact file; an unreadable file is code ``io``."""
+
+def error_codes() -> list[str]:
+    """The spec §8 error codes, in the spec's order."""
+
+@final
+class Artifact:
+    """A fully validated steering artifact."""
+
+    @property
+    def manifest(self) -> dict[str, Any]:
+        """The manifest (spec §3) as a dict (a fresh copy on each access)."""
+    @property
+    def hidden_size(self) -> int: ...
+    @property
+    def num_steps(self) -> int: ...
+    @property
+    def tokens(self) -> list[int]: ...
+    @property
+    def method(self) -> str: ...
+    @property
+    def default_alpha(self) -> float: ...
+    def manifest_json(self) -> str:
+        """The canonical manifest JSON (§9)."""
+    def validate(self, deep: bool = False) -> None:
+        """``deep=True`` runs §4.4 (``image_mismatch``); loading already checked the rest."""
+    def to_bytes(self) -> bytes:
+        """The artifact written deterministically (§9)."""
+    def prepare(self) -> Steerer:
+        """The prepared runtime."""
+
+@final
+class Steerer:
+    """The prepared runtime of one artifact; safe to share between threads."""
+
+    def __init__(self, artifact: Artifact) -> None: ...
+    @property
+    def hidden_size(self) -> int: ...
+    @property
+    def num_steps(self) -> int: ...
+    @property
+    def tokens(self) -> list[int]: ...
+    @property
+    def default_alpha(self) -> float: ...
+    @property
+    def artifact(self) -> Artifact: ...
+    @property
+    def manifest(self) -> dict[str, Any]: ...
+    def apply(self, step: int, hidden: Block, n_tokens: int, alpha: float | None = None) -> list[int] | list[list[int]]:
+        """Steers ``hidden`` ((n_tokens, d), (batch, n_tokens, d) or flat) in place; returns the
+        steered token positions (one list per batch element for a 3-D block)."""
+    def apply_tokens(
+        self, step: int, rows: Block, n_tokens: int, alpha: float | None = None
+    ) -> list[int] | list[list[int]]:
+        """``apply`` on the selected rows only ((len(T), d) or (batch, len(T), d)), in place."""
