@@ -323,7 +323,8 @@ pub fn check_call(steerer: &mut Steerer, call: &Call, tol: Tolerances) -> Result
             let d = steerer.hidden_size().max(1);
             for (i, (&got, &want)) in hidden.iter().zip(&expected).enumerate() {
                 let (g, w) = (f64::from(got), f64::from(want));
-                if !((g - w).abs() <= tol.atol + tol.rtol * w.abs()) {
+                // §10.3: an infinite expected value (§6.8) matches the same infinity.
+                if !(g == w || (g - w).abs() <= tol.atol + tol.rtol * w.abs()) {
                     return Err(format!(
                         "token {}, dim {}: got {got}, expected {want} (atol {}, rtol {})",
                         i / d,

@@ -90,23 +90,17 @@ impl<'a> Container<'a> {
                 "header does not start with `{` (not a JSON object)",
             ));
         }
-        let value: Value = serde_json::from_str(text)
-            .map_err(|e| Error::invalid_header(format!("header is not valid JSON: {e}")))?;
-        if crate::limits::json_too_deep(&value) {
-            return Err(Error::invalid_header(format!(
-                "header JSON is nested deeper than {} levels",
-                crate::limits::MAX_JSON_DEPTH
-            )));
-        }
-        let Value::Object(entries) = value else {
-            return Err(Error::invalid_header("header is not a JSON object"));
-        };
-
-        // 5.
-        let mut metadata = None;
-        let mut tensors = BTreeMap::new();
-        for (name, entry) in &entries {
+        // 4. and 5., while parsing (§2.4): each member is checked as soon as it is parsed, so
+        // the header is never held as one JSON tree (memory stays linear in the tensor count).
+        let mut metadata: Option<BTreeMap<String, String>> = None;
+        let mut tensors: BTreeMap<String, RawEntry> = BTreeMap::new();
+        crate::json::parse_object_streaming(text, |name, entry| {
             if name == "__metadata__" {
+                if metadata.is_some() {
+                    return Err(Error::invalid_header(
+                        "header JSON has the key \"__metadata__\" twice (duplicate keys are rejected, §2.4)",
+                    ));
+                }
                 let Value::Object(map) = entry else {
                     return Err(Error::invalid_header(
                         "__metadata__ is not an object of string values",
@@ -119,13 +113,24 @@ impl<'a> Container<'a> {
                             "__metadata__[{k:?}] is not a string"
                         )));
                     };
-                    out.insert(k.clone(), s.clone());
+                    out.insert(k, s);
                 }
                 metadata = Some(out);
-                continue;
+                return Ok(());
             }
-            tensors.insert(name.clone(), parse_entry(name, entry)?);
-        }
+            let raw = parse_entry(&name, &entry)?;
+            if tensors.contains_key(&name) {
+                return Err(Error::invalid_header(format!(
+                    "header JSON has the tensor {name:?} twice (duplicate keys are rejected, §2.4)"
+                )));
+            }
+            tensors.insert(name, raw);
+            Ok(())
+        })
+        .map_err(|e| match e {
+            Ok(e) => e,
+            Err(msg) => Error::invalid_header(format!("header is not strict JSON (§2.4): {msg}")),
+        })?;
 
         // 6.
         let mut order: Vec<(&String, &RawEntry)> = tensors.iter().collect();

@@ -28,6 +28,7 @@ pub mod nn;
 // Internals: the container (§2), the §4.1 layout, the §4.3 checks and §4.4 deep validation.
 mod container;
 mod deep;
+mod json;
 mod layout;
 mod validate;
 

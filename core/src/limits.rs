@@ -52,23 +52,6 @@ impl Default for Limits {
 /// value being level 1 (spec §2.2.4, §3.1). Fixed by the spec, not configurable.
 pub const MAX_JSON_DEPTH: usize = 64;
 
-/// Whether `value` nests objects/arrays deeper than [`MAX_JSON_DEPTH`].
-pub(crate) fn json_too_deep(value: &serde_json::Value) -> bool {
-    let mut stack = vec![(value, 1usize)];
-    while let Some((v, depth)) = stack.pop() {
-        let children: Vec<&serde_json::Value> = match v {
-            serde_json::Value::Array(a) => a.iter().collect(),
-            serde_json::Value::Object(o) => o.values().collect(),
-            _ => continue,
-        };
-        if depth > MAX_JSON_DEPTH {
-            return true;
-        }
-        stack.extend(children.into_iter().map(|c| (c, depth + 1)));
-    }
-    false
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -15,7 +15,7 @@ use crate::limits::Limits;
 /// The `format` value every manifest carries.
 pub const FORMAT: &str = "steermap";
 /// The format version this crate writes.
-pub const FORMAT_VERSION: &str = "1.0";
+pub const FORMAT_VERSION: &str = "1.1";
 /// Features of `requires` known to this reader (§3.2).
 pub const KNOWN_FEATURES: &[&str] = &[FEATURE_HALF_PRECISION];
 /// The `half-precision` feature: F16/BF16 `source`, `image`, `target` tensors (§4.2).
@@ -193,14 +193,9 @@ impl Manifest {
                 limits.max_manifest_bytes
             )));
         }
-        let value: Value = serde_json::from_str(text)
-            .map_err(|e| Error::invalid_manifest(format!("manifest is not strict JSON: {e}")))?;
-        if crate::limits::json_too_deep(&value) {
-            return Err(Error::invalid_manifest(format!(
-                "manifest JSON is nested deeper than {} levels",
-                crate::limits::MAX_JSON_DEPTH
-            )));
-        }
+        let value: Value = crate::json::parse(text).map_err(|e| {
+            Error::invalid_manifest(format!("manifest is not strict JSON (§2.4): {e}"))
+        })?;
         Manifest::from_value(&value, limits)
     }
 
@@ -587,7 +582,7 @@ pub fn write_canonical(value: &Value, out: &mut String) {
     match value {
         Value::Null => out.push_str("null"),
         Value::Bool(b) => out.push_str(if *b { "true" } else { "false" }),
-        Value::Number(n) => out.push_str(&n.to_string()),
+        Value::Number(n) => write_number(n, out),
         Value::String(s) => write_json_string(s, out),
         Value::Array(items) => {
             out.push('[');
@@ -616,6 +611,63 @@ pub fn write_canonical(value: &Value, out: &mut String) {
             }
             out.push('}');
         }
+    }
+}
+
+/// §9.1 numbers: integers in [−2⁶³, 2⁶⁴) as decimal integers, every other number as its binary64
+/// value in the shortest round-trip form, formatted like a Python float's `repr`.
+fn write_number(n: &serde_json::Number, out: &mut String) {
+    if let Some(u) = n.as_u64() {
+        out.push_str(&u.to_string());
+    } else if let Some(i) = n.as_i64() {
+        out.push_str(&i.to_string());
+    } else if let Some(x) = n.as_f64() {
+        write_binary64(x, out);
+    }
+}
+
+/// A finite binary64 as Python's `repr` writes it: the shortest round-trip digits, positional
+/// for decimal exponents −4 ≤ E < 16 (with at least one digit after the point), else
+/// `d[.ddd]e±XX` with at least two exponent digits (§9.1).
+pub(crate) fn write_binary64(x: f64, out: &mut String) {
+    if x.is_sign_negative() {
+        out.push('-');
+    }
+    if x == 0.0 {
+        out.push_str("0.0");
+        return;
+    }
+    // Rust's `{:e}` prints the shortest digits that read back to the same value.
+    let sci = format!("{:e}", x.abs());
+    let (mantissa, exp) = sci.split_once('e').unwrap_or((sci.as_str(), "0"));
+    let exp: i32 = exp.parse().unwrap_or(0);
+    let digits: String = mantissa.chars().filter(|c| *c != '.').collect();
+    if (-4..16).contains(&exp) {
+        if exp >= 0 {
+            let int_len = exp as usize + 1;
+            if digits.len() <= int_len {
+                out.push_str(&digits);
+                out.extend(core::iter::repeat_n('0', int_len - digits.len()));
+                out.push_str(".0");
+            } else {
+                out.push_str(&digits[..int_len]);
+                out.push('.');
+                out.push_str(&digits[int_len..]);
+            }
+        } else {
+            out.push_str("0.");
+            out.extend(core::iter::repeat_n('0', (-exp - 1) as usize));
+            out.push_str(&digits);
+        }
+    } else {
+        out.push_str(&digits[..1]);
+        if digits.len() > 1 {
+            out.push('.');
+            out.push_str(&digits[1..]);
+        }
+        out.push('e');
+        out.push(if exp < 0 { '-' } else { '+' });
+        out.push_str(&format!("{:02}", exp.unsigned_abs()));
     }
 }
 
@@ -934,6 +986,32 @@ mod tests {
         v["alpha"] = json!(1);
         v["feature"]["q_low"] = json!(0.9);
         assert!(Manifest::from_value(&v, &Limits::default()).is_ok());
+    }
+
+    #[test]
+    fn binary64_like_python_repr() {
+        for (x, want) in [
+            (0.0, "0.0"),
+            (-0.0, "-0.0"),
+            (1.0, "1.0"),
+            (0.25, "0.25"),
+            (1e-4, "0.0001"),
+            (1e-5, "1e-05"),
+            (2.5e-7, "2.5e-07"),
+            (1e16, "1e+16"),
+            (9999999999999998.0, "9999999999999998.0"),
+            (123456789012345.6, "123456789012345.6"),
+            (1.7976931348623157e308, "1.7976931348623157e+308"),
+            (5e-324, "5e-324"),
+            (-1.5e300, "-1.5e+300"),
+            (1e22, "1e+22"),
+            (0.1, "0.1"),
+            (100.0, "100.0"),
+        ] {
+            let mut s = String::new();
+            write_binary64(x, &mut s);
+            assert_eq!(s, want, "{x:e}");
+        }
     }
 
     #[test]

@@ -13,6 +13,20 @@ export function f32FromLE(bytes) {
   return out;
 }
 
+/**
+ * §10.2: a call's `hidden` blob whose length is not a multiple of 4 counts as a length ≠
+ * n_tokens × d. It is handed to the implementation (so the §6.1 checks run in order) as the
+ * whole f32s it holds, with one more value if that count happened to equal n_tokens × d.
+ */
+export function callBlock(bytes, nTokens, d) {
+  if (bytes.byteLength % 4 === 0) return f32FromLE(bytes);
+  let count = Math.floor(bytes.byteLength / 4);
+  if (count === nTokens * d) count += 1;
+  const out = new Float32Array(count);
+  out.set(f32FromLE(bytes.subarray(0, 4 * Math.floor(bytes.byteLength / 4))));
+  return out;
+}
+
 /** Bitwise equality of two Float32Arrays (NaN-safe, distinguishes -0). */
 export function sameBits(a, b) {
   if (a.length !== b.length) return false;
@@ -22,14 +36,15 @@ export function sameBits(a, b) {
   return true;
 }
 
-/** §10.3: |got − expected| ≤ atol + rtol·|expected| for every element. Returns a message or null. */
+/** §10.3: got === expected or |got − expected| ≤ atol + rtol·|expected| for every element. Returns a message or null. */
 export function compareBlock(got, expected, atol, rtol) {
   if (got.length !== expected.length) return `length ${got.length} != expected ${expected.length}`;
   const bad = [];
   let count = 0;
   for (let i = 0; i < got.length; i++) {
     const g = got[i], e = expected[i];
-    if (!(Math.abs(g - e) <= atol + rtol * Math.abs(e))) {
+    // §10.3: an infinite expected value (§6.8) matches the same infinity.
+    if (!(g === e || Math.abs(g - e) <= atol + rtol * Math.abs(e))) {
       count++;
       if (bad.length < 4) bad.push(`[${i}] got ${g} expected ${e} (|diff| ${Math.abs(g - e)})`);
     }
@@ -98,7 +113,7 @@ export async function runCase(api, c, defaults, readBytes, decode) {
       calls++;
       const where = `call ${i} (step ${call.step}, n_tokens ${call.n_tokens}, alpha ${call.alpha})`;
       const step = num(call.step), nTokens = num(call.n_tokens), alpha = num(call.alpha);
-      const input = f32FromLE(call.hidden);
+      const input = callBlock(call.hidden, num(nTokens), st.hiddenSize);
       const original = input.slice();
 
       // 1. apply: returns a new array, never touches the input.

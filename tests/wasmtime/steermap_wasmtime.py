@@ -122,8 +122,13 @@ class WasmSteerer:
     def apply(self, step: int, hidden: bytes, n_tokens: int, alpha: float) -> tuple[bytes, list[int]]:
         """Applies ``step`` to ``hidden`` (f32 little-endian bytes). Returns (new block bytes,
         steered token positions); raises SteermapWasmError (block unchanged) on error."""
+        count = len(hidden) // 4
         if len(hidden) % 4:
-            raise ValueError("hidden must hold whole f32 values")
+            # §10.2: not whole f32s counts as a length != n_tokens * d; pass the whole f32s it
+            # holds (one more if that count equals n_tokens * d) so the §6.1 checks run in order.
+            if count == n_tokens * self.hidden_size:
+                count += 1
+            hidden = hidden[: 4 * (len(hidden) // 4)].ljust(4 * count, b"\0")
         w = self.wasm
         hp = w._alloc(hidden)
         sp = w._alloc(4 * max(self.num_tokens, 1))
@@ -133,7 +138,7 @@ class WasmSteerer:
                 self.handle,
                 _usize(step),
                 _usize(hp),
-                _usize(len(hidden) // 4),
+                _usize(count),
                 _usize(n_tokens),
                 float(alpha),
                 _usize(sp),

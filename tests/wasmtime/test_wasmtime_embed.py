@@ -69,7 +69,8 @@ def test_conformance_case(wasm: SteermapWasm, case: dict):
             got = np.frombuffer(out, "<f4").astype(np.float64)
             exp = np.frombuffer(call["expected"], "<f4").astype(np.float64)
             assert got.shape == exp.shape, where
-            bad = ~(np.abs(got - exp) <= atol + rtol * np.abs(exp))
+            with np.errstate(invalid="ignore"):  # §10.3: an infinite expected value matches by equality
+                bad = ~((got == exp) | (np.abs(got - exp) <= atol + rtol * np.abs(exp)))
             assert not bad.any(), f"{where}: {int(bad.sum())} elements outside atol={atol} rtol={rtol}"
             assert steered == list(call.get("steered", [])), where
     finally:

@@ -153,8 +153,9 @@ class Steerer:
                 else:
                     out[p] = ((1.0 - alpha) * h + alpha * y.astype(np.float64)).astype(np.float32)
         elif self.method == "mean-difference":
-            for p in steered:
-                out[p] = (H[p].astype(np.float64) + alpha * st.shift).astype(np.float32)
+            with np.errstate(over="ignore"):  # §6.8: an overflow to ±Inf is returned as computed
+                for p in steered:
+                    out[p] = (H[p].astype(np.float64) + alpha * st.shift).astype(np.float32)
         else:
             if self.aggregation == "token-mean":
                 delta = self._regression_delta(st, self.token_mean(H))

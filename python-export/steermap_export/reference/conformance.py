@@ -39,7 +39,17 @@ def load_index(vectors_dir: str) -> dict:
 def _check_calls(steerer: Steerer, calls: list, atol: float, rtol: float) -> str | None:
     """None if every call behaves as recorded, else a description of the first mismatch."""
     for i, call in enumerate(calls):
-        hidden = np.frombuffer(call["hidden"], dtype="<f4").copy()
+        raw = call["hidden"]
+        if len(raw) % 4:
+            # §10.2: not whole f32s, which counts as a length != n_tokens * d; hand the call on with
+            # a length that is also != n_tokens * d so that the §6.1 checks still run in order.
+            count = len(raw) // 4
+            if count == call["n_tokens"] * steerer.d:
+                count += 1
+            hidden = np.zeros(count, "<f4")
+            hidden[: len(raw) // 4] = np.frombuffer(raw[: 4 * (len(raw) // 4)], "<f4")
+        else:
+            hidden = np.frombuffer(raw, dtype="<f4").copy()
         before = hidden.tobytes()
         try:
             out, steered = steerer.apply(call["step"], hidden, call["n_tokens"], call["alpha"])
@@ -57,7 +67,8 @@ def _check_calls(steerer: Steerer, calls: list, atol: float, rtol: float) -> str
         got = np.asarray(out, dtype=np.float32).reshape(-1).astype(np.float64)
         if got.shape != expected.shape:
             return f"call {i}: output has {got.size} values, expected {expected.size}"
-        bad = ~(np.abs(got - expected) <= atol + rtol * np.abs(expected))
+        with np.errstate(invalid="ignore"):  # §10.3: an infinite expected value matches by equality
+            bad = ~((got == expected) | (np.abs(got - expected) <= atol + rtol * np.abs(expected)))
         if bad.any():
             j = int(np.flatnonzero(bad)[0])
             return f"call {i}: element {j} is {got[j]!r}, expected {expected[j]!r}"

@@ -132,12 +132,34 @@ def _parse_int(text: str) -> int:
     return value
 
 
-def strict_json_loads(text: str):
-    """RFC 8259 JSON only: NaN/Infinity literals and numbers beyond binary64 are rejected.
+def _no_duplicates(pairs: list) -> dict:
+    """``object_pairs_hook``: reject an object with two members of the same name (§2.4.5)."""
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        seen = set()
+        for k, _ in pairs:
+            if k in seen:
+                raise _Reject(f"duplicate key {k[:40]!r}")
+            seen.add(k)
+    return out
 
-    Raises ``ValueError`` (incl. ``json.JSONDecodeError``) on any violation.
+
+def strict_json_loads(text: str):
+    """Strict JSON (§2.4): RFC 8259 only, no number beyond binary64, no lone surrogate, depth <= 64,
+    no duplicate keys.
+
+    Duplicates are rejected while parsing, so no value is ever overwritten and the surrogate and
+    depth checks that follow see every value of the text (the same decision as checking them all
+    during parsing). ``-0`` parses as the integer 0. Raises ``ValueError`` (incl.
+    ``json.JSONDecodeError``) on any violation.
     """
-    value = json.loads(text, parse_constant=_reject_constant, parse_float=_parse_float, parse_int=_parse_int)
+    value = json.loads(
+        text,
+        parse_constant=_reject_constant,
+        parse_float=_parse_float,
+        parse_int=_parse_int,
+        object_pairs_hook=_no_duplicates,
+    )
     _check_strings(value)
     _check_depth(value)
     return value

@@ -13,7 +13,7 @@ from .errors import ErrorCode, SteermapError
 from .limits import Limits
 
 FORMAT = "steermap"
-FORMAT_VERSION = "1.0"
+FORMAT_VERSION = "1.1"
 METADATA_KEY = "steermap"
 
 KNOWN_FEATURES = frozenset({"half-precision"})
@@ -131,6 +131,15 @@ def _short(v) -> str:
 # ---------------------------------------------------------------- §3.2 / §3.4 validation
 
 
+def _binary64(v) -> float:
+    """The binary64 value of a number field (§3.3); an int beyond binary64 (only in a hand-built
+    dict, the parser rejects it) becomes an infinity, which every value rule rejects."""
+    try:
+        return float(v)
+    except OverflowError:
+        return float("inf") if v > 0 else float("-inf")
+
+
 def validate_header_fields(m: dict) -> None:
     """§3.2, in order."""
     if m.get("format", _MISSING) != FORMAT or not isinstance(m.get("format"), str):
@@ -205,9 +214,11 @@ def validate_body(m: dict, limits: Limits = Limits()) -> None:
     if any(t >= limits.max_token_index for t in tokens):
         raise over(f"a token index is >= max_token_index {limits.max_token_index}")
 
-    # --- values (invalid_value)
+    # --- values (invalid_value); number fields are evaluated as binary64 (§3.3), uints exactly
     def bad(msg: str) -> SteermapError:
         return SteermapError(ErrorCode.INVALID_VALUE, msg)
+
+    tau, q_low, q_high, alpha, threshold = (_binary64(x) for x in (tau, q_low, q_high, alpha, threshold))
 
     if d < 1:
         raise bad("target.hidden_size must be >= 1")
@@ -257,11 +268,33 @@ def to_jsonable(value):
     return value
 
 
+#: the *number* fields of §3.4, written as binary64 values even when given as integers (§9.1)
+NUMBER_FIELDS = (("feature", "tau"), ("feature", "q_low"), ("feature", "q_high"), (None, "alpha"), ("gate", "threshold"))
+
+
+def _numbers_as_floats(manifest):
+    """A copy of ``manifest`` whose §3.4 number fields given as Python ints are floats (§9.1)."""
+    if not isinstance(manifest, dict):
+        return manifest
+    out = dict(manifest)
+    for parent, key in NUMBER_FIELDS:
+        holder = out if parent is None else out.get(parent)
+        if isinstance(holder, dict) and type(holder.get(key)) is int:
+            if parent is not None:
+                holder = out[parent] = dict(holder)
+            try:
+                holder[key] = float(holder[key])
+            except OverflowError:
+                pass  # left as is: not a valid manifest anyway
+    return out
+
+
 def canonical_manifest_json(manifest: dict) -> str:
-    """Compact JSON, keys sorted by code point, no NaN/Infinity (§9)."""
+    """Canonical JSON (§9.1): compact, keys sorted by code point, no NaN/Infinity, number fields
+    as binary64 (``repr`` form), ``ensure_ascii=False`` escaping."""
     try:
         return json.dumps(
-            to_jsonable(manifest),
+            _numbers_as_floats(to_jsonable(manifest)),
             sort_keys=True,
             separators=(",", ":"),
             ensure_ascii=False,

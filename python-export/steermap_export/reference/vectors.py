@@ -26,6 +26,7 @@ from . import synth
 from .apply import Steerer
 from .artifact import Artifact
 from .codec import decode, encode, encode_unchecked
+from .manifest import canonical_manifest_json
 from .container import build_raw, parse_container
 from .deep import validate_deep
 from .errors import ErrorCode as E
@@ -154,6 +155,21 @@ class Calls:
         self.calls.append(
             {"step": m, "n_tokens": n_tokens, "alpha": float(alpha), "hidden": hidden.tobytes(), "error": code}
         )
+
+    def error_raw(self, m: int, raw: bytes, n_tokens: int, alpha: float, code: str) -> None:
+        """A call whose ``hidden`` blob need not hold whole f32 values (§10.2)."""
+        count = len(raw) // 4
+        if len(raw) % 4 and count == n_tokens * self.a.hidden_size:
+            count += 1  # a length that is not a multiple of 4 never equals n_tokens * d
+        hidden = np.zeros(count, "<f4")
+        hidden[: len(raw) // 4] = np.frombuffer(raw[: 4 * (len(raw) // 4)], "<f4")
+        try:
+            self.s.apply(m, hidden, n_tokens, alpha)
+        except SteermapError as e:
+            assert e.code == code, (e.code, code)
+        else:
+            raise AssertionError(f"expected {code}")
+        self.calls.append({"step": m, "n_tokens": n_tokens, "alpha": float(alpha), "hidden": bytes(raw), "error": code})
 
     def standard(self, alphas=(0.5, 1.0, 0.0, 0.3), extra_tokens: int = 2) -> None:
         """For each step: a firing and a non-firing block at several alphas (incl. the default)."""
@@ -542,11 +558,87 @@ def valid_cases() -> list[Case]:
     hdr["x.zero.a"] = {"dtype": "F64", "shape": [0, 1 << 40], "data_offsets": [0, 0]}
     hdr["x.zero.b"] = {"dtype": "U8", "shape": [1 << 32, 0, 1 << 31], "data_offsets": [len(buf), len(buf)]}
     hdr["x.zero.c"] = {"dtype": "I16", "shape": [0, (1 << 64) - 1], "data_offsets": [0, 0]}
+    hdr["x.zero.d"] = {"dtype": "U8", "shape": [1 << 31, 4, 0], "data_offsets": [0, 0]}  # 2^33: past a 32-bit usize
     data = rebuild(hdr, buf)
     decode(data)
     c = Calls(a, rng)
     c.standard(alphas=(0.5,))
-    cases.append(Case("zero-size-huge-dims", "2.2.6", "unknown zero-element tensors with shapes [0, 2^40], [2^32, 0, 2^31] and [0, 2^64-1]: no partial product reaches 2^64, so the container is valid (readers must not allocate by shape).", data, "valid", calls=c.calls))
+    cases.append(Case("zero-size-huge-dims", "2.2.6", "unknown zero-element tensors with shapes [0, 2^40], [2^32, 0, 2^31], [0, 2^64-1] and [2^31, 4, 0] (a partial product of 2^33 although every dimension fits in 32 bits): no partial product reaches 2^64, so the container is valid on every platform, wasm32 included (§2.3; readers must not allocate by shape).", data, "valid", calls=c.calls))
+
+    # ---------------- format 1.1 decisions (§2.4, §3.3, §3.5, §6.8)
+    rng = rng_for("negative-zero-integers")
+    a = synth.dimas_artifact(rng, d=4, ns=[5], tokens=[0])
+    a.manifest["target"]["layer"] = 0
+    text = canonical_manifest_json(a.manifest)
+    for old, new in (('"layer":0', '"layer":-0'), ('"tokens":[0]', '"tokens":[-0]'), ('"num_steps":1', '"num_steps":1,"x_zero":-0')):
+        assert old in text, old
+        text = text.replace(old, new, 1)
+    hdr, buf = split(encode_unchecked(text, a.tensors))
+    hdr["x.zero"] = {"dtype": "F32", "shape": [3, 0], "data_offsets": [len(buf), len(buf)]}
+    raw = json.dumps(hdr, separators=(",", ":"), ensure_ascii=False)
+    assert raw.count('"data_offsets":[0,') == 1 and raw.count('"shape":[3,0]') == 1
+    raw = raw.replace('"data_offsets":[0,', '"data_offsets":[-0,', 1).replace('"shape":[3,0]', '"shape":[3,-0]', 1)
+    data = build_raw(raw, buf)
+    b = decode(data)
+    assert b.manifest["target"]["layer"] == 0 and b.manifest["target"]["tokens"] == [0]
+    c = Calls(b, rng)
+    c.standard(alphas=(0.5,))
+    cases.append(Case("negative-zero-integers", "2.4", "the integer literal -0 (value 0) in data_offsets and shape (header) and in target.layer, target.tokens and an unknown field (manifest): accepted everywhere an integer is.", data, "valid", calls=c.calls))
+
+    rng = rng_for("number-fields-binary64")
+    a = synth.linear_artifact(rng, d=4, M=1, tokens=[0], method="mean-difference")
+    a.manifest["feature"]["q_low"] = 0.05
+    a.manifest["feature"]["q_high"] = 0.35
+    a.manifest["feature"]["tau"] = 0.25
+    text = canonical_manifest_json(a.manifest)
+    for old, new in (('"q_high":0.35', '"q_high":9007199254740992'), ('"q_low":0.05', '"q_low":9007199254740993'),
+                     ('"tau":0.25', '"tau":0.50000000000000000001'), ('"alpha":0.5', '"alpha":1.00000000000000000001')):
+        assert old in text, old
+        text = text.replace(old, new, 1)
+    data = encode_unchecked(text, a.tensors)
+    b = decode(data)
+    cases.append(Case("number-fields-binary64", "3.3", "number fields are evaluated as binary64: q_low 2^53+1 and q_high 2^53 are both 2^53 (q_low <= q_high holds), tau 0.50000000000000000001 is 0.5, alpha 1.00000000000000000001 is 1.", data, "valid"))
+
+    rng = rng_for("number-underflow")
+    a = synth.linear_artifact(rng, d=4, M=1, tokens=[0], method="regression")
+    data = manifest_text_edit(a, '"alpha":0.5', '"x_tiny":1e-400,"x_neg_tiny":-2.5e-999,"alpha":0.5')
+    decode(data)
+    cases.append(Case("number-underflow", "2.4", "number literals that underflow binary64 (1e-400, -2.5e-999) are valid JSON numbers (0 and -0): only overflow to an infinity is rejected.", data, "valid"))
+
+    rng = rng_for("header-whitespace-padding")
+    a = synth.dimas_artifact(rng, d=4, ns=[5], tokens=[0])
+    hdr, buf = split(encode(a))
+    raw = json.dumps(hdr, separators=(",", ":"), ensure_ascii=False).encode() + b" \t\n\r\t  \n"
+    data = build_raw(raw, buf)
+    decode(data)
+    c = Calls(a, rng)
+    c.standard(alphas=(0.5,))
+    cases.append(Case("header-whitespace-padding", "2.1", "header padded at its end with a mix of the four JSON whitespace characters (space, tab, LF, CR).", data, "valid", calls=c.calls))
+
+    rng = rng_for("unused-configuration-tensors")
+    a = synth.dimas_artifact(rng, d=4, ns=[5], tokens=[0])  # plan none, no target samples, calibration none
+    assert a.manifest["map"] == {"plan": "none", "target_samples": False} and a.manifest["gate"]["calibration"] == "none"
+    a.tensors |= {
+        "steps.0.gate.platt": np.array([np.nan, np.inf, 1.0], np.float64),
+        "steps.0.target": np.full((2, 3), np.nan, np.float32),
+        "steps.0.plan.dense": np.full((5, 2), -np.inf, np.float32),
+        "steps.0.plan.rows": np.array([1.5], np.float32),
+        "steps.0.shift": np.full((4,), np.nan, np.float32),
+        "steps.0.regression.weight": np.zeros((4,), np.float32),
+        "steps.1.gate.weight": np.full((4,), np.nan, np.float32),
+    }
+    c = Calls(a, rng)
+    c.standard(alphas=(0.5,))
+    add("unused-configuration-tensors", "3.5", "tensors under §4.1 names this configuration does not use (gate.platt with calibration none, target without target_samples, plan tensors with plan none, linear-method tensors on dimas, a step >= M), with wrong dtypes, shapes and NaN/Inf/zero values: unknown tensors, ignored (no §4.2-§4.4 check).", a, c)
+
+    man = synth.manifest(d=4, M=1, tokens=[0, 1], method="mean-difference", alpha=1.0)
+    a = Artifact(man, synth.builder.gate_tensors(0, [0, 0, 1, 0], [0]) | synth.builder.mean_difference_tensors(0, [3.0e38, -3.0e38, 0, 1]))
+    c = Calls(a, rng_for("overflow-to-infinity"))
+    c.add(0, np.array([[1e38, -1e38, 1, 0.5], [2e38, -2e38, 2, 0.1], [1, 2, -1, 0]], np.float32), 3, 1.0)
+    c.add(0, np.array([[1e38, -1e38, 1, 0.5], [2e38, -2e38, 2, 0.1]], np.float32), 2, 0.25)
+    out = np.frombuffer(c.calls[0]["expected"], "<f4").reshape(3, 4)
+    assert np.isposinf(out[:2, 0]).all() and np.isneginf(out[:2, 1]).all() and np.isfinite(out[:, 2:]).all()
+    add("overflow-to-infinity", "6.8", "mean-difference shift near the f32 range: h + alpha*delta rounds to +Inf and -Inf (§6.8: returned as computed); §10.3 matches an infinite expected value by equality.", a, c)
 
     # ---------------- runtime errors (§6.1)
     rng = rng_for("apply-errors")
@@ -554,7 +646,7 @@ def valid_cases() -> list[Case]:
     c = Calls(a, rng)
     good = c.block(0, 3, pattern=[True, True])
     c.add(0, good, 3, 0.5)
-    for bad_alpha in (-0.1, 1.5, math.nan, math.inf, -math.inf, 1.0000001):
+    for bad_alpha in (-0.1, 1.5, math.nan, math.inf, -math.inf, 1.0000001, 1.0000000000000002, -1e-50):
         c.error(0, good, 3, bad_alpha, E.INVALID_ALPHA)
     c.error(2, good, 3, 0.5, E.STEP_OUT_OF_RANGE)
     c.error(1000, good, 3, 0.5, E.STEP_OUT_OF_RANGE)
@@ -562,6 +654,9 @@ def valid_cases() -> list[Case]:
     c.error(0, np.concatenate([good.reshape(-1), [1.0]]), 3, 0.5, E.HIDDEN_SIZE_MISMATCH)
     c.error(0, good, 4, 0.5, E.HIDDEN_SIZE_MISMATCH)
     c.error(0, good, (1 << 62) + 1, 0.5, E.HIDDEN_SIZE_MISMATCH)  # n_tokens * d overflows 64 bits
+    c.error_raw(0, good.astype("<f4").tobytes()[:-1], 3, 0.5, E.HIDDEN_SIZE_MISMATCH)  # 47 bytes: not f32s
+    c.error_raw(0, good.astype("<f4").tobytes() + b"\x00\x00", 3, 0.5, E.HIDDEN_SIZE_MISMATCH)
+    c.error_raw(0, b"\x00", 3, 1.5, E.INVALID_ALPHA)  # α is checked before the length
     c.error(0, np.zeros(0, np.float32), 0, 0.5, E.TOKEN_OUT_OF_RANGE)
     c.error(0, good[:2], 2, 0.5, E.TOKEN_OUT_OF_RANGE)
     for p, j, v in ((1, 0, math.nan), (0, 3, math.inf), (2, 1, -math.inf)):
@@ -576,7 +671,7 @@ def valid_cases() -> list[Case]:
     Hn[0, 0] = math.nan
     c.error(0, Hn, 2, 0.5, E.TOKEN_OUT_OF_RANGE)
     c.add(1, c.block(1, 4, pattern=[True, False]), 4, 1.0)
-    add("apply-errors", "6.1", "every §6.1 rule: invalid_alpha (-0.1, 1.5, NaN, +-Inf, 1.0000001), step_out_of_range (m = M, 1000), hidden_size_mismatch (short, long, wrong n_tokens, n_tokens*d overflowing 64 bits), token_out_of_range (n_tokens 0 and max(T)), non_finite_input (NaN/Inf in selected and unselected tokens), and the check order; each error leaves the block unchanged.", a, c)
+    add("apply-errors", "6.1", "every §6.1 rule: invalid_alpha (-0.1, 1.5, NaN, +-Inf, 1.0000001, 1+2^-52 and -1e-50, which are out of range in binary64), step_out_of_range (m = M, 1000), hidden_size_mismatch (short, long, wrong n_tokens, n_tokens*d overflowing 64 bits, hidden blobs whose length is not a multiple of 4 (§10.2)), token_out_of_range (n_tokens 0 and max(T)), non_finite_input (NaN/Inf in selected and unselected tokens), and the check order; each error leaves the block unchanged.", a, c)
 
     rng = rng_for("apply-errors-regression")
     a = synth.linear_artifact(rng, d=5, M=1, tokens=[0], method="regression", aggregation="token-mean")
@@ -701,6 +796,42 @@ def invalid_cases() -> list[Case]:
     bad("bad-manifest-not-object", "3.1", "manifest is a JSON array.", encode_unchecked("[1, 2]", base.tensors), E.INVALID_MANIFEST)
     bad("bad-manifest-empty-string", "3.1", "manifest is the empty string.", encode_unchecked("", base.tensors), E.INVALID_MANIFEST)
     bad("bad-manifest-trailing-comma", "3.1", "manifest object with a trailing comma.", manifest_text_edit(base, '"alpha":0.5,', '"alpha":0.5,,'), E.INVALID_MANIFEST)
+
+    # ---------------- §2.4 strict JSON (format 1.1): duplicates, surrogates, number range, -0
+    def htext(old: str, new: str) -> bytes:
+        assert text.count(old) >= 1, old
+        return build_raw(text.replace(old, new, 1), buf)
+
+    md_start = text.index('{"steermap":')
+    md_end = text.index('"steps.') - 1  # the "," before the first tensor entry
+    md_obj = text[md_start:md_end]
+    bad("bad-header-duplicate-metadata", "2.4", "the header has the key __metadata__ twice (the same object both times): duplicate keys are rejected.", htext('"__metadata__":' + md_obj, '"__metadata__":' + md_obj + ',"__metadata__":' + md_obj), E.INVALID_HEADER)
+    bias_entry = json.dumps(hdr["steps.0.gate.bias"], separators=(",", ":"))
+    bad("bad-header-duplicate-tensor", "2.4", "a tensor entry appears twice with identical content.", htext('"steps.0.gate.bias":' + bias_entry, '"steps.0.gate.bias":' + bias_entry + ',"steps.0.gate.bias":' + bias_entry), E.INVALID_HEADER)
+    bad("bad-header-duplicate-escaped", "2.4", "two tensor names equal after unescaping (steps.0.gate.bias and steps.0.gate.bia\\u0073).", htext('"steps.0.gate.bias":' + bias_entry, '"steps.0.gate.bias":' + bias_entry + ',"steps.0.gate.bia\\u0073":' + bias_entry), E.INVALID_HEADER)
+    bad("bad-header-duplicate-entry-field", "2.4", "a tensor entry repeats its dtype field (same value).", htext('"dtype":"F32"', '"dtype":"F32","dtype":"F32"'), E.INVALID_HEADER)
+    man_str = json.dumps(hdr["__metadata__"]["steermap"], ensure_ascii=False)
+    bad("bad-header-duplicate-metadata-key", "2.4", "__metadata__ holds the key steermap twice (the same valid manifest both times).", htext('"steermap":' + man_str, '"steermap":' + man_str + ',"steermap":' + man_str), E.INVALID_HEADER)
+    bad("bad-header-surrogate-under-duplicate", "2.4", "a tensor entry has an extra field holding a lone surrogate escape, repeated later with a clean value: every value of the text is checked (a reader keeping the last occurrence would miss it; duplicates are rejected anyway).", htext('"dtype":"F32"', '"x":"\\ud800","x":"ok","dtype":"F32"'), E.INVALID_HEADER)
+    bad("bad-header-lone-surrogate-ignored-field", "2.4", "an ignored extra field of a tensor entry holds the lone high surrogate escape \\ud834 followed by a non-surrogate escape.", htext('"dtype":"F32"', '"x":"\\ud834\\u0041","dtype":"F32"'), E.INVALID_HEADER)
+    bad("bad-header-lone-surrogate-key", "2.4", "a tensor name holds the lone low surrogate escape \\udc00.", htext('"steps.0.gate.bias":', '"x.\\udc00":' + bias_entry + ',"steps.0.gate.bias":'), E.INVALID_HEADER)
+    bad("bad-header-number-overflow", "2.4", "an ignored extra field of a tensor entry holds 1e400 (beyond binary64).", htext('"dtype":"F32"', '"x":1e400,"dtype":"F32"'), E.INVALID_HEADER)
+    bad("bad-header-deep-under-duplicate", "2.4", "an extra field nested 65 levels deep, then repeated with a flat value.", htext('"dtype":"F32"', '"x":' + too_deep + ',"x":1,"dtype":"F32"'), E.INVALID_HEADER)
+    bad("bad-manifest-duplicate-key", "2.4", "the manifest has the key alpha twice (same value).", manifest_text_edit(base, '"alpha":0.5', '"alpha":0.5,"alpha":0.5'), E.INVALID_MANIFEST)
+    bad("bad-manifest-duplicate-nested", "2.4", "a provenance object repeats a key.", manifest_text_edit(base, '"provenance":{', '"provenance":{"x":{"k":1,"k":2},'), E.INVALID_MANIFEST)
+    bad("bad-manifest-duplicate-escaped", "2.4", "the manifest has format and \\u0066ormat (equal after unescaping).", manifest_text_edit(base, '"format":"steermap"', '"format":"steermap","\\u0066ormat":"steermap"'), E.INVALID_MANIFEST)
+    bad("bad-manifest-lone-surrogate", "2.4", "a provenance string holds the lone high surrogate escape \\ud800.", manifest_text_edit(base, '"provenance":{', '"provenance":{"x":"a\\ud800b",'), E.INVALID_MANIFEST)
+    bad("bad-manifest-lone-low-surrogate", "2.4", "a provenance string holds the lone low surrogate escape \\udfff.", manifest_text_edit(base, '"provenance":{', '"provenance":{"x":"\\udfff",'), E.INVALID_MANIFEST)
+    bad("bad-manifest-surrogate-under-duplicate", "2.4", "an unknown field holding a lone surrogate, repeated later with a clean value.", manifest_text_edit(base, '"alpha":0.5', '"x":"\\ud800","x":"ok","alpha":0.5'), E.INVALID_MANIFEST)
+    bad("bad-manifest-number-overflow", "2.4", "a provenance number 1e400 (beyond binary64).", manifest_text_edit(base, '"provenance":{', '"provenance":{"x":1e400,'), E.INVALID_MANIFEST)
+    bad("bad-manifest-negative-number-overflow", "2.4", "an unknown field -1.8e308 (beyond binary64).", manifest_text_edit(base, '"alpha":0.5', '"x":-1.8e308,"alpha":0.5'), E.INVALID_MANIFEST)
+    bad("bad-manifest-integer-overflow", "2.4", "a provenance integer literal of 310 digits (rounds to an infinite binary64).", manifest_text_edit(base, '"provenance":{', '"provenance":{"x":1' + "0" * 309 + ","), E.INVALID_MANIFEST)
+    bad("bad-type-layer-beyond-i64", "3.3", "target.layer 2^63 (an integer is below 2^63).", manifest_text_edit(base, '"num_steps":1', '"layer":9223372036854775808,"num_steps":1'), E.INVALID_MANIFEST)
+    bad("bad-type-layer-below-i64", "3.3", "target.layer -2^63-1.", manifest_text_edit(base, '"num_steps":1', '"layer":-9223372036854775809,"num_steps":1'), E.INVALID_MANIFEST)
+    bad("bad-type-definition-null", "3.3", "feature.definition is null (optional, but null is a type error).", manifest_text_edit(base, '"direction":', '"definition":null,"direction":') if '"definition"' not in canonical_manifest_json(base.manifest) else with_manifest(base, setp("feature.definition", None)), E.INVALID_MANIFEST)
+    bad("bad-type-hidden-size-negative-zero-float", "3.3", "target.hidden_size is -0.0 (a fraction: not an integer literal, unlike -0).", manifest_text_edit(base, '"hidden_size":4', '"hidden_size":-0.0'), E.INVALID_MANIFEST)
+    bad("bad-value-tokens-negative-zero-repeated", "3.4", "target.tokens [0, -0]: -0 is 0, so the tokens repeat.", manifest_text_edit(base, '"tokens":[0]', '"tokens":[0,-0]'), E.INVALID_VALUE)
+    bad("bad-tensor-offsets-negative-zero-float", "2.2.5", "data_offsets [-0.0, ...] (a fraction, not an integer literal).", htext('"data_offsets":[0,', '"data_offsets":[-0.0,'), E.INVALID_HEADER)
 
     # ---------------- §3.2
     M = lambda edit: with_manifest(base, edit)  # noqa: E731
@@ -941,7 +1072,7 @@ def write_vectors(out_dir: str) -> list[Case]:
         entries.append(e)
     doc = {
         "format": "steermap-conformance",
-        "spec_version": "1.0",
+        "spec_version": "1.1",
         "generator": "python -m steermap_export.reference.vectors",
         "defaults": {"atol": DEFAULT_ATOL, "rtol": DEFAULT_RTOL},
         "cases": entries,
