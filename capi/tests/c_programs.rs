@@ -239,7 +239,8 @@ fn plan(tmp: &Path) -> Plan {
     p
 }
 
-// The negated comparison is deliberate: a NaN output must not match.
+// The negated comparison is deliberate: a NaN output must not match. `g == w` first: an
+// expected ±Inf (§6.8 overflow) must be the same infinity (§10.3), and `inf − inf` is NaN.
 #[allow(clippy::neg_cmp_op_on_partial_ord)]
 fn check(what: &str, want: &Want, line: &str) -> Result<(), String> {
     let words: Vec<&str> = line.split_whitespace().collect();
@@ -284,7 +285,7 @@ fn check(what: &str, want: &Want, line: &str) -> Result<(), String> {
                     }
                     for (i, (&g, &w)) in block.iter().zip(expected).enumerate() {
                         let (g, w) = (f64::from(g), f64::from(w));
-                        if !((g - w).abs() <= tol.atol + tol.rtol * w.abs()) {
+                        if !(g == w || (g - w).abs() <= tol.atol + tol.rtol * w.abs()) {
                             return Err(format!(
                                 "{what}: token {}, dim {}: got {g}, expected {w}",
                                 i / d.max(&1),
