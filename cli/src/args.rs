@@ -24,7 +24,7 @@ Error codes (spec §8):",
 }
 
 #[derive(Debug, Parser)]
-#[command(name = "steermap", version, about = "Inspect, validate and apply steermap steering artifacts (format 1.0)", after_help = exit_help())]
+#[command(name = "steermap", version, about = "Inspect, validate and apply steermap steering artifacts (format 1.1)", after_help = exit_help())]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
@@ -71,9 +71,9 @@ pub enum Command {
         /// Flow-matching step; without it, all steps (tensors `steps.{m}.NAME`).
         #[arg(long)]
         step: Option<usize>,
-        /// Interpolation α in [0, 1]; default: the manifest's `alpha`.
+        /// Interpolation α in [0, 1], parsed as binary64 (§6.1); default: the manifest's `alpha`.
         #[arg(long, allow_negative_numbers = true)]
-        alpha: Option<f32>,
+        alpha: Option<f64>,
         /// Input tensor name.
         #[arg(long, default_value = "hidden")]
         tensor: String,
@@ -84,6 +84,16 @@ pub enum Command {
     Conformance {
         /// Directory holding `manifest.json` (e.g. spec/vectors).
         dir: PathBuf,
+    },
+    /// Re-encode an artifact (spec §9.2): validate it, then write the canonical artifact it holds
+    /// (known manifest fields, provenance and the §4.1 tensors; unknown fields and tensors are
+    /// dropped). The output is written atomically.
+    #[command(after_help = exit_help())]
+    Reencode {
+        /// The artifact.
+        file: PathBuf,
+        /// Output file, replaced atomically.
+        output: PathBuf,
     },
     /// Time `apply` on an artifact: mean/median µs per step.
     #[command(after_help = exit_help())]

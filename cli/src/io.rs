@@ -5,19 +5,39 @@ use std::path::Path;
 
 use steermap::{Artifact, Error, Limits};
 
-/// Reads a file, enforcing `max_file_bytes` before reading (§7).
+/// Reads a file, enforcing `max_file_bytes` (§7) on every kind of file: a regular file is
+/// checked by its length before reading, and every read (pipes and devices such as
+/// `/dev/zero` included, whose length is unknown) stops after `max_file_bytes + 1` bytes. The
+/// buffer grows with what arrives, never to `max_file_bytes` up front.
 pub fn read_file(path: &Path, limits: &Limits) -> Result<Vec<u8>, Error> {
-    let meta =
-        std::fs::metadata(path).map_err(|e| Error::io(format!("{}: {e}", path.display())))?;
-    if meta.len() > limits.max_file_bytes {
-        return Err(Error::limit_exceeded(format!(
-            "{}: file is {} bytes, max_file_bytes is {}",
+    use std::io::Read;
+    let io = |e: std::io::Error| Error::io(format!("{}: {e}", path.display()));
+    let too_long = |len: u64| {
+        Error::limit_exceeded(format!(
+            "{}: file is {len}{} bytes, max_file_bytes is {}",
             path.display(),
-            meta.len(),
+            if len > limits.max_file_bytes { "" } else { "+" },
             limits.max_file_bytes
-        )));
+        ))
+    };
+    let file = std::fs::File::open(path).map_err(io)?;
+    let meta = file.metadata().map_err(io)?;
+    if meta.is_file() && meta.len() > limits.max_file_bytes {
+        return Err(too_long(meta.len()));
     }
-    std::fs::read(path).map_err(|e| Error::io(format!("{}: {e}", path.display())))
+    let hint = if meta.is_file() {
+        usize::try_from(meta.len()).unwrap_or(0)
+    } else {
+        0
+    };
+    let mut out = Vec::with_capacity(hint);
+    file.take(limits.max_file_bytes.saturating_add(1))
+        .read_to_end(&mut out)
+        .map_err(io)?;
+    if out.len() as u64 > limits.max_file_bytes {
+        return Err(too_long(out.len() as u64));
+    }
+    Ok(out)
 }
 
 /// Prefixes an error message with the file it is about.

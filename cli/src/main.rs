@@ -28,6 +28,7 @@ fn main() -> ExitCode {
             tensor,
         } => commands::apply::run(&file, &input, &output, step, alpha, &tensor),
         Command::Conformance { dir } => commands::conformance::run(&dir),
+        Command::Reencode { file, output } => commands::reencode::run(&file, &output),
         Command::Bench {
             file,
             step,

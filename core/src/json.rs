@@ -115,9 +115,9 @@ impl Parser<'_> {
 
     fn value(&mut self, depth: usize) -> Result<Value, String> {
         match self.peek() {
-            Some(b'{') | Some(b'[') if depth > MAX_JSON_DEPTH => Err(self.err(&format!(
-                "JSON nested deeper than {MAX_JSON_DEPTH} levels"
-            ))),
+            Some(b'{') | Some(b'[') if depth > MAX_JSON_DEPTH => {
+                Err(self.err(&format!("JSON nested deeper than {MAX_JSON_DEPTH} levels")))
+            }
             Some(b'{') => {
                 self.i += 1;
                 let mut map = Map::new();
@@ -343,15 +343,29 @@ mod tests {
         assert_eq!(parse("1e-400").unwrap().as_f64(), Some(0.0));
         assert_eq!(parse("-0").unwrap().as_u64(), Some(0));
         assert!(parse("-0.0").unwrap().as_u64().is_none());
-        assert_eq!(parse("18446744073709551615").unwrap().as_u64(), Some(u64::MAX));
+        assert_eq!(
+            parse("18446744073709551615").unwrap().as_u64(),
+            Some(u64::MAX)
+        );
         assert!(parse("18446744073709551616").unwrap().as_u64().is_none());
         assert_eq!(
             parse("-9223372036854775808").unwrap().as_i64(),
             Some(i64::MIN)
         );
         for bad in [
-            "NaN", "Infinity", "01", "1.", ".5", "+1", "[1,]", "{\"a\":1,}", "tru", "\"\t\"", "",
-            "[] x", "'a'",
+            "NaN",
+            "Infinity",
+            "01",
+            "1.",
+            ".5",
+            "+1",
+            "[1,]",
+            "{\"a\":1,}",
+            "tru",
+            "\"\t\"",
+            "",
+            "[] x",
+            "'a'",
         ] {
             assert!(parse(bad).is_err(), "{bad}");
         }

@@ -64,14 +64,44 @@ pub fn run(
     input: &Path,
     output: &Path,
     step: Option<usize>,
-    alpha: Option<f32>,
+    alpha: Option<f64>,
     tensor: &str,
 ) -> Result<ExitCode, Error> {
     let artifact = load_artifact(file)?;
     let mut steerer = Steerer::new(&artifact);
-    let alpha = alpha.unwrap_or_else(|| steerer.default_alpha());
+    // §6.1, in order and before the input is looked at: α (binary64, never rounded to f32
+    // first), then the step; the block checks follow per call.
+    let alpha = alpha.unwrap_or(artifact.manifest().alpha);
+    if !(alpha.is_finite() && (0.0..=1.0).contains(&alpha)) {
+        return Err(Error::invalid_alpha(format!(
+            "alpha {alpha:?} is not in [0, 1]"
+        )));
+    }
+    // In [0, 1], the rounding to f32 stays in [0, 1] and keeps 0 and 1 exact (§6.1).
+    let alpha = alpha as f32;
+    if let Some(m) = step {
+        if m >= steerer.num_steps() {
+            return Err(Error::step_out_of_range(format!(
+                "step {m} >= num_steps {}",
+                steerer.num_steps()
+            )));
+        }
+    }
     let d = steerer.hidden_size();
-    let in_bytes = read_file(input, &Limits::default())?;
+    let limits = Limits::default();
+    let in_bytes = read_file(input, &limits)?;
+    // The input's header is bounded by the spec's max_header_bytes (§7), not by the
+    // safetensors crate's own (larger) limit.
+    if let Some(prefix) = in_bytes.first_chunk::<8>() {
+        let n = u64::from_le_bytes(*prefix);
+        if n > limits.max_header_bytes {
+            return Err(Error::limit_exceeded(format!(
+                "{}: header length {n} exceeds max_header_bytes {}",
+                input.display(),
+                limits.max_header_bytes
+            )));
+        }
+    }
     let st = safetensors::SafeTensors::deserialize(&in_bytes)
         .map_err(|e| Error::invalid_header(format!("{}: {e}", input.display())))?;
     let jobs: Vec<(usize, String, String)> = match step {

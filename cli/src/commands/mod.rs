@@ -4,4 +4,5 @@ pub mod apply;
 pub mod bench;
 pub mod conformance;
 pub mod inspect;
+pub mod reencode;
 pub mod validate;

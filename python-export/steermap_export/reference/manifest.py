@@ -269,7 +269,13 @@ def to_jsonable(value):
 
 
 #: the *number* fields of §3.4, written as binary64 values even when given as integers (§9.1)
-NUMBER_FIELDS = (("feature", "tau"), ("feature", "q_low"), ("feature", "q_high"), (None, "alpha"), ("gate", "threshold"))
+NUMBER_FIELDS = (
+    ("feature", "tau"),
+    ("feature", "q_low"),
+    ("feature", "q_high"),
+    (None, "alpha"),
+    ("gate", "threshold"),
+)
 
 
 def _numbers_as_floats(manifest):

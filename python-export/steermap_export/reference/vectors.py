@@ -26,12 +26,12 @@ from . import synth
 from .apply import Steerer
 from .artifact import Artifact
 from .codec import decode, encode, encode_unchecked
-from .manifest import canonical_manifest_json
 from .container import build_raw, parse_container
 from .deep import validate_deep
 from .errors import ErrorCode as E
 from .errors import SteermapError
 from .halfprec import BF16Array
+from .manifest import canonical_manifest_json
 from .margins import MarginError, check_call_margins
 
 BASE_SEED = 20250101
