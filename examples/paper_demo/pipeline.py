@@ -9,10 +9,11 @@ Stages (each prints progress; outputs under ``--out``, default ``out/paper-demo`
    paper uses ``pot-lowrank``), mean-difference and ridge regression (``artifacts/``);
 4. validate every artifact with the Rust CLI (``steermap validate --deep``) and the wasm build in
    Node (``tests/wasm/validate-files.mjs``);
-5. steered rollouts on the held-out init states at alpha = 0.5 for every artifact, with the Python
-   reference as the in-policy backend; every call is logged;
+5. steered rollouts on the held-out init states at alpha = 0.5 for every artifact, with the native
+   runtime (the ``steermap`` wheel) as the in-policy backend; every call is also run through the
+   Python reference and compared (:class:`.stages.CheckedBackend`);
 6. the alpha sweep (0, 0.3, 0.5, 0.7, 1.0) for the DiMaS artifacts;
-7. native vs reference: every logged steered call is re-run through ``steermap apply`` and compared;
+7. native vs reference: the per-call comparisons of every steered run, summarised;
 8. the report: ``report.md``, ``results.json``, box plots per feature, ``alpha-sweep.png``.
 
 The stages are in :mod:`.stages`, the report in :mod:`.report`; :func:`run` runs them in order
@@ -39,7 +40,6 @@ from .stages import (
     fit_all,
     held_out_runs,
     log,
-    native_agreement,
     record_baseline,
     steered_condition,
     steermap_cli,
@@ -147,9 +147,9 @@ def _steer_at_half(policy, pre, post, arts: dict, n_eval: int, res: dict):
     rows, logs = [], {}
     for (feature, method, direction), path in arts.items():
         name = f"{method} {direction}"
-        eps, calls, layer = steered_condition(policy, pre, post, runs, path, 0.5, f"{feature} {name} a=0.5")
+        eps, checked, layer = steered_condition(policy, pre, post, runs, path, 0.5, f"{feature} {name} a=0.5")
         conditions[feature][name] = eps
-        logs[(feature, method, direction, 0.5)] = (path, calls)
+        logs[(feature, method, direction, 0.5)] = (path, checked)
         r = condition_row(base, feature, direction, method, 0.5, eps, layer)
         rows.append(r)
         log(
@@ -178,10 +178,10 @@ def _sweep(policy, pre, post, arts: dict, runs, base: Baseline, sweep_alphas, lo
                         if (x["feature"], x["method"], x["direction"]) == (feature, "dimas", direction)
                     )
                 else:
-                    eps, calls, layer = steered_condition(
+                    eps, checked, layer = steered_condition(
                         policy, pre, post, runs, path, a, f"{feature} dimas {direction} a={a:g}"
                     )
-                    logs[(feature, "dimas", direction, a)] = (path, calls)
+                    logs[(feature, "dimas", direction, a)] = (path, checked)
                     r = condition_row(base, feature, direction, "dimas", a, eps, layer)
                 pts.append({k: r[k] for k in ("alpha", "success_rate", "mean", "delta_pct", "p_value", "frames")})
             sweep[f"{feature}|{direction}"] = pts
@@ -189,12 +189,11 @@ def _sweep(policy, pre, post, arts: dict, runs, base: Baseline, sweep_alphas, lo
     return sweep
 
 
-def _agreement(cli: Path, logs: dict, out: Path, res: dict) -> None:
+def _agreement(logs: dict, res: dict) -> None:
     log(f"7/8 native vs reference on every steered call ({len(logs)} steered runs)")
     agreement = {}
-    for (_feature, _method, _direction, a), (path, calls) in logs.items():
-        agreement[f"{path.name}@{a:g}"] = native_agreement(cli, path, calls, out / "agreement-tmp")
-    shutil.rmtree(out / "agreement-tmp", ignore_errors=True)
+    for (_feature, _method, _direction, a), (path, checked) in logs.items():
+        agreement[f"{path.name}@{a:g}"] = checked.summary()
     res["agreement"] = agreement
     log(
         f"   {sum(x['calls'] for x in agreement.values())} calls, max |diff| "
@@ -238,7 +237,7 @@ def run(
     sweep = _sweep(policy, pre, post, arts, runs, base, sweep_alphas, logs, res)
     for env, _ in runs:
         env.close()
-    _agreement(cli, logs, out, res)
+    _agreement(logs, res)
 
     log("8/8 writing the report")
     plot_features(conditions, out)

@@ -65,7 +65,7 @@ def write_report(out: Path, res: dict) -> Path:
         f"({'successful episodes only' if res['fit_success_only'] else 'all episodes: too few succeeded'}); evaluated on "
         f"{res['n_eval_episodes']} held-out init states (paired: same state and noise seed per condition). "
         "Steering at layer -2 of the action expert, every flow-matching step, the executed tokens; "
-        "in-policy backend: the Python reference.\n"
+        "in-policy backend: the native runtime (the `steermap` wheel), every call checked against the Python reference.\n"
     )
     L.append(
         "Per-episode features (the paper's): speed = mean over frames of |a_xyz|; z-displacement = "
@@ -140,7 +140,7 @@ def write_report(out: Path, res: dict) -> Path:
     mx = max((a["max_abs_diff"] for a in ag.values()), default=0.0)
     mism = sum(a["steered_set_mismatches"] for a in ag.values())
     L.append(
-        f"- native (`steermap apply`) vs Python reference on every steered call of every steered run: "
+        f"- native (in the loop) vs Python reference on every steered call of every steered run: "
         f"{tot} calls ({sum(a['calls_with_steering'] for a in ag.values())} with the gate firing), "
         f"max |diff| = {mx:.1e} (max |diff| / max(1, |value|) = "
         f"{max((a['max_rel_diff'] for a in ag.values()), default=0.0):.1e}; the blend's f32 rounding), "

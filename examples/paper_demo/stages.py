@@ -1,4 +1,4 @@
-"""The paper demo's stages: record, fit, validate (Rust CLI, wasm), steer, native-vs-reference.
+"""The paper demo's stages: record, fit, validate (Rust CLI, wasm), steer (native, checked against the reference).
 
 Each stage is a function over paths and plain data; :mod:`.pipeline` runs them in order.
 """
@@ -39,13 +39,13 @@ __all__ = [
     "LAYER",
     "METHODS",
     "REPO",
-    "LoggingBackend",
+    "Agreement",
+    "CheckedBackend",
     "artifact_name",
     "fit_all",
     "fit_config",
     "held_out_runs",
     "log",
-    "native_agreement",
     "record_baseline",
     "steermap_cli",
     "steered_condition",
@@ -67,26 +67,59 @@ def artifact_name(feature: str, method: str, direction: str) -> str:
     return f"{feature}-{method}-{direction}.steer.safetensors"
 
 
-class LoggingBackend:
-    """Wraps a steering backend and keeps (step, input block, output block, steered) per call."""
+class Agreement:
+    """Native vs reference over the calls of one steered run."""
 
-    def __init__(self, inner):
+    def __init__(self) -> None:
+        self.calls = 0
+        self.calls_with_steering = 0
+        self.max_abs_diff = 0.0
+        self.max_rel_diff = 0.0
+        self.steered_set_mismatches = 0
+        self.alphas: set[float] = set()
+
+    def add(self, out: np.ndarray, steered, ref: np.ndarray, ref_steered, alpha: float) -> None:
+        self.calls += 1
+        self.calls_with_steering += bool(ref_steered)
+        self.alphas.add(float(alpha))
+        if ref.size:
+            d = np.abs(out.astype(np.float64) - ref)
+            self.max_abs_diff = max(self.max_abs_diff, float(d.max()))
+            self.max_rel_diff = max(self.max_rel_diff, float((d / np.maximum(1.0, np.abs(ref))).max()))
+        if sorted(int(p) for p in steered) != sorted(int(p) for p in ref_steered):
+            self.steered_set_mismatches += 1
+
+    def summary(self) -> dict:
+        assert len(self.alphas) <= 1, self.alphas
+        alpha = next(iter(self.alphas)) if self.alphas else 0.5
+        # the runtimes may round the blend (1 - a) h + a y differently by an f32 ulp; allow a few
+        return {
+            "calls": self.calls,
+            "calls_with_steering": self.calls_with_steering,
+            "max_abs_diff": self.max_abs_diff,
+            "max_rel_diff": self.max_rel_diff,
+            "steered_set_mismatches": self.steered_set_mismatches,
+            "alpha": alpha,
+            "agree": self.steered_set_mismatches == 0 and self.max_rel_diff <= 1e-6,
+        }
+
+
+class CheckedBackend:
+    """The in-policy backend (native) with a per-call reference check: every call is also run
+    through the Python reference on a copy of its input, and the two are compared as they go."""
+
+    def __init__(self, inner, oracle):
         self.inner = inner
+        self.oracle = oracle
         self.manifest = inner.manifest
-        self.calls: list[tuple[int, np.ndarray, np.ndarray, list[int], float]] = []
+        self.agreement = Agreement()
 
     def apply(self, step, block, n_tokens, alpha):
         x = np.array(block, dtype=np.float32, copy=True)
         out, steered = self.inner.apply(step, block, n_tokens, alpha)
-        self.calls.append(
-            (
-                int(step),
-                x,
-                np.asarray(out, dtype=np.float32).reshape(x.shape).copy(),
-                [int(p) for p in steered],
-                float(alpha),
-            )
-        )
+        ref, ref_steered = self.oracle.apply(step, x, n_tokens, alpha)
+        out = np.asarray(out, dtype=np.float32).reshape(x.shape)
+        self.agreement.add(out, steered, np.asarray(ref, dtype=np.float32).reshape(x.shape), ref_steered, alpha)
         return out, steered
 
 
@@ -177,69 +210,14 @@ def held_out_runs(n_per_task: int):
 
 
 def steered_condition(policy, pre, post, runs, path: Path, alpha: float, desc: str):
+    """Rollouts steered by the native runtime (the ``steermap`` wheel), each call checked against
+    the reference: (episodes, :class:`Agreement`, layer)."""
     from steermap_export.lerobot.evaluate import run_condition
-    from steermap_export.lerobot.steering import load_steering
+    from steermap_export.lerobot.steering import BACKENDS, load_steering
 
-    plan = load_steering(policy, path, alpha=alpha)
-    plan.backend = LoggingBackend(plan.backend)
+    if "native" not in BACKENDS:
+        raise SystemExit("the steermap wheel is not installed: scripts/build-python-wheel.sh (or scripts/setup.sh)")
+    plan = load_steering(policy, path, alpha=alpha, backend="native")
+    plan.backend = CheckedBackend(plan.backend, BACKENDS["reference"](str(path)))
     eps = run_condition(policy, runs, steering=plan, preprocessor=pre, postprocessor=post, desc=desc)
-    return eps, plan.backend.calls, plan.layer
-
-
-def native_agreement(cli: Path, path: Path, calls, work: Path) -> dict:
-    """Re-run every logged call through ``steermap apply`` (one [calls, n_tokens, d] tensor per step)."""
-    from safetensors.numpy import load_file, save_file
-
-    work.mkdir(parents=True, exist_ok=True)
-    alphas = {c[4] for c in calls}
-    assert len(alphas) <= 1, alphas
-    alpha = alphas.pop() if alphas else 0.5
-    max_diff, max_rel, n_calls, mismatched_sets = 0.0, 0.0, 0, 0
-    for m in sorted({c[0] for c in calls}):
-        sel = [c for c in calls if c[0] == m]
-        x = np.stack([c[1] for c in sel]).astype(np.float32)
-        ref = np.stack([c[2] for c in sel])
-        inp, outp = work / f"in-{m}.safetensors", work / f"out-{m}.safetensors"
-        save_file({"hidden": x}, str(inp))
-        r = subprocess.run(
-            [
-                str(cli),
-                "apply",
-                str(path),
-                "--input",
-                str(inp),
-                "--output",
-                str(outp),
-                "--step",
-                str(m),
-                "--alpha",
-                repr(alpha),
-            ],
-            capture_output=True,
-            text=True,
-        )
-        if r.returncode != 0:
-            raise RuntimeError(f"steermap apply failed: {r.stderr.strip()}")
-        got = load_file(str(outp))
-        if ref.size:
-            d = np.abs(got["hidden"].astype(np.float64) - ref)
-            max_diff = max(max_diff, float(d.max()))
-            max_rel = max(max_rel, float((d / np.maximum(1.0, np.abs(ref))).max()))
-        mask = got["steered"].astype(bool)
-        for k, c in enumerate(sel):
-            if sorted(np.flatnonzero(mask[k]).tolist()) != sorted(c[3]):
-                mismatched_sets += 1
-        n_calls += len(sel)
-        inp.unlink()
-        outp.unlink()
-    n_steered = sum(1 for c in calls if c[3])
-    # the runtimes may round the blend (1 - a) h + a y differently by an f32 ulp; allow a few
-    return {
-        "calls": n_calls,
-        "calls_with_steering": n_steered,
-        "max_abs_diff": max_diff,
-        "max_rel_diff": max_rel,
-        "steered_set_mismatches": mismatched_sets,
-        "alpha": alpha,
-        "agree": mismatched_sets == 0 and max_rel <= 1e-6,
-    }
+    return eps, plan.backend.agreement, plan.layer

@@ -87,8 +87,8 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--steer.backend",
         dest="steer_backend",
-        default="reference",
-        help="apply implementation (default: the Python reference)",
+        default=None,
+        help="apply implementation: native (the steermap wheel; the default when installed) or reference",
     )
 
 

@@ -31,6 +31,9 @@ from .adapters import PolicyAdapter, get_adapter
 
 #: ``apply(step, block (n_tokens, d) float32, n_tokens, alpha) -> (new block, steered positions)``
 ApplyFn = Callable[[int, np.ndarray, int, float], "tuple[np.ndarray, list[int]]"]
+#: ``steer_tensor(step, hidden (batch, n_tokens, d), alpha) -> (hidden or a replacement or None,
+#: steered positions per batch element)``: steers the whole tensor at once, on its device
+SteerTensorFn = Callable[[int, torch.Tensor, float], "tuple[torch.Tensor | None, list[list[int]]]"]
 
 
 @dataclass
@@ -38,6 +41,7 @@ class SteerBinding:
     apply: ApplyFn
     alpha: float
     enabled: bool = True
+    steer_tensor: SteerTensorFn | None = None
 
 
 @dataclass
@@ -77,9 +81,11 @@ class ExpertHooks:
             self._hook_missing_layers()
         return self
 
-    def steer(self, layer: int, apply: ApplyFn, alpha: float) -> ExpertHooks:
+    def steer(self, layer: int, apply: ApplyFn, alpha: float, steer_tensor: SteerTensorFn | None = None) -> ExpertHooks:
+        """Steer ``layer`` with ``apply`` (per batch element, on a float32 CPU copy) or, when
+        given, ``steer_tensor`` (the whole tensor in one call, e.g. the native backend's)."""
         i = self.adapter.resolve_layer(self.policy, layer)
-        self.steering[i] = SteerBinding(apply=apply, alpha=float(alpha))
+        self.steering[i] = SteerBinding(apply=apply, alpha=float(alpha), steer_tensor=steer_tensor)
         if self.active:
             self._hook_missing_layers()
         return self
@@ -192,6 +198,10 @@ class ExpertHooks:
 
     @staticmethod
     def _apply_steer(binding: SteerBinding, step: int, h: torch.Tensor):
+        if binding.steer_tensor is not None:
+            with torch.no_grad():
+                out, log = binding.steer_tensor(step, h, binding.alpha)
+            return out, [[int(p) for p in s] for s in log]
         x = h.detach().to("cpu", torch.float32).numpy()
         n_tokens = x.shape[1]
         new_rows = []
