@@ -126,7 +126,7 @@ fn inspect_human_and_json() {
     assert!(o.status.success(), "{}", stderr(&o));
     let s = stdout(&o);
     for needle in [
-        "steermap 1.0",
+        "steermap 1.1",
         "dimas",
         "test/policy",
         "layer 14",
