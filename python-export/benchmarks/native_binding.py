@@ -203,9 +203,9 @@ class PaperTorchPath:
             self.steps.append(
                 (
                     svc,
-                    torch.from_numpy(art.f32(f"steps.{m}.source")),
+                    torch.from_numpy(art.f32(f"steps.{m}.source").copy()),
                     torch.from_numpy(coupling.astype(np.float32)),
-                    torch.from_numpy(art.f32(f"steps.{m}.image")),  # the target samples Xt
+                    torch.from_numpy(art.f32(f"steps.{m}.image").copy()),  # the target samples Xt
                 )
             )
 
@@ -285,22 +285,28 @@ def hook_overhead(reps: int) -> dict:
         with torch.inference_mode():
             policy.predict_action_chunk(batch, noise=noise.clone())
 
-    def best(fn):
-        for _ in range(3):
-            fn()
-        ts = []
-        for _ in range(reps):
-            t = time.perf_counter()
-            fn()
-            ts.append(time.perf_counter() - t)
-        return float(np.median(ts)) * 1e3
-
-    res = {"plain_ms": best(forward), "num_steps": int(c.num_steps)}
+    # Interleaved (plain, native, reference) rounds, minimum per condition: robust to other load.
+    hooks = {}
     for name in ("native", "reference"):
         plan = load_steering(policy, art, alpha=0.5, backend=name)
-        with ExpertHooks(policy) as hooks:
-            plan.install(hooks)
-            res[f"{name}_ms"] = best(forward)
+        hooks[name] = ExpertHooks(policy)
+        plan.install(hooks[name])
+    times = {"plain": [], "native": [], "reference": []}
+    for r in range(reps + 2):
+        for name in times:
+            h = hooks.get(name)
+            if h is not None:
+                h.install()
+            t = time.perf_counter()
+            forward()
+            dt = time.perf_counter() - t
+            if h is not None:
+                h.remove()
+            if r >= 2:  # warm-up rounds
+                times[name].append(dt)
+    res = {"num_steps": int(c.num_steps)}
+    for name, ts in times.items():
+        res[f"{name}_ms"] = float(min(ts)) * 1e3
     res["d"] = int(plan.manifest["target"]["hidden_size"])
     res["tokens"] = plan.manifest["target"]["tokens"]
     for name in ("native", "reference"):
@@ -366,7 +372,7 @@ def main(argv=None) -> int:
         )
     print(
         f"\nTiny SmolVLA `predict_action_chunk` ({tiny['num_steps']} flow-matching steps, d = {tiny['d']}, "
-        f"tokens {tiny['tokens']}, always-on DiMaS, median of runs): plain {tiny['plain_ms']:.2f} ms; "
+        f"tokens {tiny['tokens']}, always-on DiMaS, minimum of interleaved runs): plain {tiny['plain_ms']:.2f} ms; "
         f"steered, native {tiny['native_ms']:.2f} ms (overhead {100 * tiny['native_overhead']:.1f} % of the forward); "
         f"steered, reference {tiny['reference_ms']:.2f} ms (overhead {100 * tiny['reference_overhead']:.1f} %)."
     )
