@@ -8,7 +8,7 @@ import pickle
 import numpy as np
 import pytest
 import steermap
-from conftest import VECTORS, artifact_path, vector_cases
+from _vectors import VECTORS, artifact_path, vector_cases
 
 
 def test_read_file_and_load_give_the_same_artifact():

@@ -6,7 +6,7 @@ import subprocess
 import sys
 
 import pytest
-from conftest import VECTORS
+from _vectors import VECTORS
 
 
 def test_every_vector_passes():

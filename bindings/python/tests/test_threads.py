@@ -7,7 +7,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import steermap
-from conftest import artifact_path, blocks
+from _vectors import artifact_path, blocks
 
 
 def test_thread_pool_equals_single_thread():

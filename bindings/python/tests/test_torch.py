@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import steermap
-from conftest import artifact_path, blocks
+from _vectors import artifact_path, blocks
 
 torch = pytest.importorskip("torch")
 
