@@ -2,7 +2,8 @@
 # Sets up everything steermap needs on a fresh machine, idempotently:
 #   - Rust release build of the workspace (core, CLI, wasm crate),
 #   - the wasm32 target, the pinned wasm-bindgen-cli (cached under $STEERMAP_CACHE) and the wasm build,
-#   - a project-local Python 3.12 virtual environment (.venv) with steermap-export, its test deps
+#   - a project-local Python 3.12 virtual environment (.venv) with the `steermap` wheel (the Rust
+#     core's Python binding, built with maturin), steermap-export, its test deps
 #     (incl. wasmtime) and, unless STEERMAP_NO_LEROBOT=1, LeRobot + MuJoCo,
 #   - Debian's chromium for the browser conformance run.
 # Environment knobs:
@@ -43,6 +44,8 @@ if [ ! -x .venv/bin/python ]; then
 fi
 extras="test"
 if [ "${STEERMAP_NO_LEROBOT:-0}" != 1 ]; then extras="test,lerobot"; fi
+step "steermap Python wheel (bindings/python: PyO3 + maturin, abi3; the exporter depends on it)"
+bash scripts/build-python-wheel.sh >/dev/null
 # pip is quick when everything is already satisfied; the pip cache makes a fresh install fast.
 .venv/bin/python -m pip install -q -e "python-export[$extras]"
 
@@ -51,6 +54,15 @@ cargo build --release --workspace --quiet
 
 step "WebAssembly build"
 bash scripts/build-wasm.sh
+
+if ! command -v cc >/dev/null 2>&1 || ! command -v c++ >/dev/null 2>&1; then
+  step "C and C++ compilers (Debian build-essential) for the C ABI tests"
+  if [ "$(id -u)" = 0 ]; then
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq build-essential >/dev/null
+  else
+    echo "warning: cc/c++ missing and not root; install Debian's build-essential package" >&2
+  fi
+fi
 
 if [ "${STEERMAP_SKIP_BROWSER:-0}" != 1 ] && ! command -v chromium >/dev/null 2>&1; then
   step "Chromium (Debian package) for the browser conformance run"

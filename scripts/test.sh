@@ -1,8 +1,11 @@
 #!/usr/bin/env bash
-# Runs every steermap test: Rust unit/integration/property tests, native conformance,
-# vector determinism (regenerate and diff), the Python reference on the same vectors,
-# the Python test suite (exporter, LeRobot integration, cross-implementation checks),
-# and the WebAssembly conformance runs in Node and headless Chromium.
+# Runs every steermap test: style (cargo fmt, clippy -D warnings, ruff), Rust unit/integration/
+# property tests (incl. the C and C++ examples of the C ABI over every vector), native
+# conformance, vector determinism (regenerate and diff), the Python reference and the Python
+# binding on the same vectors, the binding's tests, the Python test suite (exporter, LeRobot
+# integration, cross-implementation checks, closed-form oracle, packaging; with CI=true an
+# undeclared skip fails), the WebAssembly runs in Node and headless Chromium (and the npm
+# package), and a crates.io dry run of the core and the CLI.
 # Sets up first (scripts/setup.sh, idempotent). Exit status is non-zero if any stage failed.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -29,7 +32,7 @@ regen_vectors_and_diff() {
 }
 
 ruff_checks() {
-  .venv/bin/ruff check python-export examples tests scripts && .venv/bin/ruff format --check python-export examples tests scripts
+  .venv/bin/ruff check python-export examples tests scripts bindings && .venv/bin/ruff format --check python-export examples tests scripts bindings
 }
 
 stage "cargo fmt --check" cargo fmt --all --check
@@ -39,8 +42,11 @@ stage "cargo test (workspace)" cargo test --workspace --release --quiet
 stage "native conformance (steermap conformance spec/vectors)" "$STEERMAP" conformance spec/vectors
 stage "vectors are reproducible" regen_vectors_and_diff
 stage "reference conformance (Python)" "$PY" -m steermap_export.reference.conformance spec/vectors
+stage "python binding conformance (python -m steermap.conformance)" "$PY" -m steermap.conformance spec/vectors
+stage "pytest (bindings/python)" "$PY" -m pytest -q -rs -p no:cacheprovider bindings/python/tests
 stage "pytest (python-export, tests/)" "$PY" -m pytest -q -rs -p no:cacheprovider python-export/tests tests
-stage "wasm conformance (Node + Chromium)" node --test tests/wasm/
+stage "wasm conformance (Node + Chromium) and npm package" node --test tests/wasm/
+stage "cargo publish --dry-run (core + CLI)" cargo publish --dry-run -p steermap -p steermap-cli --allow-dirty --quiet
 
 printf '\n'
 for n in "${failed_names[@]}"; do echo "FAILED stage: $n"; done
