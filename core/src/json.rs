@@ -4,7 +4,7 @@
 //!
 //! Values are built as [`serde_json::Value`] so the rest of the crate keeps one JSON model.
 //! Integer literals (no fraction, no exponent) that fit `u64` or `i64` become integer numbers
-//! (`-0` becomes the integer 0); every other number becomes the nearest `f64`.
+//! (except `-0`, which is −0.0); every other number becomes the nearest `f64`.
 
 use serde_json::{Map, Number, Value};
 
@@ -225,7 +225,8 @@ impl Parser<'_> {
                     return Ok(Value::Number(v.into()));
                 }
             } else if digits == b"0" {
-                return Ok(Value::Number(0u64.into())); // `-0` is the integer 0 (§2.4)
+                // `-0` is not an integer literal (§2.4): it reads as the binary64 −0.0, as
+                // the safetensors library and serde_json read it.
             } else if let Ok(v) = text.parse::<i64>() {
                 return Ok(Value::Number(v.into()));
             }
@@ -341,7 +342,13 @@ mod tests {
         assert!(parse("1e400").is_err());
         assert!(parse(&"9".repeat(310)).is_err());
         assert_eq!(parse("1e-400").unwrap().as_f64(), Some(0.0));
-        assert_eq!(parse("-0").unwrap().as_u64(), Some(0));
+        assert!(parse("-0").unwrap().as_u64().is_none());
+        assert!(
+            parse("-0")
+                .unwrap()
+                .as_f64()
+                .is_some_and(|x| x == 0.0 && x.is_sign_negative())
+        );
         assert!(parse("-0.0").unwrap().as_u64().is_none());
         assert_eq!(
             parse("18446744073709551615").unwrap().as_u64(),

@@ -122,7 +122,9 @@ def _parse_float(text: str) -> float:
     return value
 
 
-def _parse_int(text: str) -> int:
+def _parse_int(text: str) -> int | float:
+    if text == "-0":
+        return -0.0  # §2.4: `-0` is not an integer literal (the binary64 -0.0, as safetensors reads it)
     value = int(text)
     if abs(value) >= U64_LIMIT:
         try:

@@ -566,24 +566,18 @@ def valid_cases() -> list[Case]:
     cases.append(Case("zero-size-huge-dims", "2.2.6", "unknown zero-element tensors with shapes [0, 2^40], [2^32, 0, 2^31], [0, 2^64-1] and [2^31, 4, 0] (a partial product of 2^33 although every dimension fits in 32 bits): no partial product reaches 2^64, so the container is valid on every platform, wasm32 included (§2.3; readers must not allocate by shape).", data, "valid", calls=c.calls))
 
     # ---------------- format 1.1 decisions (§2.4, §3.3, §3.5, §6.8)
-    rng = rng_for("negative-zero-integers")
-    a = synth.dimas_artifact(rng, d=4, ns=[5], tokens=[0])
-    a.manifest["target"]["layer"] = 0
+    rng = rng_for("negative-zero-number-fields")
+    a = synth.linear_artifact(rng, d=4, M=1, tokens=[0], method="mean-difference")
     text = canonical_manifest_json(a.manifest)
-    for old, new in (('"layer":0', '"layer":-0'), ('"tokens":[0]', '"tokens":[-0]'), ('"num_steps":1', '"num_steps":1,"x_zero":-0')):
+    for old, new in (('"alpha":0.5', '"alpha":-0'), ('"num_steps":1', '"num_steps":1,"x_zero":-0,"x_zero_float":-0.0')):
         assert old in text, old
         text = text.replace(old, new, 1)
-    hdr, buf = split(encode_unchecked(text, a.tensors))
-    hdr["x.zero"] = {"dtype": "F32", "shape": [3, 0], "data_offsets": [len(buf), len(buf)]}
-    raw = json.dumps(hdr, separators=(",", ":"), ensure_ascii=False)
-    assert raw.count('"data_offsets":[0,') == 1 and raw.count('"shape":[3,0]') == 1
-    raw = raw.replace('"data_offsets":[0,', '"data_offsets":[-0,', 1).replace('"shape":[3,0]', '"shape":[3,-0]', 1)
-    data = build_raw(raw, buf)
+    data = encode_unchecked(text, a.tensors)
     b = decode(data)
-    assert b.manifest["target"]["layer"] == 0 and b.manifest["target"]["tokens"] == [0]
+    assert b.manifest["alpha"] == 0
     c = Calls(b, rng)
     c.standard(alphas=(0.5,))
-    cases.append(Case("negative-zero-integers", "2.4", "the integer literal -0 (value 0) in data_offsets and shape (header) and in target.layer, target.tokens and an unknown field (manifest): accepted everywhere an integer is.", data, "valid", calls=c.calls))
+    cases.append(Case("negative-zero-number-fields", "2.4", "the literal -0 is the binary64 -0.0: a valid number (alpha -0 is 0, so 0 <= alpha <= 1 holds; also in unknown fields), though not an integer literal.", data, "valid", calls=c.calls))
 
     rng = rng_for("number-fields-binary64")
     a = synth.linear_artifact(rng, d=4, M=1, tokens=[0], method="mean-difference")
@@ -830,7 +824,11 @@ def invalid_cases() -> list[Case]:
     bad("bad-type-layer-below-i64", "3.3", "target.layer -2^63-1.", manifest_text_edit(base, '"num_steps":1', '"layer":-9223372036854775809,"num_steps":1'), E.INVALID_MANIFEST)
     bad("bad-type-definition-null", "3.3", "feature.definition is null (optional, but null is a type error).", manifest_text_edit(base, '"direction":', '"definition":null,"direction":') if '"definition"' not in canonical_manifest_json(base.manifest) else with_manifest(base, setp("feature.definition", None)), E.INVALID_MANIFEST)
     bad("bad-type-hidden-size-negative-zero-float", "3.3", "target.hidden_size is -0.0 (a fraction: not an integer literal, unlike -0).", manifest_text_edit(base, '"hidden_size":4', '"hidden_size":-0.0'), E.INVALID_MANIFEST)
-    bad("bad-value-tokens-negative-zero-repeated", "3.4", "target.tokens [0, -0]: -0 is 0, so the tokens repeat.", manifest_text_edit(base, '"tokens":[0]', '"tokens":[0,-0]'), E.INVALID_VALUE)
+    bad("bad-type-tokens-negative-zero", "3.3", "target.tokens [-0]: -0 is not an integer literal (it is -0.0).", manifest_text_edit(base, '"tokens":[0]', '"tokens":[-0]'), E.INVALID_MANIFEST)
+    bad("bad-type-layer-negative-zero", "3.3", "target.layer -0 (not an integer literal).", manifest_text_edit(base, '"num_steps":1', '"layer":-0,"num_steps":1'), E.INVALID_MANIFEST)
+    bad("bad-tensor-offsets-negative-zero", "2.2.5", "data_offsets [-0, ...]: -0 is not an integer literal (the safetensors library rejects it too).", htext('"data_offsets":[0,', '"data_offsets":[-0,'), E.INVALID_HEADER)
+    zero_entry = '"x.zero":{"dtype":"F32","shape":[3,-0],"data_offsets":[0,0]},'
+    bad("bad-tensor-shape-negative-zero", "2.2.5", "an unknown zero-size tensor with shape [3, -0].", htext('"steps.0.gate.bias":', zero_entry + '"steps.0.gate.bias":'), E.INVALID_HEADER)
     bad("bad-tensor-offsets-negative-zero-float", "2.2.5", "data_offsets [-0.0, ...] (a fraction, not an integer literal).", htext('"data_offsets":[0,', '"data_offsets":[-0.0,'), E.INVALID_HEADER)
 
     # ---------------- §3.2
