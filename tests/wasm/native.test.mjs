@@ -1,7 +1,8 @@
 // Native vs wasm: the same artifact and inputs through the native core (wasm/examples/
-// native_apply, built by scripts/build-wasm.sh) and through the wasm module; outputs must agree
-// within the conformance default tolerances (spec §10.1/§10.3; never widened) and the steered
-// sets exactly.
+// native_apply, built by scripts/build-wasm.sh) and through the wasm module. Both are the same
+// Rust source: the nearest neighbour is exact and the blend is computed in f64 and rounded once,
+// so the outputs must be bit-identical (a tolerance would hide a one-ulp systematic error), and
+// the steered sets equal.
 import assert from 'node:assert/strict';
 import { mkdtempSync, readFileSync, rmSync, writeFileSync } from 'node:fs';
 import os from 'node:os';
@@ -42,6 +43,7 @@ for (const cfg of configs) {
         const want = nativeOut.subarray(b * len, (b + 1) * len);
         const p = compareBlock(r.hidden, want, ATOL, RTOL);
         assert.equal(p, null, `block ${b}: ${p}`);
+        assert.ok(sameBits(r.hidden, want), `block ${b}: native and wasm differ in the last bits`);
         assert.deepEqual(Array.from(r.steered), nativeSteered[b], `block ${b}: steered`);
         if (sameBits(r.hidden, want)) identical++;
         fired += r.steered.length;
