@@ -60,6 +60,13 @@ export interface BuildInfo {
   gemmSimd128: boolean;
 }
 
+/** One row of `errorCatalogue()`: a spec §8 code, the clauses that raise it, its meaning. */
+export interface ErrorCatalogueEntry {
+  code: SteermapErrorCode;
+  clause: string;
+  meaning: string;
+}
+
 /** The artifact manifest (spec §3), as parsed JSON. Unknown fields are kept. */
 export interface Manifest {
   format: "steermap";
@@ -160,6 +167,36 @@ const _: () = assert!(
     "gemm's wasm-simd128-enable feature is off"
 );
 
+/// The values of a stored float tensor of step `step` (see `Artifact.stepTensor`).
+pub fn step_tensor_values(
+    artifact: &steermap::Artifact,
+    step: usize,
+    role: &str,
+) -> Option<Vec<f32>> {
+    artifact
+        .steps()
+        .get(step)?
+        .tensors()
+        .into_iter()
+        .find(|(suffix, _)| *suffix == role)
+        .and_then(|(_, t)| t.as_f32().map(<[f32]>::to_vec))
+}
+
+/// The spec §8 error catalogue: `[{code, clause, meaning}]`, in table order (for showing the
+/// clause and meaning of an error's `code`).
+#[wasm_bindgen(js_name = errorCatalogue, unchecked_return_type = "ErrorCatalogueEntry[]")]
+pub fn error_catalogue() -> Result<JsValue, JsValue> {
+    let out = js_sys::Array::new();
+    for c in steermap::ErrorCode::ALL {
+        let o = Object::new();
+        Reflect::set(&o, &"code".into(), &c.as_str().into())?;
+        Reflect::set(&o, &"clause".into(), &c.clause().into())?;
+        Reflect::set(&o, &"meaning".into(), &c.description().into())?;
+        out.push(&o);
+    }
+    Ok(out.into())
+}
+
 /// Loads and validates (spec §2–§4.3) a steering artifact from the bytes of a
 /// `.steer.safetensors` file. Throws a `SteermapError` on any failure.
 #[wasm_bindgen(js_name = loadArtifact)]
@@ -213,6 +250,17 @@ impl Artifact {
         Steerer {
             inner: steermap::Steerer::new(&self.inner),
         }
+    }
+
+    /// A read-only copy of a stored floating-point tensor of step `step`, by its §4.1 name
+    /// suffix (`"source"`, `"image"`, `"target"`, `"gate.weight"`, `"gate.bias"`,
+    /// `"gate.platt"`, `"shift"`, `"regression.weight"`, …), as f32 values, row-major (a sample
+    /// matrix has `length / hiddenSize` rows). `undefined` when the step does not exist or has no
+    /// such float tensor (integer tensors such as `plan.rows` are not returned). For viewers and
+    /// tools: it copies the values and holds no steering logic.
+    #[wasm_bindgen(js_name = stepTensor)]
+    pub fn step_tensor(&self, step: f64, role: &str) -> Option<Vec<f32>> {
+        step_tensor_values(&self.inner, index_arg(step), role)
     }
 
     /// The artifact serialised again (canonical bytes, spec §9).
@@ -330,6 +378,30 @@ mod tests {
             .map(|c| c.as_str())
             .collect();
         assert_eq!(codes, expected);
+    }
+
+    #[test]
+    fn step_tensor_values_reads_stored_floats() {
+        let mut b = steermap::ArtifactBuilder::new(steermap::manifest::Method::Dimas, 2, 1, &[0]);
+        b.gate(0, vec![1.0, -1.0], 0.5);
+        b.dimas(0, vec![1.0, 2.0, 3.0, 4.0], vec![1.5, 2.0, 3.5, 4.0]);
+        let a = b.build().expect("valid artifact");
+        assert_eq!(
+            step_tensor_values(&a, 0, "source"),
+            Some(vec![1.0, 2.0, 3.0, 4.0])
+        );
+        assert_eq!(
+            step_tensor_values(&a, 0, "image"),
+            Some(vec![1.5, 2.0, 3.5, 4.0])
+        );
+        assert_eq!(
+            step_tensor_values(&a, 0, "gate.weight"),
+            Some(vec![1.0, -1.0])
+        );
+        assert_eq!(step_tensor_values(&a, 0, "gate.bias"), Some(vec![0.5]));
+        assert_eq!(step_tensor_values(&a, 0, "target"), None);
+        assert_eq!(step_tensor_values(&a, 1, "source"), None);
+        assert_eq!(step_tensor_values(&a, usize::MAX, "source"), None);
     }
 
     #[test]
