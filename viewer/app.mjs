@@ -24,7 +24,7 @@ function el(tag, attrs = {}, ...children) {
 }
 
 const fmt = (x, digits = 4) => (x === null || x === undefined || Number.isNaN(x) ? '—'
-  : typeof x === 'number' ? (Number.isInteger(x) ? String(x) : x.toPrecision(digits)) : String(x));
+  : typeof x === 'number' ? (Number.isInteger(x) ? String(x) : String(Number(x.toPrecision(digits)))) : String(x));
 const pct = (x) => (x === null || Number.isNaN(x) ? '—' : `${(100 * x).toFixed(1)} %`);
 const yieldToBrowser = () => new Promise((r) => setTimeout(r, 0));
 
