@@ -113,4 +113,17 @@ pub enum Command {
         #[arg(long)]
         alpha: Option<f32>,
     },
+    /// Serve the browser viewer on 127.0.0.1 with these artifacts preloaded (build it first:
+    /// `bash scripts/build-viewer.sh`). Prints the URL; runs until interrupted.
+    #[command(after_help = exit_help())]
+    View {
+        /// Artifacts to preload (more can be opened or dropped in the page).
+        files: Vec<PathBuf>,
+        /// Port on 127.0.0.1 (0: any free port).
+        #[arg(long, default_value_t = 0)]
+        port: u16,
+        /// The built viewer directory (default: $STEERMAP_VIEWER_DIR, else target/viewer).
+        #[arg(long)]
+        viewer: Option<PathBuf>,
+    },
 }

@@ -36,6 +36,11 @@ fn main() -> ExitCode {
             iters,
             alpha,
         } => commands::bench::run(&file, step, tokens, iters, alpha),
+        Command::View {
+            files,
+            port,
+            viewer,
+        } => commands::view::run(&files, port, viewer.as_deref()),
     };
     match result {
         Ok(code) => code,

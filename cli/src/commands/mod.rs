@@ -6,3 +6,4 @@ pub mod conformance;
 pub mod inspect;
 pub mod reencode;
 pub mod validate;
+pub mod view;
