@@ -265,3 +265,35 @@ test('viewer in headless Chromium: manifest, steps, α slider = wasm apply, malf
       rmSync(demoDir, { recursive: true, force: true });
     }
   });
+
+// The read-only accessors the viewer uses (no browser needed).
+test('wasm accessors for the viewer: Artifact.stepTensor, errorCatalogue', () => {
+  const sm = loadNodeModule();
+  const read = (rel) => new Uint8Array(readFileSync(path.join(vectorsDir, rel)));
+  const a = sm.loadArtifact(read('cases/dimas-target-samples-no-plan.steer.safetensors'));
+  const d = a.manifest().target.hidden_size;
+  const src = a.stepTensor(0, 'source');
+  assert.ok(src instanceof Float32Array);
+  assert.equal(src.length % d, 0);
+  assert.equal(a.stepTensor(0, 'image').length, src.length);
+  assert.equal(a.stepTensor(0, 'target').length % d, 0);
+  assert.equal(a.stepTensor(0, 'gate.weight').length, d);
+  assert.equal(a.stepTensor(0, 'gate.bias').length, 1);
+  assert.equal(a.stepTensor(0, 'gate.platt'), undefined);
+  assert.equal(a.stepTensor(0, 'no.such.role'), undefined);
+  assert.equal(a.stepTensor(99, 'source'), undefined);
+  assert.equal(a.stepTensor(-1, 'source'), undefined);
+  assert.equal(a.stepTensor(0.5, 'source'), undefined);
+  // Sparse plan indices are integers: not returned as floats.
+  const sparse = sm.loadArtifact(read('cases/dimas-sparse-plan-deep.steer.safetensors'));
+  assert.equal(sparse.stepTensor(0, 'plan.rows'), undefined);
+  assert.ok(sparse.stepTensor(0, 'plan.values') instanceof Float32Array);
+  // The accessor copies: writing to the result does not change the artifact.
+  src[0] += 1;
+  assert.notEqual(a.stepTensor(0, 'source')[0], src[0]);
+  const cat = sm.errorCatalogue();
+  assert.equal(cat.length, 21);
+  assert.deepEqual(Object.keys(cat[0]), ['code', 'clause', 'meaning']);
+  assert.equal(cat.find((e) => e.code === 'image_mismatch').clause, '§4.4');
+  a.free(); sparse.free();
+});
