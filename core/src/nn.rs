@@ -47,6 +47,10 @@ const ITERATIONS: usize = 2;
 /// Rows projected per GEMM block at prepare time.
 const PROJECT_BLOCK: usize = 512;
 
+/// Queries per blocked GEMM of [`NnIndex::search_many`]: the source rows are streamed from
+/// memory once per block instead of once per query.
+pub const QUERY_BLOCK: usize = 32;
+
 /// Exact squared Euclidean distance used for every nearest-neighbour decision.
 #[inline]
 pub fn sq_dist(a: &[f32], b: &[f32]) -> f64 {
@@ -135,6 +139,12 @@ pub struct NnScratch {
     ph32: Vec<f32>,
     /// n lower bounds L_i.
     bounds: Vec<f32>,
+    /// [`QUERY_BLOCK`] × n GEMM results of [`NnIndex::search_many`] (column j: query j).
+    block_dots: Vec<f32>,
+    /// [`QUERY_BLOCK`] × d gathered queries (row-major) that the GEMM filter must decide.
+    block_q: Vec<f32>,
+    /// Which query of the current chunk each gathered row is.
+    block_ids: Vec<usize>,
     last: SearchStats,
 }
 
@@ -157,6 +167,9 @@ impl NnScratch {
         grow(&mut self.centred, d);
         grow(&mut self.ph, kp);
         grow(&mut self.ph32, kp);
+        grow(&mut self.block_dots, QUERY_BLOCK * n);
+        grow(&mut self.block_q, QUERY_BLOCK * d);
+        grow(&mut self.block_ids, QUERY_BLOCK);
     }
 }
 
@@ -295,23 +308,32 @@ impl NnIndex {
     fn gemv_filter(&self, h: &[f32], dots: &mut [f32]) -> Option<(usize, usize)> {
         let (n, d) = (self.n, self.d);
         let dots = dots.get_mut(..n)?;
-        let h2: f64 = h.iter().map(|&v| f64::from(v) * f64::from(v)).sum();
-        let scale = self.max_row_norm.sqrt() + h2.sqrt();
-        // Also rejects NaN.
-        #[allow(clippy::neg_cmp_op_on_partial_ord)]
-        if !(scale * scale < 1e34) {
-            return None;
-        }
+        let h2 = self.gemm_safe(h)?;
         faer::linalg::matmul::matmul(
-            MatMut::from_column_major_slice_mut(dots, n, 1),
+            MatMut::from_column_major_slice_mut(&mut *dots, n, 1),
             Accum::Replace,
             MatRef::from_row_major_slice(&self.rows, n, d),
             MatRef::from_column_major_slice(h, d, 1),
             1.0f32,
             Par::Seq,
         );
-        // |x·h − fl(x·h)| ≤ γ_d Σ|x_l h_l| ≤ γ_d (‖x‖² + ‖h‖²)/2, any summation order; plus the
-        // f64 combination and the f64 rounding of the exact distance itself.
+        self.filter_dots(h, h2, dots)
+    }
+
+    /// ‖h‖² when the f32 dot products `x_i·h` cannot overflow; `None` otherwise (and for NaN).
+    fn gemm_safe(&self, h: &[f32]) -> Option<f64> {
+        let h2: f64 = h.iter().map(|&v| f64::from(v) * f64::from(v)).sum();
+        let scale = self.max_row_norm.sqrt() + h2.sqrt();
+        if scale * scale < 1e34 { Some(h2) } else { None }
+    }
+
+    /// The exact decision from f32 dot products `dots[i] ≈ x_i·h` (GEMV or GEMM, any summation
+    /// order or blocking): |x·h − fl(x·h)| ≤ γ_d Σ|x_l h_l| ≤ γ_d (‖x‖² + ‖h‖²)/2, plus the f64
+    /// combination and the f64 rounding of the exact distance itself. Every row whose lower
+    /// bound is not above the smallest upper bound gets its exact distance; the true winner is
+    /// one of them.
+    fn filter_dots(&self, h: &[f32], h2: f64, dots: &[f32]) -> Option<(usize, usize)> {
+        let d = self.d;
         let gamma = (d as f64 + 4.0) * f64::from(f32::EPSILON) * 0.5 * 1.1 + 1e-12;
         let tiny = (d as f64 + 4.0) * 1e-44;
         let mut upper = f64::INFINITY;
@@ -340,6 +362,139 @@ impl NnIndex {
             }
         }
         best.map(|(i, _)| (i, evals))
+    }
+
+    /// [`NnIndex::search`] for `m` queries at once: `queries` holds m rows of length d at
+    /// stride `stride` (≥ d; e.g. the tokens of a hidden block), `select[j]` is the row of the
+    /// j-th search (an empty `select` means rows 0..out.len()), and `out[j]` receives its result.
+    /// Each result equals [`NnIndex::search`]'s (exact, ties to the lowest index).
+    ///
+    /// Queries the PCA bound decides (strategy `Auto`) are answered one by one as before; the
+    /// rest are gathered in blocks of [`QUERY_BLOCK`] and filtered with one f32 GEMM
+    /// `X·[h_1 … h_b]` per block (the same rigorous error band as the GEMV filter, which does
+    /// not depend on the summation order), so the n × d source rows are read once per block
+    /// instead of once per query. `scratch.last_stats()` afterwards describes the last query.
+    /// Allocates nothing once `scratch` fits this index.
+    pub fn search_many(
+        &self,
+        queries: &[f32],
+        stride: usize,
+        select: &[usize],
+        out: &mut [Option<usize>],
+        scratch: &mut NnScratch,
+    ) {
+        let (n, d) = (self.n, self.d);
+        out.iter_mut().for_each(|o| *o = None);
+        if n == 0 || stride < d {
+            return;
+        }
+        scratch.fit(n, d, self.subspace_dim());
+        let query = |q: usize| queries.get(q * stride..q * stride + d);
+        let use_gemm = self.strategy != Strategy::BruteForce
+            && !(self.strategy == Strategy::Auto && n <= PRUNE_FRACTION);
+        let mut start = 0usize;
+        while start < out.len() {
+            let end = (start + QUERY_BLOCK).min(out.len());
+            // Pass 1: per-query PCA bound (Auto) or brute force; collect the rest for the GEMM.
+            let mut gathered = 0usize;
+            for j in start..end {
+                let q = select.get(j).copied().unwrap_or(j);
+                let Some(h) = query(q) else { continue };
+                if use_gemm {
+                    if self.strategy == Strategy::Auto {
+                        if let Some(p) = self.pruner.as_ref() {
+                            if let Some((i, evals)) =
+                                p.search(&self.rows, d, h, n / PRUNE_FRACTION, scratch)
+                            {
+                                scratch.last = SearchStats {
+                                    exact_evaluations: evals,
+                                    strategy: Strategy::Auto,
+                                };
+                                if let Some(o) = out.get_mut(j) {
+                                    *o = Some(i);
+                                }
+                                continue;
+                            }
+                        }
+                    }
+                    if self.gemm_safe(h).is_some() {
+                        if let (Some(dst), Some(id)) = (
+                            scratch.block_q.get_mut(gathered * d..(gathered + 1) * d),
+                            scratch.block_ids.get_mut(gathered),
+                        ) {
+                            dst.copy_from_slice(h);
+                            *id = j;
+                            gathered += 1;
+                            continue;
+                        }
+                    }
+                }
+                let found = self.brute(h, scratch);
+                if let Some(o) = out.get_mut(j) {
+                    *o = found;
+                }
+            }
+            // Pass 2: one GEMM for the gathered queries, then the exact band per query.
+            if gathered > 0 {
+                let (Some(dots), Some(qs)) = (
+                    scratch.block_dots.get_mut(..gathered * n),
+                    scratch.block_q.get(..gathered * d),
+                ) else {
+                    return;
+                };
+                faer::linalg::matmul::matmul(
+                    MatMut::from_column_major_slice_mut(dots, n, gathered),
+                    Accum::Replace,
+                    MatRef::from_row_major_slice(&self.rows, n, d),
+                    MatRef::from_column_major_slice(qs, d, gathered),
+                    1.0f32,
+                    Par::Seq,
+                );
+                for g in 0..gathered {
+                    let (Some(h), Some(dots), Some(&j)) = (
+                        scratch.block_q.get(g * d..(g + 1) * d),
+                        scratch.block_dots.get(g * n..(g + 1) * n),
+                        scratch.block_ids.get(g),
+                    ) else {
+                        continue;
+                    };
+                    let found = match self.gemm_safe(h) {
+                        Some(h2) => self.filter_dots(h, h2, dots),
+                        None => None,
+                    };
+                    let found = match found {
+                        Some((i, evals)) => {
+                            scratch.last = SearchStats {
+                                exact_evaluations: evals,
+                                strategy: Strategy::GemvFilter,
+                            };
+                            Some(i)
+                        }
+                        None => {
+                            scratch.last = SearchStats {
+                                exact_evaluations: n,
+                                strategy: Strategy::BruteForce,
+                            };
+                            brute_force(&self.rows, d, h)
+                        }
+                    };
+                    if let Some(o) = out.get_mut(j) {
+                        *o = found;
+                    }
+                }
+            }
+            start = end;
+        }
+    }
+
+    /// Bytes of this index's own buffers (row norms and the PCA pruning structure), beyond the
+    /// shared source rows.
+    pub fn extra_bytes(&self) -> usize {
+        let p = self.pruner.as_ref().map_or(0, |p| {
+            8 * (p.mean.len() + p.basis.len())
+                + 4 * (p.proj.len() + p.proj_norms.len() + p.resid.len())
+        });
+        8 * self.row_norms.len() + p
     }
 }
 

@@ -51,6 +51,8 @@ pub struct Scratch {
     steered: Vec<usize>,
     mean: Vec<f64>,
     nn: NnScratch,
+    /// Nearest source row of each steered token (DiMaS), one per entry of `steered`.
+    found: Vec<Option<usize>>,
     /// Statistics of the last nearest-neighbour search, per step.
     stats: Vec<SearchStats>,
     sizes: ScratchSizes,
@@ -66,6 +68,9 @@ impl Scratch {
             self.fired.resize(sizes.tokens, false);
         }
         self.steered.reserve(sizes.tokens);
+        if self.found.len() < sizes.tokens {
+            self.found.resize(sizes.tokens, None);
+        }
         if self.mean.len() < sizes.d {
             self.mean.resize(sizes.d, 0.0);
         }
@@ -74,6 +79,16 @@ impl Scratch {
         }
         self.nn.fit(sizes.max_rows, sizes.d, sizes.max_subspace);
         self.sizes = sizes;
+    }
+
+    /// Grows the buffers of [`Prepared::apply_batch`] to `rows` steered tokens in one batch.
+    fn fit_batch(&mut self, rows: usize) {
+        if self.steered.capacity() < rows {
+            self.steered.reserve(rows - self.steered.len());
+        }
+        if self.found.len() < rows {
+            self.found.resize(rows, None);
+        }
     }
 }
 
@@ -210,6 +225,32 @@ impl Prepared {
         s
     }
 
+    /// A scratch sized for [`Prepared::apply_batch`] with up to `max_calls` calls per batch.
+    pub fn scratch_for_batch(&self, max_calls: usize) -> Scratch {
+        let mut s = self.scratch();
+        s.fit_batch(max_calls.saturating_mul(self.sizes.tokens));
+        s
+    }
+
+    /// Bytes of the prepared runtime's own buffers beyond the artifact's sample matrices (which
+    /// it shares): gate weights, maps copied from the artifact and the nearest-neighbour indexes
+    /// (row norms, PCA pruning structure).
+    pub fn extra_bytes(&self) -> usize {
+        let steps: usize = self
+            .steps
+            .iter()
+            .map(|s| {
+                4 * s.gate_w.len()
+                    + match &s.map {
+                        MapState::Dimas { index, .. } => index.extra_bytes(),
+                        MapState::Shift(v) => 4 * v.len(),
+                        MapState::Regression { w, .. } => 4 * w.len(),
+                    }
+            })
+            .sum();
+        steps + 8 * self.cfg.tokens.len()
+    }
+
     /// d.
     pub fn hidden_size(&self) -> usize {
         self.cfg.d
@@ -260,6 +301,20 @@ impl Prepared {
         n_tokens: usize,
         alpha: f32,
     ) -> Result<&'s [usize], Error> {
+        let st = self.check(step, hidden, n_tokens, alpha)?;
+        scratch.fit(self.sizes);
+        run(&self.cfg, st, step, scratch, hidden, f64::from(alpha));
+        Ok(&scratch.steered)
+    }
+
+    /// The §6.1 checks of one call, in order; the step on success.
+    fn check(
+        &self,
+        step: usize,
+        hidden: &[f32],
+        n_tokens: usize,
+        alpha: f32,
+    ) -> Result<&StepState, Error> {
         // §6.1 checks, in order.
         if !(alpha.is_finite() && (0.0..=1.0).contains(&alpha)) {
             return Err(Error::invalid_alpha(format!(
@@ -301,8 +356,91 @@ impl Prepared {
                 hidden.get(i).copied().unwrap_or(f32::NAN)
             )));
         }
+        Ok(st)
+    }
+
+    /// Applies step `step` to `n_calls` blocks at once (`blocks`: `n_calls × n_tokens × d` f32,
+    /// call-major, each block as in [`Prepared::apply`]). The result equals calling
+    /// [`Prepared::apply`] on each block in turn; for DiMaS the nearest-neighbour searches of
+    /// every steered token of every call share blocked GEMMs over the source rows
+    /// ([`NnIndex::search_many`]). Returns the steered rows `c · n_tokens + p` in increasing
+    /// order. Every block is checked before any is changed; on error nothing is changed.
+    /// Allocates nothing on success once `scratch` fits (see [`Prepared::scratch_for_batch`]).
+    pub fn apply_batch<'s>(
+        &self,
+        scratch: &'s mut Scratch,
+        step: usize,
+        blocks: &mut [f32],
+        n_calls: usize,
+        n_tokens: usize,
+        alpha: f32,
+    ) -> Result<&'s [usize], Error> {
+        let d = self.cfg.d;
+        let per = n_tokens.checked_mul(d);
+        match per.and_then(|p| p.checked_mul(n_calls)) {
+            Some(len) if len == blocks.len() => {}
+            _ => {
+                return Err(Error::hidden_size_mismatch(format!(
+                    "batch has {} values, expected n_calls × n_tokens × d = {n_calls} × {n_tokens} × {d}",
+                    blocks.len()
+                )));
+            }
+        }
+        let per = per.unwrap_or(0);
+        scratch.steered.clear();
+        if per == 0 {
+            self.check(step, &[], n_tokens, alpha)?;
+        }
+        if n_calls == 0 || per == 0 {
+            // An empty batch changes nothing.
+            return Ok(&scratch.steered);
+        }
+        // Every block is validated before any is changed.
+        let mut st = None;
+        for block in blocks.chunks_exact(per) {
+            st = Some(self.check(step, block, n_tokens, alpha)?);
+        }
+        let Some(st) = st else {
+            return Ok(&scratch.steered);
+        };
         scratch.fit(self.sizes);
-        run(&self.cfg, st, step, scratch, hidden, f64::from(alpha));
+        scratch.fit_batch(n_calls * self.cfg.tokens.len());
+        let alpha = f64::from(alpha);
+        let MapState::Dimas { index, image } = &st.map else {
+            // No search to share: one call at a time.
+            let mut rows = std::mem::take(&mut scratch.steered);
+            rows.clear();
+            for (c, block) in blocks.chunks_exact_mut(per).enumerate() {
+                run(&self.cfg, st, step, scratch, block, alpha);
+                rows.extend(scratch.steered.iter().map(|&p| c * n_tokens + p));
+            }
+            scratch.steered = rows;
+            return Ok(&scratch.steered);
+        };
+        // Gates of every call; the steered rows of the whole batch go to `steered`.
+        let mut rows = std::mem::take(&mut scratch.steered);
+        rows.clear();
+        for (c, block) in blocks.chunks_exact(per).enumerate() {
+            gate(&self.cfg, st, scratch, block);
+            rows.extend(scratch.steered.iter().map(|&p| c * n_tokens + p));
+        }
+        scratch.steered = rows;
+        // §6.5: α = 0 leaves the blocks bit-for-bit unchanged.
+        if alpha == 0.0 {
+            return Ok(&scratch.steered);
+        }
+        let k = scratch.steered.len();
+        if let Some(found) = scratch.found.get_mut(..k) {
+            index.search_many(blocks, d, &scratch.steered, found, &mut scratch.nn);
+        }
+        if let Some(s) = scratch.stats.get_mut(step) {
+            *s = scratch.nn.last_stats();
+        }
+        for (&r, &f) in scratch.steered.iter().zip(&scratch.found) {
+            if let (Some(h), Some(i)) = (blocks.get_mut(r * d..(r + 1) * d), f) {
+                blend(h, image.get(i * d..(i + 1) * d), alpha);
+            }
+        }
         Ok(&scratch.steered)
     }
 }
@@ -391,14 +529,9 @@ fn row(hidden: &[f32], d: usize, p: usize) -> &[f32] {
     hidden.get(p * d..(p + 1) * d).unwrap_or(&[])
 }
 
-fn run(
-    cfg: &Config,
-    st: &StepState,
-    step: usize,
-    scratch: &mut Scratch,
-    hidden: &mut [f32],
-    alpha: f64,
-) {
+/// §6.3: fills `scratch.steered` with the tokens of `hidden` to steer (and `scratch.mean`
+/// with h̄ under token-mean aggregation).
+fn gate(cfg: &Config, st: &StepState, scratch: &mut Scratch, hidden: &[f32]) {
     let d = cfg.d;
     scratch.steered.clear();
     let token_mean = cfg.aggregation == Aggregation::TokenMean;
@@ -443,6 +576,19 @@ fn run(
             }
         }
     }
+}
+
+fn run(
+    cfg: &Config,
+    st: &StepState,
+    step: usize,
+    scratch: &mut Scratch,
+    hidden: &mut [f32],
+    alpha: f64,
+) {
+    let d = cfg.d;
+    let token_mean = cfg.aggregation == Aggregation::TokenMean;
+    gate(cfg, st, scratch, hidden);
     // §6.5: α = 0 leaves the block bit-for-bit unchanged.
     if scratch.steered.is_empty() || alpha == 0.0 {
         return;
@@ -451,25 +597,18 @@ fn run(
     // §6.4 maps.
     match &st.map {
         MapState::Dimas { index, image } => {
-            for &p in &scratch.steered {
-                let Some(h) = hidden.get_mut(p * d..(p + 1) * d) else {
-                    continue;
-                };
-                let found = index.search(h, &mut scratch.nn);
-                if let Some(s) = scratch.stats.get_mut(step) {
-                    *s = scratch.nn.last_stats();
-                }
-                let Some(i) = found else { continue };
-                let Some(y) = image.get(i * d..(i + 1) * d) else {
-                    continue;
-                };
-                if alpha == 1.0 {
-                    h.copy_from_slice(y);
-                } else {
-                    let beta = 1.0 - alpha;
-                    h.iter_mut().zip(y).for_each(|(v, &yv)| {
-                        *v = (beta * f64::from(*v) + alpha * f64::from(yv)) as f32
-                    });
+            // All steered tokens of the call in one blocked search (one GEMM where the PCA
+            // bound cannot decide); every token is searched on its unsteered value.
+            let k = scratch.steered.len();
+            if let Some(found) = scratch.found.get_mut(..k) {
+                index.search_many(hidden, d, &scratch.steered, found, &mut scratch.nn);
+            }
+            if let Some(s) = scratch.stats.get_mut(step) {
+                *s = scratch.nn.last_stats();
+            }
+            for (&p, &f) in scratch.steered.iter().zip(&scratch.found) {
+                if let (Some(h), Some(i)) = (hidden.get_mut(p * d..(p + 1) * d), f) {
+                    blend(h, image.get(i * d..(i + 1) * d), alpha);
                 }
             }
         }
@@ -506,6 +645,19 @@ fn run(
                     .for_each(|(v, &wv)| *v = (f64::from(*v) + scale * f64::from(wv)) as f32);
             }
         }
+    }
+}
+
+/// §6.4 DiMaS blend h ← (1 − α)h + αy (y itself for α = 1).
+fn blend(h: &mut [f32], y: Option<&[f32]>, alpha: f64) {
+    let Some(y) = y else { return };
+    if alpha == 1.0 {
+        h.copy_from_slice(y);
+    } else {
+        let beta = 1.0 - alpha;
+        h.iter_mut()
+            .zip(y)
+            .for_each(|(v, &yv)| *v = (beta * f64::from(*v) + alpha * f64::from(yv)) as f32);
     }
 }
 
