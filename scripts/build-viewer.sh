@@ -14,6 +14,6 @@ if [ ! -f wasm/pkg/web/steermap_wasm.js ] || ! grep -q stepTensor wasm/pkg/web/s
 fi
 rm -rf "$OUT"
 mkdir -p "$OUT"
-cp viewer/index.html viewer/viewer.css viewer/app.mjs viewer/analysis.mjs "$OUT/"
+cp viewer/index.html viewer/viewer.css viewer/app.mjs viewer/worker.mjs viewer/analysis.mjs "$OUT/"
 cp wasm/pkg/web/steermap_wasm.js wasm/pkg/web/steermap_wasm_bg.wasm "$OUT/"
 say "done: $OUT ($(du -sh "$OUT" | cut -f1)); serve it with: steermap view FILE..."

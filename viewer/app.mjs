@@ -1,14 +1,12 @@
 // steermap viewer: loads artifacts with the wasm runtime (`--target web` build, copied next to
-// this file by scripts/build-viewer.sh) and shows manifest, validation, per-step statistics and
-// a 2-D PCA view per step. Every steered point and every gate decision shown comes from
+// this file by scripts/build-viewer.sh), one Web Worker (worker.mjs) per artifact, and shows
+// manifest, validation, per-step statistics and a 2-D PCA view per step. Every steered point and every gate decision shown comes from
 // `Steerer.apply`; analysis.mjs only projects and summarises for display.
 import init, * as steermap from './steermap_wasm.js';
-import { gateInPlane, gateProbability, meanDisplacement, norm, pca2, project, subsample } from './analysis.mjs';
 
 const $ = (sel, root = document) => root.querySelector(sel);
 const statusEl = $('#status');
 const panes = $('#panes');
-const SAMPLE_CAP = 2000; // rows per role used for PCA and for the firing rate
 let catalogue = new Map();
 let counter = 0;
 
@@ -26,7 +24,6 @@ function el(tag, attrs = {}, ...children) {
 const fmt = (x, digits = 4) => (x === null || x === undefined || Number.isNaN(x) ? '—'
   : typeof x === 'number' ? (Number.isInteger(x) ? String(x) : String(Number(x.toPrecision(digits)))) : String(x));
 const pct = (x) => (x === null || Number.isNaN(x) ? '—' : `${(100 * x).toFixed(1)} %`);
-const yieldToBrowser = () => new Promise((r) => setTimeout(r, 0));
 
 // Codes raised before a steermap manifest is found: the file is not a steermap artifact at all.
 const NOT_STEERMAP = new Set(['truncated', 'invalid_header', 'invalid_offsets', 'missing_manifest', 'unsupported_format']);
@@ -76,47 +73,30 @@ function manifestBlock(m) {
     el('section', { 'aria-label': 'provenance' }, el('h4', {}, 'Provenance'), dl(Object.entries(m.provenance ?? {}))));
 }
 
-/** One block with `sample` at every selected token position (other rows 0), nTokens = max(T)+1. */
-function blockFor(ctx, sample) {
-  const { d, tokens } = ctx;
-  const nTokens = Math.max(...tokens) + 1;
-  const block = new Float32Array(nTokens * d);
-  for (const p of tokens) block.set(sample, p * d);
-  return { block, nTokens };
-}
-
-/** wasm apply of one stored sample: {row (output at the first token), fires}. */
-function applySample(ctx, step, sample, alpha) {
-  const { block, nTokens } = blockFor(ctx, sample);
-  const { hidden, steered } = ctx.steerer.apply(step, block, nTokens, alpha);
-  const p = ctx.tokens[0];
-  return { row: hidden.slice(p * ctx.d, (p + 1) * ctx.d), fires: steered.length > 0 };
-}
-
-function firingRate(ctx, step, m) {
-  if (!m) return null;
-  const n = m.length / ctx.d;
-  const idx = subsample(n, SAMPLE_CAP);
-  let fired = 0;
-  for (const i of idx) if (applySample(ctx, step, m.subarray(i * ctx.d, (i + 1) * ctx.d), 1).fires) fired++;
-  return idx.length ? fired / idx.length : null;
-}
-
-function stepStats(ctx, m) {
-  const a = ctx.artifact;
-  const t = (role) => a.stepTensor(m, role);
-  const weight = t('gate.weight'), bias = t('gate.bias'), platt = t('gate.platt');
-  const source = t('source'), image = t('image'), target = t('target');
+/** A Web Worker (worker.mjs) holding one artifact; `call(op, args)` → Promise of its result. */
+function spawnWorker(onProgress) {
+  const w = new Worker(new URL('./worker.mjs', import.meta.url), { type: 'module' });
+  const pending = new Map();
+  let seq = 0;
+  w.onmessage = ({ data }) => {
+    if ('progress' in data) return onProgress(data.progress);
+    const p = pending.get(data.seq);
+    pending.delete(data.seq);
+    if (data.ok) p.resolve(data.result);
+    else p.reject(Object.assign(new Error(data.error.message), data.error));
+  };
+  w.onerror = (ev) => { for (const p of pending.values()) p.reject(new Error(ev.message || 'worker failed')); pending.clear(); };
   return {
-    m, weight, bias: bias ? bias[0] : 0, platt: platt ? [platt[0], platt[1]] : null, source, image, target,
-    n: source ? source.length / ctx.d : null, k: target ? target.length / ctx.d : null,
-    wNorm: norm(weight), rateSource: firingRate(ctx, m, source), rateTarget: firingRate(ctx, m, target),
-    displacement: source && image ? meanDisplacement(source, image, ctx.d) : null,
-    shift: t('shift'),
+    call(op, args = {}, transfer = []) {
+      const id = ++seq;
+      return new Promise((resolve, reject) => { pending.set(id, { resolve, reject }); w.postMessage({ seq: id, op, ...args }, transfer); });
+    },
+    terminate: () => w.terminate(),
   };
 }
 
 function stepTable(steps) {
+  const rate = (r) => (r ? `${pct(r.rate)}` : '—');
   return el('table', { class: 'steps' },
     el('caption', { class: 'sr' }, 'per-step statistics'),
     el('thead', {}, el('tr', {}, ['step', 'source n', 'target k', 'gate ‖w‖', 'gate b', 'Platt A', 'Platt B',
@@ -124,24 +104,26 @@ function stepTable(steps) {
     el('tbody', {}, steps.map((s) => el('tr', { 'data-step': s.m },
       el('th', { scope: 'row' }, s.m), el('td', {}, fmt(s.n)), el('td', {}, fmt(s.k)), el('td', {}, fmt(s.wNorm)),
       el('td', {}, fmt(s.bias)), el('td', {}, s.platt ? fmt(s.platt[0]) : '—'), el('td', {}, s.platt ? fmt(s.platt[1]) : '—'),
-      el('td', {}, pct(s.rateSource)), el('td', {}, pct(s.rateTarget)),
-      el('td', {}, s.displacement !== null ? fmt(s.displacement) : s.shift ? `‖δ‖ ${fmt(norm(s.shift))}` : '—')))));
+      el('td', { title: s.fireSource ? `on ${s.fireSource.of} samples` : '' }, rate(s.fireSource)),
+      el('td', { title: s.fireTarget ? `on ${s.fireTarget.of} samples` : '' }, rate(s.fireTarget)),
+      el('td', {}, s.displacement !== null ? fmt(s.displacement) : s.shiftNorm !== null ? `‖δ‖ ${fmt(s.shiftNorm)}` : '—')))));
 }
 
 const COLORS = { source: '#0b5cad', image: '#c2410c', target: '#6b21a8' };
 
 function plotView(ctx, steps) {
-  const dimas = steps.filter((s) => s.source);
+  const dimas = steps.filter((s) => s.n !== null);
   if (!dimas.length) return el('p', {}, `No stored samples to plot (method ${ctx.manifest.method}).`);
   const id = ctx.id;
+  const gate = ctx.manifest.gate;
   const stepSel = el('select', { id: `${id}-step`, class: 'step-select' },
     dimas.map((s) => el('option', { value: s.m }, `step ${s.m}`)));
   const alpha = el('input', { id: `${id}-alpha`, class: 'alpha', type: 'range', min: 0, max: 1, step: 0.01,
-    value: ctx.steerer.defaultAlpha.toFixed(2), 'aria-describedby': `${id}-alpha-value` });
+    value: ctx.defaultAlpha.toFixed(2), 'aria-describedby': `${id}-alpha-value` });
   const alphaOut = el('output', { id: `${id}-alpha-value`, for: `${id}-alpha` }, alpha.value);
   const sampleIn = el('input', { id: `${id}-sample`, class: 'sample', type: 'number', min: 0, value: 0, step: 1 });
   const canvas = el('canvas', { class: 'pca', width: 640, height: 640, tabindex: 0, role: 'img',
-    'aria-label': 'PCA view of the step: source, image and target samples; click to pick a source sample' });
+    'aria-label': 'PCA view of the step: source, image and target samples; click or use the arrow keys to pick a source sample' });
   const readout = el('div', { class: 'readout', 'aria-live': 'polite' });
   const legend = el('p', { class: 'legend' },
     el('span', {}, el('i', { style: `background:${COLORS.source}` }), 'source x'),
@@ -149,30 +131,20 @@ function plotView(ctx, steps) {
     el('span', {}, el('i', { style: `background:${COLORS.target}` }), 'target samples'),
     el('span', {}, el('i', { style: 'background:#111' }), 'steered point (wasm apply)'),
     el('span', {}, el('i', { style: 'background:#16a34a' }), 'gate boundary in the plane'));
-  const state = { view: null };
+  const state = { view: null, s: null, seq: 0 };
 
-  function prepare() {
+  async function prepare() {
     const s = dimas.find((x) => x.m === Number(stepSel.value));
-    const d = ctx.d;
-    const idx = subsample(s.n, SAMPLE_CAP);
-    const rows = idx.flatMap((i) => [[s.source, i], [s.image, i]]);
-    if (s.target) for (const j of subsample(s.k, SAMPLE_CAP)) rows.push([s.target, j]);
-    const pca = pca2(rows, d);
-    const pts = {
-      idx,
-      source: idx.map((i) => project(pca, s.source, i)),
-      image: idx.map((i) => project(pca, s.image, i)),
-      target: s.target ? subsample(s.k, SAMPLE_CAP).map((j) => project(pca, s.target, j)) : [],
-    };
-    const all = [...pts.source, ...pts.image, ...pts.target];
+    const v = await ctx.worker.call('view', { step: s.m, gate });
+    const all = [...v.source, ...v.image, ...v.target];
     const xs = all.map((p) => p[0]), ys = all.map((p) => p[1]);
     let [x0, x1, y0, y1] = [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)];
     const pad = 0.08 * Math.max(x1 - x0, y1 - y0, 1e-9);
     x0 -= pad; x1 += pad; y0 -= pad; y1 += pad;
     const span = Math.max(x1 - x0, y1 - y0);
     const cx = (x0 + x1) / 2, cy = (y0 + y1) / 2;
-    state.view = { s, pca, pts, box: [cx - span / 2, cy - span / 2, span],
-      gate: gateInPlane(pca, s.weight, s.bias, ctx.manifest.gate, s.platt) };
+    state.s = s;
+    state.view = { ...v, box: [cx - span / 2, cy - span / 2, span] };
     sampleIn.max = s.n - 1;
     if (Number(sampleIn.value) > s.n - 1) sampleIn.value = 0;
   }
@@ -184,18 +156,16 @@ function plotView(ctx, steps) {
 
   function draw(selected, steeredPt) {
     const g = canvas.getContext('2d');
-    const { pts, gate, box } = state.view;
+    const { gate: gp, box } = state.view;
+    const pts = state.view;
     g.clearRect(0, 0, canvas.width, canvas.height);
     // Gate boundary s0 + g1 z1 + g2 z2 = s*, where the plane holds enough of w.
-    if (gate.inPlane > 0.05 && Number.isFinite(gate.sStar)) {
+    if (gp.inPlane > 0.05 && Number.isFinite(gp.sStar)) {
       const [bx, by, span] = box;
-      const c = gate.sStar - gate.s0;
-      const seg = [];
-      if (Math.abs(gate.g2) > Math.abs(gate.g1)) {
-        for (const x of [bx, bx + span]) seg.push([x, (c - gate.g1 * x) / gate.g2]);
-      } else {
-        for (const y of [by, by + span]) seg.push([(c - gate.g2 * y) / gate.g1, y]);
-      }
+      const c = gp.sStar - gp.s0;
+      const seg = Math.abs(gp.g2) > Math.abs(gp.g1)
+        ? [bx, bx + span].map((x) => [x, (c - gp.g1 * x) / gp.g2])
+        : [by, by + span].map((y) => [(c - gp.g2 * y) / gp.g1, y]);
       const [a, b] = seg.map(toPx);
       g.strokeStyle = '#16a34a'; g.lineWidth = 2.5; g.setLineDash([8, 5]);
       g.beginPath(); g.moveTo(...a); g.lineTo(...b); g.stroke(); g.setLineDash([]);
@@ -221,115 +191,111 @@ function plotView(ctx, steps) {
     }
   }
 
-  function update() {
+  async function update() {
     alphaOut.textContent = Number(alpha.value).toFixed(2);
-    const { s, pca, gate } = state.view;
+    const seq = ++state.seq;
+    const s = state.s;
     const i = Math.min(Math.max(0, Math.floor(Number(sampleIn.value) || 0)), s.n - 1);
-    const x = s.source.subarray(i * ctx.d, (i + 1) * ctx.d);
     const a = Number(alpha.value);
-    const { row, fires } = applySample(ctx, s.m, x, a);
-    const gp = gateProbability(s.weight, s.bias, x, s.platt);
-    const moved = norm(row.map((v, j) => v - x[j]));
+    const r = await ctx.worker.call('apply', { step: s.m, sample: i, alpha: a, gate });
+    if (seq !== state.seq) return; // a newer request is on its way
     readout.dataset.step = s.m; readout.dataset.sample = i; readout.dataset.alpha = String(a);
-    readout.dataset.fires = String(fires);
-    readout.dataset.steered = JSON.stringify(Array.from(row));
+    readout.dataset.key = `${s.m}/${i}/${a}`;
+    readout.dataset.fires = String(r.fires);
+    readout.dataset.steered = JSON.stringify(Array.from(r.row));
     readout.replaceChildren(
       el('div', {}, `step ${s.m}, source sample ${i} of ${s.n}, α = ${a.toFixed(2)}`),
-      el('div', {}, 'gate score s = w·x + b = ', fmt(gp.score),
-        gp.probability !== null ? `, probability p = ${fmt(gp.probability)} (threshold ${ctx.manifest.gate.threshold})` : ' (calibration none: fires iff s > 0)'),
-      el('div', {}, 'gate (wasm apply): ', el('span', { class: fires ? 'fires' : 'nofire' }, fires ? 'fires — steered' : 'does not fire — unchanged')),
-      el('div', {}, '‖steered − x‖ = ', el('span', { class: 'moved' }, fmt(moved))),
-      el('div', { class: 'progress' }, `PCA plane holds ${pct(gate.inPlane)} of the gate direction; ` +
-        `explained variance ${fmt(state.view.pca.variance[0], 3)}, ${fmt(state.view.pca.variance[1], 3)}`));
-    draw(project(pca, x), project(pca, row));
+      el('div', {}, 'gate score s = w·x + b = ', fmt(r.score),
+        r.probability !== null ? `, probability p = ${fmt(r.probability)} (threshold ${gate.threshold})` : ' (calibration none: fires iff s > 0)'),
+      el('div', {}, 'gate (wasm apply): ', el('span', { class: r.fires ? 'fires' : 'nofire' }, r.fires ? 'fires — steered' : 'does not fire — unchanged')),
+      el('div', {}, '‖steered − x‖ = ', el('span', { class: 'moved' }, fmt(r.moved))),
+      el('div', { class: 'progress' }, `PCA plane holds ${pct(state.view.gate.inPlane)} of the gate direction; ` +
+        `explained variance ${fmt(state.view.variance[0], 3)}, ${fmt(state.view.variance[1], 3)}`));
+    draw(r.xy, r.steeredXY);
   }
 
   canvas.addEventListener('click', (ev) => {
     const r = canvas.getBoundingClientRect();
     const px = ((ev.clientX - r.left) / r.width) * canvas.width, py = ((ev.clientY - r.top) / r.height) * canvas.height;
     let best = 0, bestD = Infinity;
-    state.view.pts.source.forEach((p, k) => {
+    state.view.source.forEach((p, k) => {
       const [x, y] = toPx(p); const dd = (x - px) ** 2 + (y - py) ** 2;
       if (dd < bestD) { bestD = dd; best = k; }
     });
-    sampleIn.value = state.view.pts.idx[best];
+    sampleIn.value = state.view.idx[best];
     update();
   });
   canvas.addEventListener('keydown', (ev) => {
     const delta = { ArrowRight: 1, ArrowUp: 1, ArrowLeft: -1, ArrowDown: -1 }[ev.key];
     if (delta === undefined) return;
     ev.preventDefault();
-    sampleIn.value = Math.min(Math.max(0, Number(sampleIn.value) + delta), state.view.s.n - 1);
+    sampleIn.value = Math.min(Math.max(0, Number(sampleIn.value) + delta), state.s.n - 1);
     update();
   });
-  stepSel.addEventListener('change', () => { prepare(); update(); });
+  stepSel.addEventListener('change', async () => { await prepare(); await update(); });
   alpha.addEventListener('input', update);
   sampleIn.addEventListener('input', update);
-  prepare();
   const wrap = el('div', { class: 'plot' },
     el('div', { class: 'plot-controls' },
       el('label', { for: stepSel.id }, 'Step '), stepSel,
       el('label', { for: sampleIn.id }, 'Source sample '), sampleIn,
       el('label', { for: alpha.id }, 'α '), alpha, alphaOut),
     legend, canvas, readout);
-  queueMicrotask(update);
+  wrap.ready = prepare().then(update);
   return wrap;
 }
 
-/** Loads one artifact (bytes) into a new pane. Never throws: failures are shown in the pane. */
-export async function loadBytes(name, bytes) {
+/**
+ * Loads one artifact into a new pane, in its own Web Worker. `source` is {file}, {bytes} or
+ * {url}. Never throws: failures are shown in the pane.
+ */
+async function loadInto(name, source) {
   const id = `a${counter++}`;
   const pane = el('section', { class: 'artifact', id, 'data-file': name, 'aria-label': `artifact ${name}` });
-  const close = el('button', { type: 'button', onclick: () => pane.remove(), 'aria-label': `close ${name}` }, 'Close');
-  pane.append(el('h2', {}, el('span', {}, name), close));
-  const progress = el('p', { class: 'progress', role: 'status' }, `parsing ${(bytes.length / 1e6).toFixed(2)} MB…`);
-  pane.append(progress);
+  const progress = el('p', { class: 'progress', role: 'status' }, 'starting…');
+  const worker = spawnWorker((text) => { progress.textContent = text; });
+  const close = el('button', { type: 'button', onclick: () => { worker.terminate(); pane.remove(); }, 'aria-label': `close ${name}` }, 'Close');
+  pane.append(el('h2', {}, el('span', {}, name), close), progress);
   panes.append(pane);
-  await yieldToBrowser();
-  let artifact;
+  let info;
   try {
-    artifact = steermap.loadArtifact(bytes);
+    info = await worker.call('load', source, source.bytes ? [source.bytes.buffer] : []);
   } catch (e) {
+    info = { error: { code: e.code ?? null, name: e.name, message: e.message } };
+  }
+  if (info.catalogue) catalogue = new Map(info.catalogue.map((e) => [e.code, e]));
+  if (info.error) {
+    worker.terminate();
     progress.remove();
-    pane.append(el('h3', {}, 'Validation'), validationBlock(e, null));
+    pane.append(el('h3', {}, 'Validation'), validationBlock(info.error, null));
     pane.dataset.state = 'invalid';
     return pane;
   }
-  let deepErr = null;
-  try { artifact.validate({ deep: true }); } catch (e) { deepErr = e; }
-  const manifest = artifact.manifest();
-  const steerer = artifact.prepare();
-  const ctx = { id, artifact, steerer, manifest, d: steerer.hiddenSize, tokens: Array.from(steerer.tokens) };
-  pane.append(el('h3', {}, 'Validation'), validationBlock(null, deepErr), el('h3', {}, 'Manifest'), manifestBlock(manifest));
-  progress.textContent = 'computing per-step statistics…';
+  const ctx = { id, worker, manifest: info.manifest, d: info.d, tokens: info.tokens, defaultAlpha: info.defaultAlpha };
+  const plot = plotView(ctx, info.steps);
+  pane.append(el('h3', {}, 'Validation'), validationBlock(null, info.deepError), el('h3', {}, 'Manifest'), manifestBlock(info.manifest),
+    el('h3', {}, 'Steps'), stepTable(info.steps), el('h3', {}, 'Step view (2-D PCA)'), plot,
+    el('details', {}, el('summary', {}, 'Manifest JSON'), el('pre', {}, JSON.stringify(info.manifest, null, 2))));
   pane.append(progress);
-  await yieldToBrowser();
-  const steps = [];
-  for (let m = 0; m < steerer.numSteps; m++) {
-    steps.push(stepStats(ctx, m));
-    progress.textContent = `computing per-step statistics… ${m + 1}/${steerer.numSteps}`;
-    await yieldToBrowser();
-  }
-  progress.remove();
-  pane.append(el('h3', {}, 'Steps'), stepTable(steps), el('h3', {}, 'Step view (2-D PCA)'), plotView(ctx, steps),
-    el('details', {}, el('summary', {}, 'Manifest JSON'), el('pre', {}, JSON.stringify(manifest, null, 2))));
-  pane.dataset.state = deepErr ? 'deep-invalid' : 'valid';
+  try { await plot.ready; } catch (e) { progress.textContent = `plot failed: ${e.message}`; }
+  if (!progress.textContent) progress.remove();
+  pane.dataset.state = info.deepError ? 'deep-invalid' : 'valid';
   return pane;
 }
+
+/** Loads one artifact from bytes (a Uint8Array, transferred to the worker). */
+export const loadBytes = (name, bytes) => loadInto(name, { bytes });
 
 async function loadFiles(files) {
   for (const f of files) {
     statusEl.textContent = `reading ${f.name}…`;
-    await loadBytes(f.name, new Uint8Array(await f.arrayBuffer()));
+    await loadInto(f.name, { file: f });
   }
   statusEl.textContent = `${panes.children.length} file(s) shown.`;
 }
 
-export async function loadUrl(url) {
-  const name = decodeURIComponent(url.split('/').pop());
-  const res = await fetch(url);
-  if (!res.ok) throw new Error(`${url}: HTTP ${res.status}`);
-  return loadBytes(name, new Uint8Array(await res.arrayBuffer()));
+export function loadUrl(url) {
+  return loadInto(decodeURIComponent(url.split('/').pop()), { url: new URL(url, location.href).href });
 }
 
 async function main() {

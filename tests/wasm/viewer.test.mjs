@@ -68,7 +68,7 @@ async function slide(pane, settings) {
     const s = pane.querySelector('input.sample'); s.value = String(sample); s.dispatchEvent(new Event('input'));
     const a = pane.querySelector('input.alpha'); a.value = String(alpha); a.dispatchEvent(new Event('input'));
     const r = pane.querySelector('.readout');
-    await waitFor(() => r.dataset.alpha === String(Number(a.value)), 'readout');
+    await waitFor(() => r.dataset.key === step + '/' + sample + '/' + Number(a.value), 'readout ' + step + '/' + sample + '/' + alpha);
     out.push({ step: Number(r.dataset.step), sample: Number(r.dataset.sample), alpha: Number(r.dataset.alpha),
       fires: r.dataset.fires === 'true', steered: JSON.parse(r.dataset.steered), text: r.textContent,
       alphaShown: pane.querySelector('output[for]').textContent });

@@ -1,0 +1,119 @@
+// The viewer's Web Worker: one per artifact. It owns the wasm Artifact and Steerer, so parsing,
+// validation, the per-step statistics and the PCA of a large (paper-sized, ~200 MB) artifact
+// never block the page. Messages: {seq, op, ...} in, {seq, ok, result | error} out, plus
+// {progress} messages while loading. Steering is `Steerer.apply` only.
+import init, * as steermap from './steermap_wasm.js';
+import { gateInPlane, gateProbability, meanDisplacement, norm, pca2, project, subsample } from './analysis.mjs';
+
+const SAMPLE_CAP = 2000; // rows per role used for the PCA plot and the firing rates
+let ctx = null;
+const ready = init({ module_or_path: new URL('./steermap_wasm_bg.wasm', import.meta.url) });
+const progress = (text) => postMessage({ progress: text });
+const errorOf = (e) => ({ code: e?.code ?? null, name: e?.name ?? 'Error', message: String(e?.message ?? e) });
+
+/** A block with `sample` at every selected token position (other rows 0), nTokens = max(T) + 1. */
+function applySample(step, sample, alpha) {
+  const { d, tokens, steerer } = ctx;
+  const nTokens = Math.max(...tokens) + 1;
+  const block = new Float32Array(nTokens * d);
+  for (const p of tokens) block.set(sample, p * d);
+  const { hidden, steered } = steerer.apply(step, block, nTokens, alpha);
+  return { row: hidden.slice(tokens[0] * d, (tokens[0] + 1) * d), fires: steered.length > 0 };
+}
+
+function firingRate(step, m) {
+  if (!m) return null;
+  const idx = subsample(m.length / ctx.d, SAMPLE_CAP);
+  let fired = 0;
+  for (const i of idx) if (applySample(step, m.subarray(i * ctx.d, (i + 1) * ctx.d), 1).fires) fired++;
+  return idx.length ? { rate: fired / idx.length, of: idx.length } : null;
+}
+
+function stepStats(m) {
+  const t = (role) => ctx.artifact.stepTensor(m, role);
+  const s = {
+    m, weight: t('gate.weight'), bias: t('gate.bias')?.[0] ?? 0, platt: t('gate.platt') ?? null,
+    source: t('source'), image: t('image'), target: t('target'), shift: t('shift'),
+  };
+  if (s.platt) s.platt = [s.platt[0], s.platt[1]];
+  ctx.tensors[m] = s;
+  return {
+    m, n: s.source ? s.source.length / ctx.d : null, k: s.target ? s.target.length / ctx.d : null,
+    wNorm: norm(s.weight), bias: s.bias, platt: s.platt,
+    fireSource: firingRate(m, s.source), fireTarget: firingRate(m, s.target),
+    displacement: s.source && s.image ? meanDisplacement(s.source, s.image, ctx.d) : null,
+    shiftNorm: s.shift ? norm(s.shift) : null,
+  };
+}
+
+async function load({ file, bytes, url }) {
+  await ready;
+  if (url) {
+    progress('downloading…');
+    const res = await fetch(url);
+    if (!res.ok) throw new Error(`${url}: HTTP ${res.status}`);
+    bytes = new Uint8Array(await res.arrayBuffer());
+  } else if (file) {
+    progress(`reading ${(file.size / 1e6).toFixed(1)} MB…`);
+    bytes = new Uint8Array(await file.arrayBuffer());
+  }
+  progress(`parsing and validating ${(bytes.length / 1e6).toFixed(1)} MB…`);
+  let artifact;
+  try { artifact = steermap.loadArtifact(bytes); } catch (e) { return { size: bytes.length, error: errorOf(e) }; }
+  bytes = null;
+  progress('deep validation (§4.4)…');
+  let deepError = null;
+  try { artifact.validate({ deep: true }); } catch (e) { deepError = errorOf(e); }
+  const steerer = artifact.prepare();
+  ctx = { artifact, steerer, d: steerer.hiddenSize, tokens: Array.from(steerer.tokens), tensors: [], views: [] };
+  const steps = [];
+  for (let m = 0; m < steerer.numSteps; m++) {
+    progress(`per-step statistics: step ${m + 1} of ${steerer.numSteps}…`);
+    steps.push(stepStats(m));
+  }
+  return { manifest: artifact.manifest(), deepError, steps, d: ctx.d, tokens: ctx.tokens, defaultAlpha: steerer.defaultAlpha,
+    catalogue: steermap.errorCatalogue() };
+}
+
+/** The 2-D PCA view of step m: projected samples, segments, the gate in the plane. */
+function view({ step, gate }) {
+  if (ctx.views[step]) return ctx.views[step].out;
+  progress(`PCA of step ${step}…`);
+  const s = ctx.tensors[step], d = ctx.d;
+  const idx = subsample(s.source.length / d, SAMPLE_CAP);
+  const tIdx = s.target ? subsample(s.target.length / d, SAMPLE_CAP) : [];
+  const rows = idx.flatMap((i) => [[s.source, i], [s.image, i]]);
+  for (const j of tIdx) rows.push([s.target, j]);
+  const pca = pca2(rows, d);
+  const out = {
+    idx,
+    source: idx.map((i) => project(pca, s.source, i)),
+    image: idx.map((i) => project(pca, s.image, i)),
+    target: tIdx.map((j) => project(pca, s.target, j)),
+    variance: pca.variance,
+    gate: gateInPlane(pca, s.weight, s.bias, gate, s.platt),
+  };
+  ctx.views[step] = { pca, out };
+  progress('');
+  return out;
+}
+
+/** wasm apply of source sample `sample` of step `step` at α, with its projection. */
+function apply({ step, sample, alpha, gate }) {
+  const s = ctx.tensors[step], d = ctx.d;
+  const x = s.source.subarray(sample * d, (sample + 1) * d);
+  const { row, fires } = applySample(step, x, alpha);
+  const { pca } = ctx.views[step] ?? { pca: null };
+  const pv = pca ?? (view({ step, gate }), ctx.views[step].pca);
+  return { row, fires, ...gateProbability(s.weight, s.bias, x, s.platt), moved: norm(row.map((v, j) => v - x[j])),
+    xy: project(pv, x), steeredXY: project(pv, row) };
+}
+
+const ops = { load, view, apply };
+onmessage = async ({ data }) => {
+  try {
+    postMessage({ seq: data.seq, ok: true, result: await ops[data.op](data) });
+  } catch (e) {
+    postMessage({ seq: data.seq, ok: false, error: errorOf(e) });
+  }
+};
