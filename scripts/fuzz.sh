@@ -83,13 +83,13 @@ seed() {
     apply_oracle)
       # Bytes → parameters: any bytes are a valid input; start from a few fixed ones.
       for i in 0 1 2 3 4 5 6 7; do
-        [ -e "$dir/seed-$i" ] || head -c 512 /dev/zero | tr '\0' "\\$(printf '%03o' $((i * 37 + 1)))" >"$dir/seed-$i"
+        [ -e "$dir/seed-$i" ] || head -c 512 /dev/zero | tr '\0' "\\$(printf '%03o' $(( (i * 37 + 1) % 256 )))" >"$dir/seed-$i"
       done ;;
   esac
 }
 
 # --- run ---------------------------------------------------------------------------------------
-LOGDIR="fuzz/logs"
+LOGDIR="fuzz/artifacts/logs"  # git-ignored
 mkdir -p "$LOGDIR"
 status=0
 summary=()
@@ -107,7 +107,8 @@ for t in "${TARGETS[@]}"; do
   execs=$(grep -o 'stat::number_of_executed_units: *[0-9]*' "$log" | grep -o '[0-9]*$' | tail -1)
   rate=$(grep -o 'stat::average_exec_per_sec: *[0-9]*' "$log" | grep -o '[0-9]*$' | tail -1)
   last=$(grep -E '^#[0-9]+' "$log" | grep -o 'cov: [0-9]* ft: [0-9]*' | tail -1)
-  corp=$(find "fuzz/corpus/$t" -type f | wc -l)
+  # libFuzzer's corpus size (units kept after reduction); the directory also keeps older files.
+  corp=$(grep -E '^#[0-9]+' "$log" | grep -o 'corp: [0-9]*' | tail -1 | grep -o '[0-9]*$')
   if [ $rc -ne 0 ]; then
     status=1
     echo "!! $t failed (exit $rc); log $log; reproducers in fuzz/artifacts/$t/"

@@ -1,7 +1,7 @@
-//! Feeds arbitrary bytes to `Artifact::from_bytes`; on success checks that the `safetensors`
-//! crate accepts the same bytes (our §2.2 checks are a superset of its own), prepares a
-//! `Steerer`, checks the artifact round-trips and applies every step to blocks derived from the
-//! input.
+//! Feeds arbitrary bytes to `Artifact::from_bytes`; on success runs deep validation, checks the
+//! artifact round-trips, prepares a `Steerer` and applies every step to blocks derived from the
+//! input (errors leave the block unchanged). The comparison with the `safetensors` crate is the
+//! `differential_reader` target.
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
@@ -11,13 +11,9 @@ fuzz_target!(|data: &[u8]| {
     let Ok(artifact) = Artifact::from_bytes(data) else {
         return;
     };
-    // The crate reads dimensions as usize, so on 32-bit targets it may reject a spec-valid
-    // zero-size tensor with a dimension ≥ 2³²; the property holds on 64-bit targets.
-    #[cfg(target_pointer_width = "64")]
-    assert!(
-        safetensors::SafeTensors::deserialize(data).is_ok(),
-        "steermap accepted a file the safetensors crate rejects"
-    );
+    // "steermap accepts ⇒ the safetensors crate accepts" lives in `differential_reader`, on the
+    // inputs where it holds under format 1.0 and 1.1 alike (1.1 reads `-0` in `shape` as the
+    // integer 0, which the crate rejects: vector `negative-zero-integers`).
     let _ = artifact.validate_deep();
     let bytes = artifact
         .to_bytes()
