@@ -72,7 +72,8 @@ pub enum Command {
         #[arg(long)]
         step: Option<usize>,
         /// Interpolation α in [0, 1], parsed as binary64 (§6.1); default: the manifest's `alpha`.
-        #[arg(long, allow_negative_numbers = true)]
+        // allow_hyphen_values: clap's negative-number test rejects exponents (`-1e-50`).
+        #[arg(long, allow_hyphen_values = true)]
         alpha: Option<f64>,
         /// Input tensor name.
         #[arg(long, default_value = "hidden")]

@@ -12,18 +12,19 @@ use steermap::{Artifact, Error, Limits};
 pub fn read_file(path: &Path, limits: &Limits) -> Result<Vec<u8>, Error> {
     use std::io::Read;
     let io = |e: std::io::Error| Error::io(format!("{}: {e}", path.display()));
-    let too_long = |len: u64| {
+    // `more`: the read stopped at the limit, so the file holds at least `len` bytes.
+    let too_long = |len: u64, more: bool| {
         Error::limit_exceeded(format!(
             "{}: file is {len}{} bytes, max_file_bytes is {}",
             path.display(),
-            if len > limits.max_file_bytes { "" } else { "+" },
+            if more { "+" } else { "" },
             limits.max_file_bytes
         ))
     };
     let file = std::fs::File::open(path).map_err(io)?;
     let meta = file.metadata().map_err(io)?;
     if meta.is_file() && meta.len() > limits.max_file_bytes {
-        return Err(too_long(meta.len()));
+        return Err(too_long(meta.len(), false));
     }
     let hint = if meta.is_file() {
         usize::try_from(meta.len()).unwrap_or(0)
@@ -35,7 +36,7 @@ pub fn read_file(path: &Path, limits: &Limits) -> Result<Vec<u8>, Error> {
         .read_to_end(&mut out)
         .map_err(io)?;
     if out.len() as u64 > limits.max_file_bytes {
-        return Err(too_long(out.len() as u64));
+        return Err(too_long(out.len() as u64, true));
     }
     Ok(out)
 }
@@ -78,4 +79,62 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), Error> {
         let _ = std::fs::remove_file(&tmp);
     }
     result.map_err(io)
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
+mod tests {
+    use super::*;
+    use std::os::fd::AsRawFd;
+
+    fn small(max_file_bytes: u64) -> Limits {
+        Limits {
+            max_file_bytes,
+            ..Limits::default()
+        }
+    }
+
+    /// §7: a device or a pipe, whose length is unknown, is read only up to
+    /// max_file_bytes + 1 bytes and then refused with `limit_exceeded` (an endless source
+    /// such as `/dev/zero` or `yes` would otherwise never stop).
+    #[test]
+    fn read_file_bounds_pipes_and_devices() {
+        let e = read_file(Path::new("/dev/zero"), &small(4096)).unwrap_err();
+        assert_eq!(e.code(), steermap::ErrorCode::LimitExceeded);
+        assert!(e.message().contains("4097+ bytes"), "{}", e.message());
+
+        // an endless pipe, read through its /proc path as `steermap validate /dev/stdin` would
+        let mut child = std::process::Command::new("yes")
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let fd = child.stdout.as_ref().unwrap().as_raw_fd();
+        let path = format!("/proc/self/fd/{fd}");
+        let e = read_file(Path::new(&path), &small(100_000)).unwrap_err();
+        assert_eq!(e.code(), steermap::ErrorCode::LimitExceeded);
+        assert!(e.message().contains("100001+ bytes"), "{}", e.message());
+        child.kill().unwrap();
+        child.wait().unwrap();
+
+        // within the limit, a pipe is read to its end
+        let mut child = std::process::Command::new("head")
+            .args(["-c", "5000", "/dev/zero"])
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let fd = child.stdout.as_ref().unwrap().as_raw_fd();
+        let path = format!("/proc/self/fd/{fd}");
+        assert_eq!(
+            read_file(Path::new(&path), &small(5000)).unwrap().len(),
+            5000
+        );
+        child.wait().unwrap();
+
+        // a regular file is refused by its length, before reading
+        let tmp = std::env::temp_dir().join(format!("steermap-io-test-{}", std::process::id()));
+        std::fs::write(&tmp, [0u8; 10]).unwrap();
+        let e = read_file(&tmp, &small(9)).unwrap_err();
+        assert!(e.message().contains("file is 10 bytes"), "{}", e.message());
+        std::fs::remove_file(&tmp).unwrap();
+    }
 }

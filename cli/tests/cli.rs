@@ -364,3 +364,149 @@ fn error_convention_and_generated_code_table() {
         }
     }
 }
+
+/// §6.1: α is parsed as binary64 (`1.00000001` would round to 1.0 in f32, `-1e-50` to -0.0)
+/// and checked first: α, then the step, then the input (here of the wrong shape and missing).
+#[test]
+fn apply_alpha_binary64_and_check_order() {
+    let dir = tmpdir();
+    let a1 = write_a1(&dir);
+    let input = dir.join("in.safetensors");
+    let output = dir.join("out.safetensors");
+    // d = 2 for the artifact; this input has d = 3 (hidden_size_mismatch if it were looked at)
+    write_input(&input, &[("hidden", vec![1, 3], vec![0.0; 3])]);
+    let apply = |extra: &[&str]| {
+        let mut v: Vec<&str> = vec![
+            "apply",
+            a1.to_str().unwrap(),
+            "--input",
+            input.to_str().unwrap(),
+            "--output",
+            output.to_str().unwrap(),
+        ];
+        v.extend_from_slice(extra);
+        run(&v)
+    };
+    for alpha in ["1.00000001", "-1e-50", "1.0000000000000002", "NaN", "inf"] {
+        let o = apply(&["--step", "0", "--alpha", alpha]);
+        assert_eq!(o.status.code(), Some(1), "alpha {alpha}: {}", stderr(&o));
+        assert!(
+            stderr(&o).starts_with("error[invalid_alpha]: "),
+            "alpha {alpha}: {}",
+            stderr(&o)
+        );
+        // α before the step
+        let o = apply(&["--step", "9", "--alpha", alpha]);
+        assert!(
+            stderr(&o).starts_with("error[invalid_alpha]: "),
+            "alpha {alpha}: {}",
+            stderr(&o)
+        );
+    }
+    // the step before the input
+    let o = apply(&["--step", "9", "--alpha", "1"]);
+    assert!(
+        stderr(&o).starts_with("error[step_out_of_range]: "),
+        "{}",
+        stderr(&o)
+    );
+    // α = 1 and α = 0 are in range: now the input's shape is reported
+    for alpha in ["1", "0", "-0"] {
+        let o = apply(&["--step", "0", "--alpha", alpha]);
+        assert!(
+            stderr(&o).starts_with("error[hidden_size_mismatch]: "),
+            "alpha {alpha}: {}",
+            stderr(&o)
+        );
+    }
+    // α and step are checked before the input is even read
+    let missing = dir.join("missing.safetensors");
+    let o = run(&[
+        "apply",
+        a1.to_str().unwrap(),
+        "--input",
+        missing.to_str().unwrap(),
+        "--output",
+        output.to_str().unwrap(),
+        "--step",
+        "0",
+        "--alpha",
+        "1.00000001",
+    ]);
+    assert!(
+        stderr(&o).starts_with("error[invalid_alpha]: "),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!output.exists());
+}
+
+/// §7 / §2.1 step 2: an input whose header length N exceeds max_header_bytes (16 MiB) is
+/// `limit_exceeded`, decided on N before anything else (the file itself is 16 bytes).
+#[test]
+fn apply_input_header_over_max_header_bytes() {
+    let dir = tmpdir();
+    let a1 = write_a1(&dir);
+    let output = dir.join("out.safetensors");
+    for (n, code) in [
+        ((16u64 << 20) + 1, "limit_exceeded"),
+        (u64::MAX, "limit_exceeded"),
+    ] {
+        let input = dir.join("big-header.safetensors");
+        let mut bytes = n.to_le_bytes().to_vec();
+        bytes.extend_from_slice(b"{}      ");
+        std::fs::write(&input, &bytes).unwrap();
+        let o = run(&[
+            "apply",
+            a1.to_str().unwrap(),
+            "--input",
+            input.to_str().unwrap(),
+            "--output",
+            output.to_str().unwrap(),
+            "--step",
+            "0",
+        ]);
+        assert_eq!(o.status.code(), Some(1));
+        assert!(
+            stderr(&o).starts_with(&format!("error[{code}]: ")),
+            "N = {n}: {}",
+            stderr(&o)
+        );
+        assert!(!output.exists());
+    }
+}
+
+/// `validate /dev/stdin`: a pipe is read like a file (its length is unknown), so a valid
+/// artifact fed on stdin validates and garbage is reported with its code. The limit on pipes
+/// (a read stops after max_file_bytes + 1 bytes) is tested with a small limit in `io.rs`
+/// (`read_file_bounds_pipes_and_devices`): the CLI's limit is the spec's 4 GiB.
+#[test]
+fn validate_stdin_pipe() {
+    use std::io::Write;
+    use std::process::Stdio;
+    let dir = tmpdir();
+    let a1 = write_a1(&dir);
+    let bytes = std::fs::read(&a1).unwrap();
+    for (feed, ok) in [(bytes.clone(), true), (bytes[..20].to_vec(), false)] {
+        let mut child = bin()
+            .args(["validate", "/dev/stdin"])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        child.stdin.take().unwrap().write_all(&feed).unwrap();
+        let o = child.wait_with_output().unwrap();
+        if ok {
+            assert!(o.status.success(), "{}", stderr(&o));
+            assert_eq!(stdout(&o).trim(), "valid");
+        } else {
+            assert_eq!(o.status.code(), Some(1));
+            assert!(
+                stderr(&o).starts_with("error[truncated]: "),
+                "{}",
+                stderr(&o)
+            );
+        }
+    }
+}
