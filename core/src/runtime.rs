@@ -53,6 +53,8 @@ pub struct Scratch {
     nn: NnScratch,
     /// Nearest source row of each steered token (DiMaS), one per entry of `steered`.
     found: Vec<Option<usize>>,
+    /// Steered rows `c · n_tokens + p` of the last [`Prepared::apply_batch`].
+    batch_rows: Vec<usize>,
     /// Statistics of the last nearest-neighbour search, per step.
     stats: Vec<SearchStats>,
     sizes: ScratchSizes,
@@ -83,8 +85,8 @@ impl Scratch {
 
     /// Grows the buffers of [`Prepared::apply_batch`] to `rows` steered tokens in one batch.
     fn fit_batch(&mut self, rows: usize) {
-        if self.steered.capacity() < rows {
-            self.steered.reserve(rows - self.steered.len());
+        if self.batch_rows.capacity() < rows {
+            self.batch_rows.reserve(rows - self.batch_rows.len());
         }
         if self.found.len() < rows {
             self.found.resize(rows, None);
@@ -387,13 +389,13 @@ impl Prepared {
             }
         }
         let per = per.unwrap_or(0);
-        scratch.steered.clear();
+        scratch.batch_rows.clear();
         if per == 0 {
             self.check(step, &[], n_tokens, alpha)?;
         }
         if n_calls == 0 || per == 0 {
             // An empty batch changes nothing.
-            return Ok(&scratch.steered);
+            return Ok(&scratch.batch_rows);
         }
         // Every block is validated before any is changed.
         let mut st = None;
@@ -401,47 +403,43 @@ impl Prepared {
             st = Some(self.check(step, block, n_tokens, alpha)?);
         }
         let Some(st) = st else {
-            return Ok(&scratch.steered);
+            return Ok(&scratch.batch_rows);
         };
         scratch.fit(self.sizes);
         scratch.fit_batch(n_calls * self.cfg.tokens.len());
         let alpha = f64::from(alpha);
         let MapState::Dimas { index, image } = &st.map else {
             // No search to share: one call at a time.
-            let mut rows = std::mem::take(&mut scratch.steered);
-            rows.clear();
             for (c, block) in blocks.chunks_exact_mut(per).enumerate() {
                 run(&self.cfg, st, step, scratch, block, alpha);
-                rows.extend(scratch.steered.iter().map(|&p| c * n_tokens + p));
+                let steered = scratch.steered.iter().map(|&p| c * n_tokens + p);
+                scratch.batch_rows.extend(steered);
             }
-            scratch.steered = rows;
-            return Ok(&scratch.steered);
+            return Ok(&scratch.batch_rows);
         };
         // Gates of every call; the steered rows of the whole batch go to `steered`.
-        let mut rows = std::mem::take(&mut scratch.steered);
-        rows.clear();
         for (c, block) in blocks.chunks_exact(per).enumerate() {
             gate(&self.cfg, st, scratch, block);
-            rows.extend(scratch.steered.iter().map(|&p| c * n_tokens + p));
+            let steered = scratch.steered.iter().map(|&p| c * n_tokens + p);
+            scratch.batch_rows.extend(steered);
         }
-        scratch.steered = rows;
         // §6.5: α = 0 leaves the blocks bit-for-bit unchanged.
         if alpha == 0.0 {
-            return Ok(&scratch.steered);
+            return Ok(&scratch.batch_rows);
         }
-        let k = scratch.steered.len();
+        let k = scratch.batch_rows.len();
         if let Some(found) = scratch.found.get_mut(..k) {
-            index.search_many(blocks, d, &scratch.steered, found, &mut scratch.nn);
+            index.search_many(blocks, d, &scratch.batch_rows, found, &mut scratch.nn);
         }
         if let Some(s) = scratch.stats.get_mut(step) {
             *s = scratch.nn.last_stats();
         }
-        for (&r, &f) in scratch.steered.iter().zip(&scratch.found) {
+        for (&r, &f) in scratch.batch_rows.iter().zip(&scratch.found) {
             if let (Some(h), Some(i)) = (blocks.get_mut(r * d..(r + 1) * d), f) {
                 blend(h, image.get(i * d..(i + 1) * d), alpha);
             }
         }
-        Ok(&scratch.steered)
+        Ok(&scratch.batch_rows)
     }
 }
 

@@ -38,6 +38,20 @@ fn check(rows: &[f32], d: usize, queries: &[Vec<f32>]) -> usize {
         }
         evals += scratch.last_stats().exact_evaluations;
     }
+    // The blocked multi-query search (one GEMM per block of undecided queries) agrees too, on
+    // all queries at once (more than one block) and on a reversed selection.
+    let flat: Vec<f32> = queries.iter().flatten().copied().collect();
+    let want: Vec<Option<usize>> = queries.iter().map(|q| brute_force(rows, d, q)).collect();
+    let reversed: Vec<usize> = (0..queries.len()).rev().collect();
+    for strategy in [Strategy::GemvFilter, Strategy::BruteForce, Strategy::Auto] {
+        idx.set_strategy(strategy);
+        let mut got = vec![Some(usize::MAX); queries.len()];
+        idx.search_many(&flat, d, &[], &mut got, &mut scratch);
+        assert_eq!(got, want, "search_many {strategy:?}");
+        idx.search_many(&flat, d, &reversed, &mut got, &mut scratch);
+        let want_rev: Vec<Option<usize>> = reversed.iter().map(|&j| want[j]).collect();
+        assert_eq!(got, want_rev, "search_many reversed {strategy:?}");
+    }
     evals / queries.len().max(1)
 }
 

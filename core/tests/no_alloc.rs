@@ -81,6 +81,27 @@ fn apply_does_not_allocate() {
             0,
             "{method:?} {agg:?} Prepared::apply allocated"
         );
+        // The blocked batch path (one GEMM over every steered token of every call).
+        let mut prepared = prepared;
+        for strategy in [Strategy::Auto, Strategy::GemvFilter, Strategy::BruteForce] {
+            prepared.set_nn_strategy(strategy);
+            let calls = 8;
+            let mut scratch = prepared.scratch_for_batch(calls);
+            let mut blocks: Vec<f32> = (0..calls * 5 * d).map(|_| rnd()).collect();
+            let before = ALLOCS.load(Ordering::SeqCst);
+            for m in [0, 1, 0, 1] {
+                let steered = prepared
+                    .apply_batch(&mut scratch, m, &mut blocks, calls, 5, 0.5)
+                    .unwrap();
+                assert_eq!(steered.len(), 3 * calls);
+                let _ = prepared.apply(&mut scratch, m, &mut blocks[..5 * d], 5, 1.0);
+            }
+            assert_eq!(
+                ALLOCS.load(Ordering::SeqCst) - before,
+                0,
+                "{method:?} {agg:?} {strategy:?} Prepared::apply_batch allocated"
+            );
+        }
         let mut s = Steerer::new(&artifact);
         for strategy in [Strategy::Auto, Strategy::GemvFilter, Strategy::BruteForce] {
             s.set_nn_strategy(strategy);
