@@ -1,7 +1,8 @@
 // steermap viewer: loads artifacts with the wasm runtime (`--target web` build, copied next to
 // this file by scripts/build-viewer.sh), one Web Worker (worker.mjs) per artifact, and shows
-// manifest, validation, per-step statistics and a 2-D PCA view per step. Every steered point and every gate decision shown comes from
-// `Steerer.apply`; analysis.mjs only projects and summarises for display.
+// manifest, validation, per-step statistics and a 2-D PCA view per step. Every steered point
+// and every gate decision shown comes from `Steerer.apply`; analysis.mjs only projects and
+// summarises for display.
 import init, * as steermap from './steermap_wasm.js';
 
 const $ = (sel, root = document) => root.querySelector(sel);

@@ -93,7 +93,7 @@ try {
 const MIME = { '.html': 'text/html', '.mjs': 'text/javascript', '.js': 'text/javascript', '.wasm': 'application/wasm',
   '.css': 'text/css', '.json': 'application/json', '.png': 'image/png' };
 
-function serve(demoDir, onResults) {
+function serve(demoDir, onResults, driver = DRIVER) {
   const roots = [['/vectors/', vectorsDir], ['/demo/', demoDir], ['/', viewerDir]];
   const server = http.createServer((req, res) => {
     const url = new URL(req.url, 'http://127.0.0.1');
@@ -104,7 +104,7 @@ function serve(demoDir, onResults) {
       return;
     }
     const send = (type, body) => res.writeHead(200, { 'content-type': type, 'cache-control': 'no-store' }).end(body);
-    if (url.pathname === '/driver.mjs') return send('text/javascript', DRIVER);
+    if (url.pathname === '/driver.mjs') return send('text/javascript', driver);
     if (url.pathname === '/test.html') {
       const html = readFileSync(path.join(viewerDir, 'index.html'), 'utf8')
         .replace('</body>', '<script type="module" src="/driver.mjs"></script>\n</body>');
@@ -297,3 +297,48 @@ test('wasm accessors for the viewer: Artifact.stepTensor, errorCatalogue', () =>
   assert.equal(cat.find((e) => e.code === 'image_mismatch').clause, '§4.4');
   a.free(); sparse.free();
 });
+
+// Opt-in (STEERMAP_VIEWER_BIG=1): a paper-sized artifact (~200 MB: n = 3500, d = 720, M = 10)
+// loads in the Web Worker without freezing the page: a 20 ms timer on the main thread must
+// never stall for more than STEERMAP_VIEWER_MAX_GAP_MS (default 250 ms) while it loads.
+const BIG_DRIVER = `
+let maxGap = 0, last = performance.now();
+const iv = setInterval(() => { const n = performance.now(); maxGap = Math.max(maxGap, n - last); last = n; }, 20);
+try {
+  await window.steermapViewer.ready;
+  const t0 = performance.now();
+  const progress = new Set();
+  const obs = new MutationObserver(() => document.querySelectorAll('.artifact .progress').forEach((p) => progress.add(p.textContent)));
+  obs.observe(document.body, { subtree: true, childList: true, characterData: true });
+  const pane = await window.steermapViewer.loadUrl('/demo/big.steer.safetensors');
+  clearInterval(iv); obs.disconnect();
+  fetch('/results', { method: 'POST', body: JSON.stringify({ ms: performance.now() - t0, maxGap, state: pane.dataset.state,
+    rows: pane.querySelectorAll('table.steps tbody tr').length, steered: !!pane.querySelector('.readout')?.dataset.steered,
+    progress: [...progress] }) });
+} catch (e) { fetch('/results', { method: 'POST', body: JSON.stringify({ fatal: String(e?.stack ?? e) }) }); }`;
+
+test('viewer: a ~200 MB artifact loads in the worker without freezing the page',
+  { skip: (skip || process.env.STEERMAP_VIEWER_BIG !== '1') && 'opt-in: STEERMAP_VIEWER_BIG=1' }, async (t) => {
+    const chromium = findChromium();
+    assert.ok(chromium, 'Chromium not found');
+    requireFile(path.join(viewerDir, 'index.html'), 'viewer (run scripts/build-viewer.sh)');
+    const dir = mkdtempSync(path.join(os.tmpdir(), 'steermap-viewer-big-'));
+    try {
+      const gen = spawnSync(requireFile(nativeExample('gen_artifact'), 'gen_artifact example'),
+        [path.join(dir, 'big.steer.safetensors'), '--n', '3500', '--d', '720', '--steps', '10', '--gate', 'mixed'], { encoding: 'utf8' });
+      assert.equal(gen.status, 0, gen.stderr);
+      let resolve;
+      const results = new Promise((r) => { resolve = r; });
+      const server = await serve(dir, (r) => resolve(r), BIG_DRIVER);
+      try {
+        const r = await runPage(chromium, `http://127.0.0.1:${server.address().port}/test.html`, results);
+        assert.ok(!r.fatal, r.fatal);
+        t.diagnostic(`201 MB artifact: loaded in ${r.ms.toFixed(0)} ms; longest main-thread stall ${r.maxGap.toFixed(0)} ms; progress: ${r.progress.join(' | ')}`);
+        assert.equal(r.state, 'valid');
+        assert.equal(r.rows, 10);
+        assert.ok(r.steered);
+        assert.ok(r.maxGap < Number(process.env.STEERMAP_VIEWER_MAX_GAP_MS ?? 250), `main thread stalled ${r.maxGap} ms`);
+        assert.ok(r.progress.some((p) => /step \d+ of 10/.test(p)), 'progress shown');
+      } finally { server.close(); }
+    } finally { rmSync(dir, { recursive: true, force: true }); }
+  });
