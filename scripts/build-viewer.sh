@@ -1,8 +1,11 @@
 #!/usr/bin/env bash
-# Builds the steermap browser viewer into target/viewer/ (or $1): the static page in viewer/
-# plus the wasm runtime's `--target web` build (wasm/pkg/web, built by scripts/build-wasm.sh,
-# which this script runs when the build is missing). Plain files, no npm toolchain and nothing
-# fetched: the result works offline, served by `steermap view` or any static HTTP server.
+# Builds the steermap browser viewer into target/viewer/ (or $1) from the static page in viewer/
+# and the wasm runtime's `--target web` build (wasm/pkg/web, built by scripts/build-wasm.sh,
+# which this script runs when the build is missing):
+#   index.html  one self-contained file (viewer/bundle.mjs inlines CSS, scripts, the worker and
+#               the wasm module): works offline, from file:// and served by `steermap view`;
+#   dev/        the same page as separate ES modules (needs HTTP; for reading and debugging).
+# Only node (no npm packages) and cp; nothing is fetched.
 # Environment: STEERMAP_VIEWER_OUT (default target/viewer).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -13,7 +16,10 @@ if [ ! -f wasm/pkg/web/steermap_wasm.js ] || ! grep -q stepTensor wasm/pkg/web/s
   bash scripts/build-wasm.sh
 fi
 rm -rf "$OUT"
-mkdir -p "$OUT"
-cp viewer/index.html viewer/viewer.css viewer/app.mjs viewer/worker.mjs viewer/analysis.mjs "$OUT/"
-cp wasm/pkg/web/steermap_wasm.js wasm/pkg/web/steermap_wasm_bg.wasm "$OUT/"
+mkdir -p "$OUT/dev"
+# dev/: the page as separate ES modules (needs an HTTP origin; easiest to read and debug).
+cp viewer/index.html viewer/viewer.css viewer/app.mjs viewer/worker.mjs viewer/analysis.mjs "$OUT/dev/"
+cp wasm/pkg/web/steermap_wasm.js wasm/pkg/web/steermap_wasm_bg.wasm "$OUT/dev/"
+# index.html: one self-contained file (CSS, scripts, worker and wasm inlined): offline, HTTP, file://.
+node viewer/bundle.mjs viewer wasm/pkg/web "$OUT/index.html"
 say "done: $OUT ($(du -sh "$OUT" | cut -f1)); serve it with: steermap view FILE..."

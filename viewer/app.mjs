@@ -3,7 +3,6 @@
 // manifest, validation, per-step statistics and a 2-D PCA view per step. Every steered point
 // and every gate decision shown comes from `Steerer.apply`; analysis.mjs only projects and
 // summarises for display.
-import init, * as steermap from './steermap_wasm.js';
 
 const $ = (sel, root = document) => root.querySelector(sel);
 const statusEl = $('#status');
@@ -76,7 +75,10 @@ function manifestBlock(m) {
 
 /** A Web Worker (worker.mjs) holding one artifact; `call(op, args)` → Promise of its result. */
 function spawnWorker(onProgress) {
-  const w = new Worker(new URL('./worker.mjs', import.meta.url), { type: 'module' });
+  // The single-file build (bundle.mjs) defines STEERMAP_WORKER_URL: a classic worker from a blob
+  // URL, the only kind Chromium starts on a file:// page.
+  const w = globalThis.STEERMAP_WORKER_URL ? new Worker(globalThis.STEERMAP_WORKER_URL)
+    : new Worker(new URL('./worker.mjs', import.meta.url), { type: 'module' });
   const pending = new Map();
   let seq = 0;
   w.onmessage = ({ data }) => {
@@ -300,8 +302,6 @@ export function loadUrl(url) {
 }
 
 async function main() {
-  await init({ module_or_path: new URL('./steermap_wasm_bg.wasm', import.meta.url) });
-  catalogue = new Map(steermap.errorCatalogue().map((e) => [e.code, e]));
   const picker = $('#picker');
   picker.addEventListener('change', () => loadFiles([...picker.files]));
   const drop = $('#drop');

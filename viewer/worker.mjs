@@ -7,7 +7,7 @@ import { gateInPlane, gateProbability, meanDisplacement, norm, pca2, project, su
 
 const SAMPLE_CAP = 2000; // rows per role used for the PCA plot and the firing rates
 let ctx = null;
-const ready = init({ module_or_path: new URL('./steermap_wasm_bg.wasm', import.meta.url) });
+const ready = init({ module_or_path: new URL('./steermap_wasm_bg.wasm', import.meta.url) }); // bundle.mjs: inlined bytes
 const progress = (text) => postMessage({ progress: text });
 const errorOf = (e) => ({ code: e?.code ?? null, name: e?.name ?? 'Error', message: String(e?.message ?? e) });
 
@@ -59,7 +59,9 @@ async function load({ file, bytes, url }) {
   }
   progress(`parsing and validating ${(bytes.length / 1e6).toFixed(1)} MB…`);
   let artifact;
-  try { artifact = steermap.loadArtifact(bytes); } catch (e) { return { size: bytes.length, error: errorOf(e) }; }
+  try { artifact = steermap.loadArtifact(bytes); } catch (e) {
+    return { size: bytes.length, error: errorOf(e), catalogue: steermap.errorCatalogue() };
+  }
   bytes = null;
   progress('deep validation (§4.4)…');
   let deepError = null;

@@ -2,12 +2,13 @@
 // Chromium. A driver script injected into the page opens files through the real file picker
 // (input.files + change), moves the α slider and picks samples, and POSTs what the DOM shows;
 // Node checks it against the manifest and against `Steerer.apply` of the Node build of the same
-// wasm module (bit-identical). Then a screenshot of the viewer with two artifacts is taken into
+// wasm module (bit-identical). A copy of the single-file page is opened from file://. Then a
+// screenshot of the viewer with two artifacts is taken into
 // target/viewer-shots/viewer.png (docs/viewer.png is a copy). Chromium lookup and
 // STEERMAP_SKIP_BROWSER=1 as in browser.test.mjs.
 import assert from 'node:assert/strict';
 import { spawn, spawnSync } from 'node:child_process';
-import { existsSync, mkdirSync, mkdtempSync, readFileSync, rmSync, statSync } from 'node:fs';
+import { existsSync, mkdirSync, mkdtempSync, readFileSync, rmSync, statSync, writeFileSync } from 'node:fs';
 import http from 'node:http';
 import os from 'node:os';
 import path from 'node:path';
@@ -250,6 +251,44 @@ test('viewer in headless Chromium: manifest, steps, α slider = wasm apply, malf
         assert.equal(empty.code, 'truncated');
         assert.match(empty.validationText, /not a steermap artifact/);
         assert.deepEqual(empty.rows, []);
+      });
+
+      await t.test('file://: the single-file index.html works without a server', async () => {
+        // The page is opened from disk; a driver appended to a copy opens a vector through the
+        // file picker and reports to this process's server (a no-cors POST from the null origin).
+        const bytes = readFileSync(path.join(vectorsDir, VALID)).toString('base64');
+        const fileDriver = `<script type="module">
+const post = (o) => fetch('${base}/results', { method: 'POST', mode: 'no-cors', body: JSON.stringify(o) });
+try {
+  await window.steermapViewer.ready;
+  const dt = new DataTransfer();
+  dt.items.add(new File([Uint8Array.from(atob('${bytes}'), (c) => c.charCodeAt(0))], 'from-disk.steer.safetensors'));
+  const picker = document.getElementById('picker');
+  picker.files = dt.files;
+  picker.dispatchEvent(new Event('change'));
+  let pane;
+  for (let i = 0; i < 400 && !(pane = document.querySelector('.artifact[data-state]')); i++) await new Promise((r) => setTimeout(r, 50));
+  const r = pane?.querySelector('.readout');
+  for (let i = 0; i < 200 && r && !r.dataset.steered; i++) await new Promise((x) => setTimeout(x, 50));
+  await post({ protocol: location.protocol, state: pane?.dataset.state, rows: pane?.querySelectorAll('table.steps tbody tr').length,
+    steered: r?.dataset.steered ?? null, text: document.body.textContent.slice(0, 300) });
+} catch (e) { await post({ fatal: String(e?.stack ?? e) }); }
+</script>`;
+        const dir = mkdtempSync(path.join(os.tmpdir(), 'steermap-viewer-file-'));
+        try {
+          const html = readFileSync(path.join(viewerDir, 'index.html'), 'utf8').replace('</body>', () => `${fileDriver}\n</body>`);
+          const page = path.join(dir, 'viewer.html');
+          writeFileSync(page, html);
+          let resolveFile;
+          const fileResults = new Promise((r) => { resolveFile = r; });
+          resolve = resolveFile;
+          const r = await runPage(chromium, `file://${page}`, fileResults);
+          assert.ok(!r.fatal, r.fatal);
+          assert.equal(r.protocol, 'file:');
+          assert.equal(r.state, 'valid', r.text);
+          assert.equal(r.rows, 1);
+          assert.ok(JSON.parse(r.steered).length > 0, 'a steered point from the worker');
+        } finally { rmSync(dir, { recursive: true, force: true }); }
       });
 
       await t.test('screenshot', async () => {
