@@ -510,3 +510,71 @@ fn validate_stdin_pipe() {
         }
     }
 }
+
+/// Binding behaviour (docs/wasm.md and docs/python-binding.md "Argument types"): activations
+/// are F32, or F16/BF16 (widened exactly); any other dtype is `dtype_mismatch` naming the
+/// expectation, never converted; a rank above 3 is `hidden_size_mismatch` naming the shapes.
+#[test]
+fn apply_input_dtype_and_rank() {
+    struct V(safetensors::Dtype, Vec<usize>, Vec<u8>);
+    impl safetensors::View for &V {
+        fn dtype(&self) -> safetensors::Dtype {
+            self.0
+        }
+        fn shape(&self) -> &[usize] {
+            &self.1
+        }
+        fn data(&self) -> std::borrow::Cow<'_, [u8]> {
+            std::borrow::Cow::Borrowed(&self.2)
+        }
+        fn data_len(&self) -> usize {
+            self.2.len()
+        }
+    }
+    let dir = tmpdir();
+    let a1 = write_a1(&dir);
+    let input = dir.join("in.safetensors");
+    let output = dir.join("out.safetensors");
+    let apply = |v: V| {
+        let bytes = safetensors::serialize([("hidden", &v)], None).unwrap();
+        std::fs::write(&input, bytes).unwrap();
+        run(&[
+            "apply",
+            a1.to_str().unwrap(),
+            "--input",
+            input.to_str().unwrap(),
+            "--output",
+            output.to_str().unwrap(),
+            "--step",
+            "0",
+        ])
+    };
+    use safetensors::Dtype as D;
+    for (dtype, size) in [(D::F64, 8), (D::I32, 4), (D::U8, 1), (D::I64, 8)] {
+        let o = apply(V(dtype, vec![1, 2], vec![0; 2 * size]));
+        assert_eq!(o.status.code(), Some(1));
+        let err = stderr(&o);
+        assert!(
+            err.starts_with("error[dtype_mismatch]: ")
+                && err.contains("activations must be F32, F16 or BF16"),
+            "{dtype:?}: {err}"
+        );
+    }
+    // F16 and BF16 are widened (exactly): 1.0 is 0x3c00 / 0x3f80
+    for (dtype, one) in [(D::F16, 0x3c00u16), (D::BF16, 0x3f80u16)] {
+        let data = [one, 0].iter().flat_map(|x| x.to_le_bytes()).collect();
+        let o = apply(V(dtype, vec![1, 2], data));
+        assert!(o.status.success(), "{dtype:?}: {}", stderr(&o));
+        let bytes = std::fs::read(&output).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        assert_eq!(st.tensor("hidden").unwrap().dtype(), D::F32);
+    }
+    let o = apply(V(D::F32, vec![1, 1, 1, 2], vec![0; 8]));
+    assert_eq!(o.status.code(), Some(1));
+    let err = stderr(&o);
+    assert!(
+        err.starts_with("error[hidden_size_mismatch]: ")
+            && err.contains("[calls, n_tokens, 2], [n_tokens, 2] or [2]"),
+        "{err}"
+    );
+}

@@ -199,9 +199,17 @@ pub fn error_catalogue() -> Result<JsValue, JsValue> {
 
 /// Loads and validates (spec §2–§4.3) a steering artifact from the bytes of a
 /// `.steer.safetensors` file. Throws a `SteermapError` on any failure.
+/// `bytes` must be a `Uint8Array`; anything else (a string, an `ArrayBuffer`, a plain array)
+/// throws a `TypeError` (binding behaviour, docs/wasm.md "Argument types").
 #[wasm_bindgen(js_name = loadArtifact)]
-pub fn load_artifact(bytes: &[u8]) -> Result<Artifact, JsValue> {
-    steermap::Artifact::from_bytes(bytes)
+pub fn load_artifact(
+    #[wasm_bindgen(unchecked_param_type = "Uint8Array")] bytes: JsValue,
+) -> Result<Artifact, JsValue> {
+    let bytes = bytes
+        .dyn_into::<js_sys::Uint8Array>()
+        .map_err(|v| type_error(&format!("bytes must be a Uint8Array, got {}", js_type(&v))))?
+        .to_vec();
+    steermap::Artifact::from_bytes(&bytes)
         .map(|inner| Artifact { inner })
         .map_err(|e| js_error(&e))
 }
@@ -277,6 +285,52 @@ pub struct Steerer {
     inner: steermap::Steerer,
 }
 
+fn type_error(message: &str) -> JsValue {
+    js_sys::TypeError::new(message).into()
+}
+
+/// What a JS value is, for a `TypeError` message: `string`, `Float64Array`, `Array`, ….
+fn js_type(v: &JsValue) -> String {
+    if v.is_object() {
+        if let Ok(ctor) = Reflect::get(v, &JsValue::from_str("constructor")) {
+            if let Ok(name) = Reflect::get(&ctor, &JsValue::from_str("name")) {
+                if let Some(name) = name.as_string() {
+                    return name;
+                }
+            }
+        }
+        return "object".to_owned();
+    }
+    v.js_typeof().as_string().unwrap_or_default()
+}
+
+/// `apply`'s block: a Float32Array (copied), or an Array of numbers (each rounded to f32, as
+/// `Float32Array.from` does). Anything else is a `TypeError`, never a silent conversion: other
+/// typed arrays (Float64Array, Int32Array, …), strings, and arrays holding a non-number.
+fn hidden_arg(v: &JsValue) -> Result<Vec<f32>, JsValue> {
+    if let Some(a) = v.dyn_ref::<Float32Array>() {
+        return Ok(a.to_vec());
+    }
+    let expected = "hidden must be a Float32Array or an Array of numbers";
+    let Some(array) = v.dyn_ref::<js_sys::Array>() else {
+        return Err(type_error(&format!("{expected}, got {}", js_type(v))));
+    };
+    let mut out = Vec::with_capacity(array.length() as usize);
+    for (i, x) in array.iter().enumerate() {
+        match x.as_f64() {
+            #[allow(clippy::cast_possible_truncation)]
+            Some(x) => out.push(x as f32),
+            None => {
+                return Err(type_error(&format!(
+                    "{expected}, got an Array whose element {i} is a {}",
+                    js_type(&x)
+                )));
+            }
+        }
+    }
+    Ok(out)
+}
+
 fn to_u32(v: &[usize]) -> Vec<u32> {
     // Token indices are < max_token_index (§7, ≤ 2^32 for any sane configuration).
     v.iter()
@@ -318,11 +372,11 @@ impl Steerer {
     pub fn apply(
         &mut self,
         step: f64,
-        hidden: Vec<f32>,
+        #[wasm_bindgen(unchecked_param_type = "Float32Array | number[]")] hidden: JsValue,
         #[wasm_bindgen(js_name = nTokens)] n_tokens: f64,
         alpha: Option<f64>,
     ) -> Result<JsValue, JsValue> {
-        let mut hidden = hidden;
+        let mut hidden = hidden_arg(&hidden)?;
         let alpha = alpha.map_or_else(|| self.inner.default_alpha(), alpha_arg);
         let steered = self
             .inner
@@ -345,15 +399,24 @@ impl Steerer {
     pub fn apply_in_place(
         &mut self,
         step: f64,
-        hidden: &mut [f32],
+        #[wasm_bindgen(unchecked_param_type = "Float32Array")] hidden: JsValue,
         #[wasm_bindgen(js_name = nTokens)] n_tokens: f64,
         alpha: Option<f64>,
     ) -> Result<Vec<u32>, JsValue> {
+        // Only a Float32Array can be steered in place: a converted copy would be dropped.
+        let array = hidden.dyn_into::<Float32Array>().map_err(|v| {
+            type_error(&format!(
+                "hidden must be a Float32Array (it is steered in place), got {}",
+                js_type(&v)
+            ))
+        })?;
+        let mut values = array.to_vec();
         let alpha = alpha.map_or_else(|| self.inner.default_alpha(), alpha_arg);
         let steered = self
             .inner
-            .apply(index_arg(step), hidden, index_arg(n_tokens), alpha)
+            .apply(index_arg(step), &mut values, index_arg(n_tokens), alpha)
             .map_err(|e| js_error(&e))?;
+        array.copy_from(&values);
         Ok(to_u32(steered))
     }
 }

@@ -10,6 +10,25 @@ import numpy as np
 from .artifact import Artifact
 from .errors import ErrorCode, SteermapError
 
+BLOCK_DTYPES = "float32 (float16 and bfloat16 are widened to float32, exactly)"
+
+
+def block_arg(hidden) -> np.ndarray:
+    """``hidden`` as a float32 array, or a ``TypeError`` naming what is expected.
+
+    Binding behaviour, not format (docs/python-binding.md "Argument types"): a numpy array of
+    float32, float16 or bfloat16 (ml_dtypes); anything else (float64, integers, lists, strings)
+    is a type error, never a silent conversion. Checked before the §6.1 checks, as the native
+    binding does.
+    """
+    if not isinstance(hidden, np.ndarray):
+        raise TypeError(f"hidden must be a numpy.ndarray of {BLOCK_DTYPES}, got {type(hidden).__name__}")
+    if hidden.dtype == np.float32:
+        return hidden
+    if hidden.dtype == np.float16 or (hidden.dtype.itemsize == 2 and hidden.dtype.name == "bfloat16"):
+        return hidden.astype(np.float32)
+    raise TypeError(f"hidden must be a numpy.ndarray of {BLOCK_DTYPES}, got an array of dtype {hidden.dtype}")
+
 
 class _Step:
     __slots__ = ("w", "b", "A", "B", "source", "image", "shift", "rw", "rb", "rt", "rnorm2")
@@ -79,6 +98,7 @@ class Steerer:
     # ---------------------------------------------------------------- checks (§6.1)
 
     def check_call(self, step, hidden, n_tokens, alpha) -> tuple[float, np.ndarray]:
+        H = block_arg(hidden)  # a type error, before the §6.1 checks (as the native binding)
         if alpha is None:
             alpha = self.default_alpha
         if (
@@ -91,9 +111,6 @@ class Steerer:
         alpha = float(alpha)
         if not isinstance(step, numbers.Integral) or isinstance(step, bool) or not (0 <= step < self.num_steps):
             raise SteermapError(ErrorCode.STEP_OUT_OF_RANGE, f"step {step!r} is outside [0, {self.num_steps})")
-        H = np.asarray(hidden)
-        if H.dtype != np.float32:
-            H = H.astype(np.float32)
         if (
             not isinstance(n_tokens, numbers.Integral)
             or isinstance(n_tokens, bool)
@@ -105,6 +122,12 @@ class Steerer:
                 f"block has {H.size} values, n_tokens x d = {n_tokens!r} x {self.d}",
             )
         n_tokens = int(n_tokens)
+        if H.ndim != 1 and H.shape != (n_tokens, self.d):
+            # one call: (n_tokens, d) or flat (the native binding also takes a (batch, n_tokens, d) batch)
+            raise SteermapError(
+                ErrorCode.HIDDEN_SIZE_MISMATCH,
+                f"block has shape {H.shape}, expected (n_tokens, d) = ({n_tokens}, {self.d}) or flat",
+            )
         if self.tokens[-1] >= n_tokens:
             raise SteermapError(
                 ErrorCode.TOKEN_OUT_OF_RANGE, f"selected token {self.tokens[-1]} >= n_tokens {n_tokens}"
