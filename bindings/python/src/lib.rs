@@ -631,9 +631,10 @@ impl PySteerer {
             [_, _, _] => Err(mismatch(format!(
                 "(batch, {what}, d) = (batch, {rows}, {d})"
             ))),
-            _ => Err(PyValueError::new_err(format!(
-                "the block must have 1 (flat), 2 ({what}, d) or 3 (batch, {what}, d) \
-                 dimensions, got shape {shape:?}"
+            // A rank above 3 fails the §6.1 size check, as in the CLI and the reference
+            // (binding behaviour, docs/python-binding.md "Argument types").
+            _ => Err(mismatch(format!(
+                "1 (flat), 2 ({what}, d) = ({rows}, {d}) or 3 (batch, {rows}, {d}) dimensions"
             ))),
         }
     }

@@ -106,8 +106,10 @@ def test_wrong_shape_names_the_expected_shape():
     with pytest.raises(steermap.SteermapError) as e:
         s.apply(0, np.zeros((4, 8), np.float32), 4)  # token 4 >= 4
     assert e.value.code == "token_out_of_range"
-    with pytest.raises(ValueError, match="dimensions"):
+    # a rank above 3: the §6.1 size check, naming the expected shapes (as the CLI and reference)
+    with pytest.raises(steermap.SteermapError, match=r"expected 1 \(flat\), 2 \(n_tokens, d\) = \(6, 8\)") as e:
         s.apply(0, np.zeros((1, 1, 6, 8), np.float32), 6)
+    assert e.value.code == "hidden_size_mismatch"
 
 
 def test_bad_arguments_are_clear_errors_not_copies():
