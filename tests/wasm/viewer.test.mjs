@@ -147,20 +147,45 @@ async function runPage(chromium, url, results) {
   }
 }
 
-// Async: the page is served by this process, so a blocking spawnSync would starve the server.
-async function screenshot(chromium, url, out) {
+// Chromium's --screenshot does not wait for workers, so the shot is taken over the DevTools
+// protocol on a pipe (--remote-debugging-pipe: NUL-separated JSON on fds 3/4; no WebSocket or
+// puppeteer), once every pane is loaded and every readout shows a steered point. Async: the page
+// is served by this process.
+async function screenshot(chromium, url, out, panes) {
   const profile = mkdtempSync(path.join(os.tmpdir(), 'steermap-viewer-shot-'));
   const child = spawn(chromium, [...chromiumArgs(profile), '--hide-scrollbars', '--window-size=1500,2300',
-    '--virtual-time-budget=20000', `--screenshot=${out}`, url], { stdio: ['ignore', 'ignore', 'pipe'], detached: true });
+    '--remote-debugging-pipe', 'about:blank'], { stdio: ['ignore', 'ignore', 'pipe', 'pipe', 'pipe'], detached: true });
   let stderr = '';
   child.stderr.on('data', (d) => { stderr = (stderr + d).slice(-2000); });
-  let timer;
+  const waiting = new Map();
+  let buf = '', next = 0;
+  child.stdio[4].on('data', (d) => {
+    buf += d;
+    for (let i; (i = buf.indexOf('\0')) >= 0; buf = buf.slice(i + 1)) {
+      const msg = JSON.parse(buf.slice(0, i));
+      if (msg.id && waiting.has(msg.id)) { waiting.get(msg.id)(msg); waiting.delete(msg.id); }
+    }
+  });
+  const send = (method, params = {}, sessionId = undefined) => new Promise((resolve, reject) => {
+    const id = ++next;
+    waiting.set(id, (m) => (m.error ? reject(new Error(`${method}: ${JSON.stringify(m.error)}`)) : resolve(m.result)));
+    child.stdio[3].write(JSON.stringify({ id, method, params, sessionId }) + '\0');
+  });
   try {
-    await Promise.race([new Promise((r) => child.on('exit', r)),
-      new Promise((r) => { timer = setTimeout(r, 90_000); })]);
-    assert.ok(existsSync(out), `no screenshot written: ${stderr}`);
+    const { targetId } = await send('Target.createTarget', { url });
+    const { sessionId } = await send('Target.attachToTarget', { targetId, flatten: true });
+    const probe = `document.querySelectorAll('.artifact[data-state]').length + '/' + document.querySelectorAll('.readout[data-steered]').length`;
+    let state = '';
+    for (let i = 0; i < 600 && state !== `${panes}/${panes}`; i++) {
+      state = (await send('Runtime.evaluate', { expression: probe, returnByValue: true }, sessionId)).result.value;
+      await new Promise((r) => setTimeout(r, 50));
+    }
+    assert.equal(state, `${panes}/${panes}`, 'panes loaded / readouts shown before the screenshot');
+    const { data } = await send('Page.captureScreenshot', { format: 'png', captureBeyondViewport: true }, sessionId);
+    writeFileSync(out, Buffer.from(data, 'base64'));
+  } catch (e) {
+    throw new Error(`${e.message}\nchromium stderr (tail):\n${stderr}`);
   } finally {
-    clearTimeout(timer);
     try { process.kill(-child.pid, 'SIGKILL'); } catch { /* gone */ }
     rmSync(profile, { recursive: true, force: true });
   }
@@ -295,7 +320,7 @@ try {
         mkdirSync(shotsDir, { recursive: true });
         const out = path.join(shotsDir, 'viewer.png');
         rmSync(out, { force: true });
-        await screenshot(chromium, `${base}/index.html?load=/demo/demo.steer.safetensors&load=/vectors/${VALID}`, out);
+        await screenshot(chromium, `${base}/index.html?load=/demo/demo.steer.safetensors&load=/vectors/${VALID}`, out, 2);
         assert.ok(statSync(out).size > 10_000, 'screenshot too small');
         t.diagnostic(`screenshot: ${path.relative(repoRoot, out)}`);
       });
