@@ -55,6 +55,9 @@ cargo build --release --workspace --quiet
 step "WebAssembly build"
 bash scripts/build-wasm.sh
 
+step "Viewer (target/viewer/index.html, one self-contained file on the wasm build)"
+bash scripts/build-viewer.sh
+
 if ! command -v cc >/dev/null 2>&1 || ! command -v c++ >/dev/null 2>&1; then
   step "C and C++ compilers (Debian build-essential) for the C ABI tests"
   if [ "$(id -u)" = 0 ]; then
