@@ -138,6 +138,7 @@ fn inspect_human_and_json() {
         "plan none",
         "source F32 [2, 2]",
         "provenance",
+        "prepared index",
     ] {
         assert!(s.contains(needle), "missing {needle:?} in\n{s}");
     }
@@ -152,6 +153,13 @@ fn inspect_human_and_json() {
     );
     assert_eq!(v["steps"][0]["tensors"]["gate.weight"]["dtype"], "F32");
     assert_eq!(v["steps"].as_array().unwrap().len(), 2);
+    // The prepared index's own memory is reported and bounded (≤ 1.5× the sample bytes).
+    let extra = v["prepared"]["extra_bytes"].as_u64().unwrap();
+    let samples = v["prepared"]["sample_bytes_f32"].as_u64().unwrap();
+    assert!(
+        extra > 0 && samples > 0 && 2 * extra <= 3 * samples,
+        "{extra} {samples}"
+    );
 }
 
 #[test]

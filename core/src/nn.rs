@@ -49,7 +49,7 @@ const PROJECT_BLOCK: usize = 512;
 
 /// Queries per blocked GEMM of [`NnIndex::search_many`]: the source rows are streamed from
 /// memory once per block instead of once per query.
-pub const QUERY_BLOCK: usize = 32;
+pub const QUERY_BLOCK: usize = 128;
 
 /// Exact squared Euclidean distance used for every nearest-neighbour decision.
 #[inline]

@@ -4,17 +4,19 @@ use std::path::Path;
 use std::process::ExitCode;
 
 use serde_json::{Map, Value, json};
-use steermap::{Error, Step};
+use steermap::{Artifact, Error, Prepared, Step, StepMap};
 
 use crate::io::load_artifact;
 
 /// `inspect FILE [--json]`.
 pub fn run(file: &Path, as_json: bool) -> Result<ExitCode, Error> {
     let artifact = load_artifact(file)?;
+    let (extra, samples) = memory(&artifact);
     if as_json {
         let out = json!({
             "manifest": artifact.manifest().to_value(),
             "steps": artifact.steps().iter().enumerate().map(|(m, s)| step_json(m, s)).collect::<Vec<_>>(),
+            "prepared": {"extra_bytes": extra, "sample_bytes_f32": samples},
         });
         println!("{}", serde_json::to_string_pretty(&out).unwrap_or_default());
         return Ok(ExitCode::SUCCESS);
@@ -92,6 +94,19 @@ pub fn run(file: &Path, as_json: bool) -> Result<ExitCode, Error> {
             ),
         );
     }
+    line(
+        "prepared index",
+        format!(
+            "{:.2} MB beyond the sample matrices ({:.2} MB as f32 in memory, shared){}",
+            extra as f64 / 1e6,
+            samples as f64 / 1e6,
+            if samples > 0 {
+                format!(": {:.1} %", 100.0 * extra as f64 / samples as f64)
+            } else {
+                String::new()
+            }
+        ),
+    );
     print!("{out}");
     println!("  steps:");
     for (s, step) in artifact.steps().iter().enumerate() {
@@ -110,6 +125,22 @@ pub fn run(file: &Path, as_json: bool) -> Result<ExitCode, Error> {
         serde_json::to_string(&m.provenance).unwrap_or_default()
     );
     Ok(ExitCode::SUCCESS)
+}
+
+/// (bytes of the prepared runtime's own buffers, bytes of the DiMaS sample matrices as f32).
+fn memory(artifact: &Artifact) -> (usize, usize) {
+    let extra = Prepared::new(artifact).extra_bytes();
+    let samples = artifact
+        .steps()
+        .iter()
+        .map(|s| match &s.map {
+            StepMap::Dimas { source, image, .. } => {
+                4 * (source.values().len() + image.values().len())
+            }
+            _ => 0,
+        })
+        .sum();
+    (extra, samples)
 }
 
 fn step_json(m: usize, step: &Step) -> Value {
