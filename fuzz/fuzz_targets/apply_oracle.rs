@@ -23,7 +23,8 @@
 //!   (exact ties to the lowest index, `s = 0` does not fire), except the Platt boundary
 //!   ln(1/t − 1) (a libm value) and token-mean with |T| = 3 (1/3 is rounded).
 //! * Maps (§6.4): the value is computed in f64 and compared with the core's f32 with the
-//!   tolerance ½ ulp_f32 (the one final rounding the core documents) + an f64 error bound of the
+//!   tolerance ½ ulp_f32 (the one final rounding the core documents; `ulp32` returns twice the
+//!   ulp, so ½·ulp32 is one ulp, a margin for binade edges) + an f64 error bound of the
 //!   formula (a few u times the magnitudes involved; bounds are per formula below). A result
 //!   beyond the f32 range must be ±Inf (§6.8) exactly when the f64 value is past the rounding
 //!   threshold 2¹²⁸ − 2¹⁰³ (within the same bound).
@@ -225,7 +226,8 @@ fn ulp32(x: f64) -> f64 {
         return f64::from_bits(((-149i64 + 1023) as u64) << 52);
     }
     let e = a.log2().floor() as i64;
-    // 2^(e − 23), robust to log2 rounding at binade edges: take the larger candidate.
+    // 2^(e − 22): twice the ulp 2^(e − 23), so that a log2 rounded across a binade edge, or a
+    // result that rounded up into the next binade, is still covered.
     f64::from_bits(((e - 23 + 1 + 1023) as u64) << 52)
 }
 
