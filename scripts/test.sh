@@ -5,7 +5,7 @@
 # binding on the same vectors, the binding's tests, the Python test suite (exporter, LeRobot
 # integration, cross-implementation checks, closed-form oracle, packaging; with CI=true an
 # undeclared skip fails), the WebAssembly runs in Node and headless Chromium (and the npm
-# package), and a crates.io dry run of the core and the CLI.
+# package), a crates.io dry run of the core and the CLI, and a short run of every fuzz target.
 # Sets up first (scripts/setup.sh, idempotent). Exit status is non-zero if any stage failed.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -47,6 +47,7 @@ stage "pytest (bindings/python)" "$PY" -m pytest -q -rs -p no:cacheprovider bind
 stage "pytest (python-export, tests/)" "$PY" -m pytest -q -rs -p no:cacheprovider python-export/tests tests
 stage "wasm conformance (Node + Chromium) and npm package" node --test tests/wasm/
 stage "cargo publish --dry-run (core + CLI)" cargo publish --dry-run -p steermap -p steermap-cli --allow-dirty --quiet
+stage "fuzz smoke (scripts/fuzz.sh --smoke: every target, 20 s or 20 000 runs)" bash scripts/fuzz.sh --smoke
 
 printf '\n'
 for n in "${failed_names[@]}"; do echo "FAILED stage: $n"; done
