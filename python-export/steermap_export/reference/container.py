@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import struct
 from dataclasses import dataclass
 
@@ -71,7 +72,7 @@ _LIB_DTYPES: dict[str, str] = {
 U64_LIMIT = 1 << 64
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class TensorInfo:
     """One header entry after §2.2 validation; ``begin``/``end`` are relative to the buffer."""
 
@@ -103,7 +104,12 @@ class Container:
     def array(self, name: str) -> np.ndarray:
         """The tensor as a read-only little-endian numpy view (BF16 as uint16 bits)."""
         info = self.tensors[name]
-        arr = np.frombuffer(self.raw(name), dtype=np.dtype(NUMPY_DTYPES[info.dtype]))
+        dtype = np.dtype(NUMPY_DTYPES[info.dtype])
+        if info.end == info.begin:
+            arr = np.frombuffer(self.raw(name), dtype=dtype)
+        else:  # no memoryview slice per tensor (~250 k of them in a hostile header)
+            count = (info.end - info.begin) // dtype.itemsize
+            arr = np.frombuffer(self.data, dtype=dtype, count=count, offset=self.buffer_start + info.begin)
         return arr.reshape(info.shape)
 
 
@@ -162,9 +168,37 @@ def strict_json_loads(text: str):
         parse_int=_parse_int,
         object_pairs_hook=_no_duplicates,
     )
-    _check_strings(value)
-    _check_depth(value)
+    # Both walks visit every value, which for a header of ~250 k tensors costs seconds and a
+    # stack as large as the tree; the text decides cheaply when they cannot fail (same answer).
+    if _MAY_HOLD_SURROGATE.search(text):
+        _check_strings(value)
+    if isinstance(value, (dict, list)) and _max_nesting(text) > MAX_JSON_DEPTH:
+        _check_depth(value)
     return value
+
+
+#: a ``\uD800``-``\uDFFF`` escape; valid UTF-8 text cannot hold a surrogate any other way. A match
+#: preceded by an escaped backslash (``\\uD800``, no surrogate) only costs the full walk.
+_MAY_HOLD_SURROGATE = re.compile(r"\\u[dD][89abcdefABCDEF]")
+_JSON_STRING = re.compile(r'"(?:[^"\\]|\\.)*"')
+
+
+def _max_nesting(text: str) -> int:
+    """The deepest nesting of objects/arrays in valid JSON ``text`` (brackets inside strings
+    excluded): the depth ``_check_depth`` measures, from the text, in linear time."""
+    if text.count("{") + text.count("[") <= MAX_JSON_DEPTH:
+        return 0  # cannot nest deeper than the limit (the caller only compares with it)
+    if "\\" in text:
+        b = np.frombuffer(_JSON_STRING.sub("", text).encode("ascii", "ignore"), np.uint8)
+    else:  # no escapes: a quote always opens or closes a string
+        b = np.frombuffer(text.encode("utf-8"), np.uint8)
+        inside = np.bitwise_xor.accumulate((b == 0x22).view(np.uint8))
+        b = b[inside == 0]
+    b = b[(b == 0x5B) | (b == 0x5D) | (b == 0x7B) | (b == 0x7D)]
+    if b.size == 0:
+        return 0
+    steps = np.where((b == 0x5B) | (b == 0x7B), 1, -1).astype(np.int32)
+    return int(np.cumsum(steps).max())
 
 
 MAX_JSON_DEPTH = 64  # §2.2.4 / §3.1: objects and arrays nested deeper are rejected
@@ -246,9 +280,12 @@ def parse_container(data: bytes | bytearray | memoryview, limits: Limits = Limit
             raise _header_error("__metadata__ is not an object of strings")
         metadata = md
     infos: dict[str, TensorInfo] = {}
-    for name, entry in header.items():
+    # Each entry is dropped from the parsed header once converted, so the tree and the
+    # TensorInfo table are not both held in full (a header of ~250 k tiny tensors).
+    for name in list(header):
         if name == "__metadata__":
             continue
+        entry = header.pop(name)
         if not isinstance(entry, dict):
             raise _header_error(f"tensor {name!r}: entry is not an object")
         dtype = entry.get("dtype")
