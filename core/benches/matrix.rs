@@ -177,22 +177,19 @@ fn main() {
             let p1 = prepared(&source, dtype, &[0]);
             let p10 = prepared(&source, dtype, &tokens10);
             // The (rounded) source rows, for the per-token reference path.
-            let rows = {
-                let a_src = match dtype {
-                    Dtype::F32 => source.clone(),
-                    _ => {
-                        let mut b = ArtifactBuilder::new(Method::Dimas, D, 1, &[0]);
-                        b.manifest_mut().requires.push("half-precision".into());
-                        b.gate(0, vec![0.0; D], 1.0);
-                        b.dimas_dtype(0, dtype, source.clone(), source.clone());
-                        let a = b.build().unwrap();
-                        match &a.steps()[0].map {
-                            StepMap::Dimas { source, .. } => source.values().to_vec(),
-                            _ => unreachable!(),
-                        }
+            let rows = match dtype {
+                Dtype::F32 => source.clone(),
+                _ => {
+                    let mut b = ArtifactBuilder::new(Method::Dimas, D, 1, &[0]);
+                    b.manifest_mut().requires.push("half-precision".into());
+                    b.gate(0, vec![0.0; D], 1.0);
+                    b.dimas_dtype(0, dtype, source.clone(), source.clone());
+                    let a = b.build().unwrap();
+                    match &a.steps()[0].map {
+                        StepMap::Dimas { source, .. } => source.values().to_vec(),
+                        _ => unreachable!(),
                     }
-                };
-                a_src
+                }
             };
             let index = NnIndex::new(rows, D);
             let mut nn = index.scratch();
