@@ -49,6 +49,10 @@ NOT_EXPRESSIBLE = {
     "bad-value-tokens-decreasing",  # ordering
     "bad-type-hidden-size-float",  # JSON Schema treats 4.0 as an integer
     "bad-type-hidden-size-exponent",
+    # JSON Schema's "integer" accepts -0 / -0.0 (the value 0); §2.4 rejects the literal
+    "bad-type-tokens-negative-zero",
+    "bad-type-layer-negative-zero",
+    "bad-type-hidden-size-negative-zero-float",
 }
 
 
