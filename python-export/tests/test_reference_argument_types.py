@@ -9,6 +9,8 @@ naming the expected shapes.
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -65,3 +67,22 @@ def test_rank_and_shape_errors_name_the_expected_shapes():
         assert e.value.code == "hidden_size_mismatch"
     for shape in [(2,), (1, 2)]:
         s.apply(0, np.zeros(shape, np.float32), 1, 0.5)
+
+
+def test_negative_zero_messages_show_the_literal():
+    """Issue 10 item 2: a rejected ``-0`` integer literal is shown as the file wrote it."""
+    import copy
+    import pickle
+
+    from helpers import VECTORS
+    from steermap_export.reference import read_file
+    from steermap_export.reference.container import NegativeZero, strict_json_loads
+
+    v = strict_json_loads('{"a":-0,"b":-0.0}')
+    assert repr(v["a"]) == "-0" and repr(v["b"]) == "-0.0"
+    assert v["a"] == 0.0 and str(v["a"] + 1.0) == "1.0" and json.dumps(v) == '{"a": -0.0, "b": -0.0}'
+    assert type(copy.deepcopy(v["a"])) is NegativeZero and repr(pickle.loads(pickle.dumps(v["a"]))) == "-0"
+    with pytest.raises(SteermapError, match=r"got \[-0\]"):
+        read_file(VECTORS / "cases" / "bad-type-tokens-negative-zero.steer.safetensors")
+    with pytest.raises(SteermapError, match=r"got -0\.0"):
+        read_file(VECTORS / "cases" / "bad-type-hidden-size-negative-zero-float.steer.safetensors")

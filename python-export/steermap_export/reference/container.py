@@ -128,9 +128,24 @@ def _parse_float(text: str) -> float:
     return value
 
 
+class NegativeZero(float):
+    """The value of a ``-0`` literal: the binary64 -0.0 (§2.4: not an integer literal), a float
+    in every computation (and in JSON output), that shows as the file wrote it: ``-0``."""
+
+    __slots__ = ()
+
+    def __new__(cls, _value: float = -0.0):  # the argument: for copy and pickle
+        return super().__new__(cls, -0.0)
+
+    def __repr__(self) -> str:
+        return "-0"
+
+    __str__ = __repr__
+
+
 def _parse_int(text: str) -> int | float:
     if text == "-0":
-        return -0.0  # §2.4: `-0` is not an integer literal (the binary64 -0.0, as safetensors reads it)
+        return NegativeZero()  # §2.4: `-0` is not an integer literal (the binary64 -0.0, as safetensors reads it)
     value = int(text)
     if abs(value) >= U64_LIMIT:
         try:
@@ -158,7 +173,7 @@ def strict_json_loads(text: str):
 
     Duplicates are rejected while parsing, so no value is ever overwritten and the surrogate and
     depth checks that follow see every value of the text (the same decision as checking them all
-    during parsing). ``-0`` parses as the integer 0. Raises ``ValueError`` (incl.
+    during parsing). ``-0`` parses as -0.0 (a :class:`NegativeZero`). Raises ``ValueError`` (incl.
     ``json.JSONDecodeError``) on any violation.
     """
     value = json.loads(

@@ -8,7 +8,7 @@ import re
 
 import numpy as np
 
-from .container import U64_LIMIT, strict_json_loads
+from .container import U64_LIMIT, NegativeZero, strict_json_loads
 from .errors import ErrorCode, SteermapError
 from .limits import Limits
 
@@ -76,7 +76,7 @@ def is_integer(v) -> bool:
 
 
 def is_number(v) -> bool:
-    return (type(v) is int) or (type(v) is float)
+    return type(v) in (int, float, NegativeZero)
 
 
 def is_bool(v) -> bool:
@@ -123,8 +123,19 @@ class _Fields:
         return v
 
 
+def _show(v) -> str:
+    """``v`` as JSON text, numbers as the file wrote them where that differs (``-0``)."""
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_show(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{json.dumps(k, ensure_ascii=True)}: {_show(x)}" for k, x in v.items()) + "}"
+    return json.dumps(v, ensure_ascii=True, default=str)
+
+
 def _short(v) -> str:
-    s = json.dumps(v, ensure_ascii=True, default=str) if not isinstance(v, float) else repr(v)
+    s = _show(v)
     return s if len(s) <= 60 else s[:57] + "..."
 
 
