@@ -825,7 +825,7 @@ def invalid_cases() -> list[Case]:
     bad("bad-type-definition-null", "3.3", "feature.definition is null (optional, but null is a type error).", manifest_text_edit(base, '"direction":', '"definition":null,"direction":') if '"definition"' not in canonical_manifest_json(base.manifest) else with_manifest(base, setp("feature.definition", None)), E.INVALID_MANIFEST)
     bad("bad-type-hidden-size-negative-zero-float", "3.3", "target.hidden_size is -0.0 (a fraction: not an integer literal, unlike -0).", manifest_text_edit(base, '"hidden_size":4', '"hidden_size":-0.0'), E.INVALID_MANIFEST)
     bad("bad-type-tokens-negative-zero", "3.3", "target.tokens [-0]: -0 is not an integer literal (it is -0.0).", manifest_text_edit(base, '"tokens":[0]', '"tokens":[-0]'), E.INVALID_MANIFEST)
-    bad("bad-type-layer-negative-zero", "3.3", "target.layer -0 (not an integer literal).", manifest_text_edit(base, '"num_steps":1', '"layer":-0,"num_steps":1'), E.INVALID_MANIFEST)
+    bad("bad-type-layer-negative-zero", "3.3", "target.layer -0 (not an integer literal).", manifest_text_edit(base, '"layer":14', '"layer":-0'), E.INVALID_MANIFEST)
     bad("bad-tensor-offsets-negative-zero", "2.2.5", "data_offsets [-0, ...]: -0 is not an integer literal (the safetensors library rejects it too).", htext('"data_offsets":[0,', '"data_offsets":[-0,'), E.INVALID_HEADER)
     zero_entry = '"x.zero":{"dtype":"F32","shape":[3,-0],"data_offsets":[0,0]},'
     bad("bad-tensor-shape-negative-zero", "2.2.5", "an unknown zero-size tensor with shape [3, -0].", htext('"steps.0.gate.bias":', zero_entry + '"steps.0.gate.bias":'), E.INVALID_HEADER)
