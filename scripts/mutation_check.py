@@ -40,7 +40,7 @@ class Fault:
     id: str
     implementation: str  # rust | python | fitter
     description: str
-    edits: tuple[tuple[str, str, str], ...]  # (file, exact original text, replacement)
+    edits: tuple[tuple[str, str, str], ...]  # (file, exact original text, replacement); all occurrences
 
 
 RUNTIME = "core/src/runtime.rs"
@@ -199,8 +199,8 @@ def apply_edits(tree: Path, fault: Fault) -> None:
     for rel, old, new in fault.edits:
         path = tree / rel
         text = path.read_text()
-        if text.count(old) != 1:
-            raise SystemExit(f"{fault.id}: the text to mutate occurs {text.count(old)} times in {rel} (code moved?)")
+        if old not in text:  # every occurrence is mutated: one rule written in several strategies
+            raise SystemExit(f"{fault.id}: the text to mutate is not in {rel} (code moved?)")
         path.write_text(text.replace(old, new))
 
 
