@@ -108,23 +108,149 @@ pub fn run(file: &Path, as_json: bool) -> Result<ExitCode, Error> {
         ),
     );
     print!("{out}");
-    println!("  steps:");
-    for (s, step) in artifact.steps().iter().enumerate() {
-        let parts: Vec<String> = step
-            .tensors()
-            .iter()
-            .map(|(suffix, t)| format!("{suffix} {} {:?}", t.dtype(), t.shape()))
-            .collect();
-        let n = step
-            .source_rows()
-            .map_or_else(String::new, |n| format!(" n = {n}:"));
-        println!("    {s:>4}{n} {}", parts.join(", "));
-    }
-    println!(
-        "  provenance      {}",
-        serde_json::to_string(&m.provenance).unwrap_or_default()
-    );
+    print_steps(&artifact);
+    print_provenance(&Value::Object(m.provenance.clone()));
     Ok(ExitCode::SUCCESS)
+}
+
+/// One row per step (samples, gate norm and Platt parameters, the exporter's gate accuracy when
+/// its provenance records one), then the tensor layout, once when every step shares it.
+fn print_steps(artifact: &Artifact) {
+    let accuracy = artifact
+        .manifest()
+        .provenance
+        .get("gate_accuracy")
+        .and_then(Value::as_array);
+    println!(
+        "  steps           step  source n  target k  gate |w|   Platt (A, B)       gate accuracy"
+    );
+    for (m, step) in artifact.steps().iter().enumerate() {
+        let count = |o: Option<usize>| o.map_or_else(|| "-".to_owned(), |n| n.to_string());
+        let targets = match &step.map {
+            StepMap::Dimas {
+                target: Some(t), ..
+            } => Some(t.samples.rows()),
+            _ => None,
+        };
+        let norm = step
+            .gate
+            .weight
+            .iter()
+            .map(|&w| f64::from(w) * f64::from(w))
+            .sum::<f64>()
+            .sqrt();
+        let platt = step
+            .gate
+            .platt
+            .map_or_else(|| "-".to_owned(), |p| format!("({:.4}, {:.4})", p.a, p.b));
+        let acc = accuracy
+            .and_then(|a| a.get(m))
+            .and_then(Value::as_f64)
+            .map_or_else(|| "-".to_owned(), |a| format!("{a:.3}"));
+        println!(
+            "                  {m:>4}  {:>8}  {:>8}  {norm:>8.4}   {platt:<18} {acc}",
+            count(step.source_rows()),
+            count(targets)
+        );
+    }
+    let layouts: Vec<String> = artifact
+        .steps()
+        .iter()
+        .map(|step| {
+            step.tensors()
+                .iter()
+                .map(|(suffix, t)| format!("{suffix} {} {:?}", t.dtype(), t.shape()))
+                .collect::<Vec<_>>()
+                .join(", ")
+        })
+        .collect();
+    if layouts.windows(2).all(|w| w[0] == w[1]) {
+        if let Some(first) = layouts.first() {
+            println!("  tensors         per step: {first}");
+        }
+    } else {
+        for (m, l) in layouts.iter().enumerate() {
+            println!("  tensors {m:>4}    {l}");
+        }
+    }
+}
+
+/// A short reading of the provenance (free-form, spec §3.4): who wrote the file from what data
+/// with which solver; `--json` prints the full record.
+fn print_provenance(p: &Value) {
+    let text = |v: Option<&Value>| match v {
+        Some(Value::String(s)) => Some(s.clone()),
+        Some(Value::Null) | None => None,
+        Some(other) => Some(other.to_string()),
+    };
+    let line = |k: &str, v: String| println!("  {k:<16}{v}");
+    let Some(obj) = p.as_object().filter(|o| !o.is_empty()) else {
+        line("provenance", "none".to_owned());
+        return;
+    };
+    let mut written =
+        vec![text(obj.get("exporter")).unwrap_or_else(|| "unknown writer".to_owned())];
+    written.extend(text(obj.get("exporter_version")));
+    if let Some(c) = text(obj.get("created_at")) {
+        written.push(format!("created {c}"));
+    }
+    if let Some(seed) = text(obj.get("seed")) {
+        written.push(format!("seed {seed}"));
+    }
+    line("written by", written.join(", "));
+    match obj.get("data") {
+        Some(Value::Object(d)) => {
+            let mut parts: Vec<String> = text(d.get("description")).into_iter().collect();
+            if let Some(Value::Object(split)) = d.get("split") {
+                let field = |k: &str| text(split.get(k)).unwrap_or_else(|| "?".to_owned());
+                parts.push(format!(
+                    "split {} (train {} episodes / {} rows, held out {} / {})",
+                    field("setting"),
+                    field("train_episodes"),
+                    field("train_rows"),
+                    field("test_episodes"),
+                    field("test_rows")
+                ));
+            }
+            line("data", parts.join("; "));
+        }
+        other => {
+            if let Some(d) = text(other) {
+                line("data", d);
+            }
+        }
+    }
+    if let Some(Value::Object(solver)) = obj.get("solver") {
+        let mut parts = vec![text(solver.get("name")).unwrap_or_else(|| "?".to_owned())];
+        if let Some(Value::Object(params)) = solver.get("params") {
+            let ps: Vec<String> = params.iter().map(|(k, v)| format!("{k}={v}")).collect();
+            parts.push(format!("({})", ps.join(", ")));
+        }
+        if let Some(c) = solver.get("converged").and_then(Value::as_bool) {
+            parts.push(if c {
+                "converged".to_owned()
+            } else {
+                "NOT converged".to_owned()
+            });
+        }
+        if let Some(e) = solver.get("marginal_error").and_then(Value::as_f64) {
+            parts.push(format!("marginal error {e:.2e}"));
+        }
+        line("solver", parts.join(" "));
+    }
+    if let Some(Value::Object(gate)) = obj.get("gate") {
+        let parts: Vec<String> = ["model", "calibration"]
+            .iter()
+            .filter_map(|k| text(gate.get(*k)))
+            .collect();
+        if !parts.is_empty() {
+            line("gate fit", parts.join(" + "));
+        }
+    }
+    if let Some(kind) = text(obj.get("gate_accuracy_kind")) {
+        line("gate accuracy", kind);
+    }
+    line("", "(full provenance: --json)".to_owned());
 }
 
 /// (bytes of the prepared runtime's own buffers, bytes of the DiMaS sample matrices as f32).

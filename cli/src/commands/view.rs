@@ -238,8 +238,10 @@ mod tests {
     use super::*;
     use std::io::Read;
 
-    fn site() -> (Site, PathBuf) {
-        let dir = std::env::temp_dir().join(format!("steermap-view-test-{}", std::process::id()));
+    /// A fresh site folder per test: tests run in parallel threads of one process, and each
+    /// removes its folder at the end.
+    fn site(test: &str) -> (Site, PathBuf) {
+        let dir = std::env::temp_dir().join(format!("steermap-view-{test}-{}", std::process::id()));
         fs::create_dir_all(&dir).unwrap();
         fs::write(dir.join("index.html"), "<!doctype html>").unwrap();
         fs::write(dir.join("app.mjs"), "export {}").unwrap();
@@ -256,7 +258,7 @@ mod tests {
 
     #[test]
     fn routes() {
-        let (site, dir) = site();
+        let (site, dir) = site("routes");
         assert_eq!(route(&site, "/").body, b"<!doctype html>");
         let js = route(&site, "/app.mjs");
         assert_eq!(js.content_type, "text/javascript; charset=utf-8");
@@ -283,7 +285,7 @@ mod tests {
 
     #[test]
     fn serves_over_tcp() {
-        let (site, dir) = site();
+        let (site, dir) = site("tcp");
         let listener = TcpListener::bind(("127.0.0.1", 0)).unwrap();
         let addr = listener.local_addr().unwrap();
         let server = std::thread::spawn(move || {
