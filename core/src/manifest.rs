@@ -1050,7 +1050,8 @@ mod tests {
         v["provenance"] = json!({"b": 1, "a": {"y": 2, "x": [1, 2]}, "é": "ü"});
         let m = Manifest::from_value(&v, &Limits::default()).unwrap();
         let s = m.to_canonical_json().unwrap();
-        assert!(!s.contains(' ') || s.contains("\"ü\""));
+        // Compact: no whitespace outside strings (the only strings here hold no spaces).
+        assert!(!s.contains([' ', '\n', '\t']), "{s}");
         assert!(!s.contains("zzz") && !s.contains("extra"));
         assert!(
             s.starts_with("{\"alpha\":0.5,\"feature\":{\"direction\":\"decrease\""),

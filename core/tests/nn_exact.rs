@@ -32,7 +32,10 @@ fn check(rows: &[f32], d: usize, queries: &[Vec<f32>]) -> usize {
     let mut evals = 0;
     for q in queries {
         let want = brute_force(rows, d, q);
-        for strategy in [Strategy::GemvFilter, Strategy::BruteForce, Strategy::Auto] {
+        // `Strategy::BruteForce` for a single query *is* `brute_force` (comparing them would test
+        // nothing); the pruned strategies are checked against it here, and `brute_force` itself
+        // against hand-derived answers in nn.rs's unit tests.
+        for strategy in [Strategy::GemvFilter, Strategy::Auto] {
             idx.set_strategy(strategy);
             assert_eq!(idx.search(q, &mut scratch), want, "{strategy:?}");
         }

@@ -153,7 +153,7 @@ fn build(s: &Spec) -> ArtifactBuilder {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { cases: 1024, ..ProptestConfig::default() })]
 
     #[test]
     fn round_trip(s in spec()) {
