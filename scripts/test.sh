@@ -31,6 +31,20 @@ regen_vectors_and_diff() {
   rm -rf "$tmp"; echo "vectors regenerate byte-identically"
 }
 
+# Packages the core and the CLI together and builds the CLI against the packaged core. cargo
+# treats that packaged core as a registry crate and reuses any earlier build (and unpacked copy)
+# of steermap 0.1.0, so an old core would be compiled instead of today's: verify in a fresh target
+# directory (about a minute) after removing our crates' unpacked copies.
+publish_dry_run() {
+  local home="${CARGO_HOME:-$HOME/.cargo}" tmp rc
+  rm -rf "$home"/registry/src/*/steermap-[0-9]* "$home"/registry/src/*/steermap-cli-[0-9]*
+  tmp="$(mktemp -d)"
+  CARGO_TARGET_DIR="$tmp" cargo publish --dry-run -p steermap -p steermap-cli --allow-dirty --quiet
+  rc=$?
+  rm -rf "$tmp"
+  return $rc
+}
+
 ruff_checks() {
   .venv/bin/ruff check python-export examples tests scripts bindings && .venv/bin/ruff format --check python-export examples tests scripts bindings
 }
@@ -46,7 +60,7 @@ stage "python binding conformance (python -m steermap.conformance)" "$PY" -m ste
 stage "pytest (bindings/python)" "$PY" -m pytest -q -rs -p no:cacheprovider bindings/python/tests
 stage "pytest (python-export, tests/)" "$PY" -m pytest -q -rs -p no:cacheprovider python-export/tests tests
 stage "wasm conformance (Node + Chromium) and npm package" node --test tests/wasm/
-stage "cargo publish --dry-run (core + CLI)" cargo publish --dry-run -p steermap -p steermap-cli --allow-dirty --quiet
+stage "cargo publish --dry-run (core + CLI)" publish_dry_run
 stage "fuzz smoke (scripts/fuzz.sh --smoke: every target, 20 s or 20 000 runs)" bash scripts/fuzz.sh --smoke
 
 printf '\n'
