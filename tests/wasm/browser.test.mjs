@@ -4,14 +4,13 @@
 // Chromium binary: $STEERMAP_CHROMIUM (must exist when set), else /usr/bin/chromium, else
 // `chromium` on PATH.
 import assert from 'node:assert/strict';
-import { spawn, spawnSync } from 'node:child_process';
-import { existsSync, mkdtempSync, readFileSync, rmSync, statSync } from 'node:fs';
+import { spawnSync } from 'node:child_process';
+import { existsSync, readFileSync, statSync } from 'node:fs';
 import http from 'node:http';
-import os from 'node:os';
 import path from 'node:path';
 import { test } from 'node:test';
 
-import { here, pkgDir, readVectorManifest, requireFile, vectorsDir } from './helpers.mjs';
+import { here, pkgDir, readVectorManifest, requireFile, runChromium, vectorsDir } from './helpers.mjs';
 
 const TIMEOUT_MS = Number(process.env.STEERMAP_BROWSER_TIMEOUT_MS ?? 240_000);
 const skip = process.env.STEERMAP_SKIP_BROWSER === '1';
@@ -85,24 +84,11 @@ test('conformance vectors in headless Chromium (--target web)', { skip: skip && 
   const results = new Promise((r) => { resolveResults = r; });
   const server = await serve((r) => resolveResults(r));
   const { port } = server.address();
-  const profile = mkdtempSync(path.join(os.tmpdir(), 'steermap-chromium-'));
-  const args = ['--headless', '--no-sandbox', '--disable-gpu', '--no-first-run', '--disable-background-networking',
-    '--disable-component-update', '--disable-sync', '--disable-quic', '--disable-dev-shm-usage',
-    '--no-default-browser-check', `--user-data-dir=${profile}`, `http://127.0.0.1:${port}/`];
-  const child = spawn(chromium, args, { stdio: ['ignore', 'ignore', 'pipe'], detached: true });
-  let stderr = '';
-  child.stderr.on('data', (d) => { stderr = (stderr + d).slice(-4000); });
-  const exited = new Promise((r) => child.on('exit', (code, sig) => r(`chromium exited (${code ?? sig}) before reporting`)));
-  let timer;
-  const timeout = new Promise((r) => { timer = setTimeout(() => r(`no results from the page within ${TIMEOUT_MS} ms`), TIMEOUT_MS); });
-  let report;
+  let report, stderr;
   try {
-    report = await Promise.race([results, exited, timeout]);
+    ({ report, stderr } = await runChromium(chromium, `http://127.0.0.1:${port}/`, results, TIMEOUT_MS));
   } finally {
-    clearTimeout(timer);
-    try { process.kill(-child.pid, 'SIGKILL'); } catch { /* already gone */ }
     server.close();
-    rmSync(profile, { recursive: true, force: true });
   }
   assert.equal(typeof report, 'object', `${report}\nchromium stderr (tail):\n${stderr}`);
   assert.ok(!report.fatal, `page error: ${report.fatal}`);

@@ -1,7 +1,8 @@
 // Node-only helpers shared by the tests and bench.mjs.
-import { spawnSync } from 'node:child_process';
-import { existsSync, readFileSync } from 'node:fs';
+import { spawn, spawnSync } from 'node:child_process';
+import { existsSync, mkdtempSync, readFileSync, rmSync } from 'node:fs';
 import { createRequire } from 'node:module';
+import os from 'node:os';
 import path from 'node:path';
 import { fileURLToPath } from 'node:url';
 
@@ -97,4 +98,27 @@ export function nearSourceInputs(artifactBytes, { blocks, nTokens, noise = 1e-2,
     }
   }
   return { all, d, m };
+}
+
+/** Opens `url` in headless Chromium (a fresh profile, no network services) and waits for the page
+ * to report: resolves `{ report, stderr }`, where `report` is what the `results` promise gave or,
+ * if Chromium exited or `timeoutMs` passed first, a string saying so. Chromium is always killed. */
+export async function runChromium(chromium, url, results, timeoutMs) {
+  const profile = mkdtempSync(path.join(os.tmpdir(), 'steermap-chromium-'));
+  const args = ['--headless', '--no-sandbox', '--disable-gpu', '--no-first-run', '--disable-background-networking',
+    '--disable-component-update', '--disable-sync', '--disable-quic', '--disable-dev-shm-usage',
+    '--no-default-browser-check', `--user-data-dir=${profile}`, url];
+  const child = spawn(chromium, args, { stdio: ['ignore', 'ignore', 'pipe'], detached: true });
+  let stderr = '';
+  child.stderr.on('data', (d) => { stderr = (stderr + d).slice(-4000); });
+  const exited = new Promise((r) => child.on('exit', (code, sig) => r(`chromium exited (${code ?? sig}) before reporting`)));
+  let timer;
+  const timeout = new Promise((r) => { timer = setTimeout(() => r(`no results from the page within ${timeoutMs} ms`), timeoutMs); });
+  try {
+    return { report: await Promise.race([results, exited, timeout]), stderr };
+  } finally {
+    clearTimeout(timer);
+    try { process.kill(-child.pid, 'SIGKILL'); } catch { /* already gone */ }
+    rmSync(profile, { recursive: true, force: true });
+  }
 }

@@ -7,7 +7,7 @@
 // its spec code. Chromium missing → FAIL, unless STEERMAP_SKIP_BROWSER=1 (then that part is
 // skipped), as in browser.test.mjs.
 import assert from 'node:assert/strict';
-import { execFileSync, spawn, spawnSync } from 'node:child_process';
+import { execFileSync, spawnSync } from 'node:child_process';
 import { existsSync, lstatSync, mkdirSync, mkdtempSync, readFileSync, rmSync, statSync, writeFileSync } from 'node:fs';
 import http from 'node:http';
 import os from 'node:os';
@@ -17,7 +17,7 @@ import { fileURLToPath } from 'node:url';
 
 import { decode } from '@msgpack/msgpack';
 
-import { pkgDir, repoRoot, requireFile, vectorsDir } from './helpers.mjs';
+import { pkgDir, repoRoot, requireFile, runChromium, vectorsDir } from './helpers.mjs';
 
 const wasmDir = path.join(repoRoot, 'wasm');
 const TIMEOUT_MS = Number(process.env.STEERMAP_BROWSER_TIMEOUT_MS ?? 240_000);
@@ -182,24 +182,11 @@ try {
   });
   await new Promise((r) => server.listen(0, '127.0.0.1', r));
   const { port } = server.address();
-  const profile = mkdtempSync(path.join(os.tmpdir(), 'steermap-chromium-'));
-  const args = ['--headless', '--no-sandbox', '--disable-gpu', '--no-first-run', '--disable-background-networking',
-    '--disable-component-update', '--disable-sync', '--disable-quic', '--disable-dev-shm-usage',
-    '--no-default-browser-check', `--user-data-dir=${profile}`, `http://127.0.0.1:${port}/`];
-  const child = spawn(chromium, args, { stdio: ['ignore', 'ignore', 'pipe'], detached: true });
-  let stderr = '';
-  child.stderr.on('data', (d) => { stderr = (stderr + d).slice(-4000); });
-  const exited = new Promise((r) => child.on('exit', (code, sig) => r(`chromium exited (${code ?? sig}) before reporting`)));
-  let timer;
-  const timeout = new Promise((r) => { timer = setTimeout(() => r(`no results from the page within ${TIMEOUT_MS} ms`), TIMEOUT_MS); });
-  let report;
+  let report, stderr;
   try {
-    report = await Promise.race([results, exited, timeout]);
+    ({ report, stderr } = await runChromium(chromium, `http://127.0.0.1:${port}/`, results, TIMEOUT_MS));
   } finally {
-    clearTimeout(timer);
-    try { process.kill(-child.pid, 'SIGKILL'); } catch { /* already gone */ }
     server.close();
-    rmSync(profile, { recursive: true, force: true });
   }
   assert.equal(typeof report, 'object', `${report}\nchromium stderr (tail):\n${stderr}`);
   assert.ok(!report.fatal, `page error: ${report.fatal}`);
