@@ -17,8 +17,10 @@ from steermap_export.sim.env import STATE_DIM, TabletopEnv, init_state
 
 DEMO_STATE_DIM = STATE_DIM + 6
 TASKS = ("lift", "place")  # the demo's tasks (both lift the cube; place also carries it)
-N_TRAIN_INIT = 40  # init states 0..39 are for demonstrations, 40..49 are held out
-HELD_OUT = tuple(range(40, 50))
+N_TRAIN_INIT = 40  # init states 0..39 are for demonstrations and fitting rollouts
+#: held-out init states (never in a demonstration or a fitting rollout): 40..64 per task, so
+#: a condition has 2 x 25 = 50 paired episodes
+HELD_OUT = tuple(range(40, 65))
 
 
 def privileged_state(env: TabletopEnv) -> np.ndarray:
@@ -63,4 +65,11 @@ class DemoEnv(gym.Wrapper):
 
 
 def seed_of(task: str, index: int) -> int:
-    return init_state(task, index)
+    """Seed of the demo's ``index``-th init state of ``task``: the env's fixed init states
+    (:func:`init_state`, 0..49) extended past 49 by the same formula (1000 per task), so
+    per-task seeds stay disjoint for every index below 1000."""
+    if 0 <= index < 50:
+        return init_state(task, index)
+    if not 50 <= index < 1000:
+        raise ValueError(f"init-state index {index} outside [0, 1000)")
+    return init_state(task, 0) + index

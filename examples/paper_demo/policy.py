@@ -7,7 +7,14 @@ from pathlib import Path
 
 from .envs import HELD_OUT, TASKS, DemoEnv, seed_of
 
-CHECKPOINT = Path(__file__).resolve().parent / "checkpoint"
+CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
+#: the shipped policies, one per training seed (:mod:`.train` regenerates them)
+SEEDS = (0, 1, 2)
+CHECKPOINT = CHECKPOINTS / "seed0"
+
+
+def checkpoint_of(seed: int) -> Path:
+    return CHECKPOINTS / f"seed{seed}"
 
 
 def load_policy(path: str | Path = CHECKPOINT):
@@ -42,7 +49,7 @@ def load_policy(path: str | Path = CHECKPOINT):
 
 
 def held_out_runs(n_per_task: int = len(HELD_OUT), tasks=TASKS, first: int = 0):
-    """[(env, seed)] over the held-out init states (40..49), task by task."""
+    """[(env, seed)] over the held-out init states (:data:`.envs.HELD_OUT`), task by task."""
     return [(DemoEnv(t), seed_of(t, HELD_OUT[(first + i) % len(HELD_OUT)])) for t in tasks for i in range(n_per_task)]
 
 

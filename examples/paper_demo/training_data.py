@@ -1,7 +1,9 @@
-"""Scripted demonstrations for the demo policy (speed and carrying height vary per episode).
+"""Scripted demonstrations for the demo policy (speeds and heights vary per episode).
 
-The sim's scripted expert (``TabletopEnv.expert_action``) with a per-episode speed in
-``speed`` and carrying height in ``height``; observations as in :mod:`.envs`.
+The sim's scripted expert (``TabletopEnv.expert_action``) with a per-episode horizontal speed
+in ``speed``, vertical speed in ``vertical`` and lift/carrying height in ``height``; horizontal
+and vertical motion run at once, so the per-action |dz| of every moving phase reflects the
+episode's vertical speed (see :mod:`.tail_check`); observations as in :mod:`.envs`.
 """
 
 from __future__ import annotations
@@ -12,13 +14,19 @@ from steermap_export.sim.demonstrations import features, record_episode
 
 from .envs import DEMO_STATE_DIM, N_TRAIN_INIT, TASKS, DemoEnv, seed_of
 
+#: per-episode ranges of the scripted expert's parameters (uniform)
+SPEED = (0.3, 1.0)  # horizontal speed
+VERTICAL_SPEED = (0.3, 1.0)
+HEIGHT = (0.14, 0.28)  # lift height (lift) / carrying height (place), metres
+
 
 def collect(
     root,
     tasks=TASKS,
     episodes: int = N_TRAIN_INIT,
-    speed=(0.3, 1.0),
-    height=(0.06, 0.18),
+    speed=SPEED,
+    height=HEIGHT,
+    vertical=VERTICAL_SPEED,
     seed: int = 0,
     repeats: int = 1,
     repo_id: str = "local/paper_demo_demos",
@@ -38,8 +46,8 @@ def collect(
         env = DemoEnv(task)
         try:
             obs, _ = env.reset(seed=seed_of(task, i % 50))
-            sp, h = float(rng.uniform(*speed)), float(rng.uniform(*height))
-            n_ok += int(record_episode(ds, env, obs, speed=sp, height=h))
+            sp, h, v = float(rng.uniform(*speed)), float(rng.uniform(*height)), float(rng.uniform(*vertical))
+            n_ok += int(record_episode(ds, env, obs, speed=sp, height=h, vertical=v))
         finally:
             env.close()
     ds.finalize()

@@ -1,8 +1,9 @@
 """Scripted demonstrations of the tabletop tasks as a LeRobotDataset (for ``lerobot-train``).
 
-The scripted expert's speed and carrying height vary per episode (uniform in
-``--speed`` and ``--height`` ranges), so a policy trained on these demos has the
-behavioural spread (fast/slow, high/low) that steering acts on::
+The scripted expert's horizontal speed, vertical speed and lift/carrying height vary per
+episode (uniform in the ``speed``, ``vertical`` and ``height`` ranges), so a policy trained on
+these demos has the behavioural spread (fast/slow, steep/gentle vertical motion, high/low)
+that steering acts on::
 
     python -m steermap_export.sim.demonstrations --root outputs/demos --tasks reach,lift,place --episodes 50
     lerobot-train --dataset.repo_id=local/steermap_demos --dataset.root=outputs/demos \\
@@ -36,14 +37,14 @@ def features(image_size: int = 64, use_videos: bool = False) -> dict:
     }
 
 
-def record_episode(ds, env, obs, *, speed: float, height: float) -> bool:
+def record_episode(ds, env, obs, *, speed: float, height: float, vertical: float | None = None) -> bool:
     """Runs the scripted expert from ``obs`` (just reset) to the episode's end, adding every frame
     to the LeRobotDataset ``ds`` and saving the episode; returns whether it succeeded. ``env`` may
     be a wrapper of :class:`TabletopEnv` (its observations are what gets recorded)."""
     base = env.unwrapped
     success = False
     for _ in range(env._max_episode_steps):
-        a = base.expert_action(speed=speed, height=height)
+        a = base.expert_action(speed=speed, height=height, vertical=vertical)
         nxt, r, term, trunc, info = env.step(a)
         ds.add_frame(
             {
@@ -70,7 +71,8 @@ def collect(
     episodes: int,
     repo_id: str = "local/steermap_demos",
     speed: tuple[float, float] = (0.4, 1.0),
-    height: tuple[float, float] = (0.08, 0.16),
+    height: tuple[float, float] = (0.14, 0.28),
+    vertical: tuple[float, float] | None = (0.3, 1.0),
     first_init_state: int = 0,
     image_size: int = 64,
     use_videos: bool = False,
@@ -95,7 +97,8 @@ def collect(
         try:
             obs, _ = env.reset(seed=init_state(task, (first_init_state + i) % 50))
             sp, h = float(rng.uniform(*speed)), float(rng.uniform(*height))
-            record_episode(ds, env, obs, speed=sp, height=h)
+            v = float(rng.uniform(*vertical)) if vertical is not None else None
+            record_episode(ds, env, obs, speed=sp, height=h, vertical=v)
         finally:
             env.close()
     ds.finalize()

@@ -87,6 +87,10 @@ class TabletopEnv(gym.Env):
     WORKSPACE_LOW = np.array([-0.25, -0.25, 0.015])
     WORKSPACE_HIGH = np.array([0.25, 0.25, 0.35])
     LIFT_HEIGHT = 0.10
+    #: lift succeeds once the grasped cube has stayed above LIFT_HEIGHT this many steps, so the
+    #: episode does not end the moment the cube crosses a fixed height (how high and how fast
+    #: the arm lifts stays part of the behaviour)
+    LIFT_HOLD_STEPS = 10
     CUBE_HALF = 0.02
 
     def __init__(
@@ -141,6 +145,9 @@ class TabletopEnv(gym.Env):
         self._closed = False
         self._grasp_offset = np.zeros(3)
         self._steps = 0
+        self._lift_hold = 0
+        self._carry_peaked = False
+        self.expert_phase = ""
 
     # ----------------------------------------------------------------- state
     @property
@@ -175,7 +182,7 @@ class TabletopEnv(gym.Env):
         if self.task == "reach":
             return bool(np.linalg.norm(cube - ee) < self.grasp_radius)
         if self.task == "lift":
-            return bool(self._grasped and cube[2] > self.LIFT_HEIGHT)
+            return self._lift_hold >= self.LIFT_HOLD_STEPS
         # place: cube resting on the pad, released
         return bool(
             not self._grasped and np.linalg.norm(cube[:2] - self.pad_pos[:2]) < 0.04 and cube[2] < self.CUBE_HALF + 0.01
@@ -213,6 +220,9 @@ class TabletopEnv(gym.Env):
         self._closed = False
         self._set_fingers()
         self._steps = 0
+        self._lift_hold = 0
+        self._carry_peaked = False
+        self.expert_phase = ""
         mujoco.mj_forward(self.model, self.data)
         return self._obs(), self._info()
 
@@ -240,6 +250,8 @@ class TabletopEnv(gym.Env):
                 self.data.qvel[self._cube_vadr : self._cube_vadr + 6] = 0.0
             mujoco.mj_step(self.model, self.data)
         self._steps += 1
+        held = self._grasped and self.cube_pos[2] > self.LIFT_HEIGHT
+        self._lift_hold = self._lift_hold + 1 if held else 0
         info = self._info()
         terminated = bool(info["is_success"])
         truncated = self._steps >= self._max_episode_steps and not terminated
@@ -257,46 +269,65 @@ class TabletopEnv(gym.Env):
             self._renderer = None
 
     # ----------------------------------------------------------- scripted
-    def expert_action(self, speed: float = 1.0, height: float = 0.12) -> np.ndarray:
+    def expert_action(self, speed: float = 1.0, height: float = 0.12, vertical: float | None = None) -> np.ndarray:
         """A scripted solution of the current task (for tests, demos, and toy datasets).
 
-        ``speed`` in (0, 1] scales the translation; ``height`` is the carrying height
-        for place. Returns a 7-vector in [-1, 1].
+        ``speed`` in (0, 1] scales the horizontal motion, ``vertical`` in (0, 1] (default:
+        ``speed``) the vertical motion, each axis clipped to its rate; ``height`` is the lift
+        height (lift) or the carrying height (place). Horizontal and vertical motion run at
+        the same time (the approach descends while it travels, the transport rises while it
+        travels), so the per-action |dz| of every moving phase is set by ``vertical``, not by
+        which phase the arm is in. The phase of the returned action is in
+        :attr:`expert_phase` (``approach``, ``descend``, ``grasp``, ``lift``, ``transport``,
+        ``lower``, ``release``; ``reach`` for the reach task). Returns a 7-vector in [-1, 1].
         """
+        vertical = speed if vertical is None else vertical
         ee, cube = self.ee_pos, self.cube_pos
         a = np.zeros(ACTION_DIM)
 
         def toward(goal: np.ndarray) -> np.ndarray:
-            return np.clip((goal - ee) / self.max_delta, -1.0, 1.0) * speed
+            d = (goal - ee) / self.max_delta
+            out = np.clip(d, -speed, speed)
+            out[2] = np.clip(d[2], -vertical, vertical)
+            return out
 
         if self.task == "reach":
+            self.expert_phase = "reach"
             a[:3] = toward(cube)
             a[6] = -1.0
             return a.astype(np.float32)
         if not self._grasped:
-            above = cube + np.array([0.0, 0.0, 0.05])
+            a[6] = -1.0
             if np.linalg.norm(ee[:2] - cube[:2]) > 0.01:
-                a[:3] = toward(np.array([cube[0], cube[1], max(ee[2], above[2])]))
-                a[6] = -1.0
+                # travel and descend to the hover point 5 cm above the cube at once
+                self.expert_phase = "approach"
+                a[:3] = toward(cube + np.array([0.0, 0.0, 0.05]))
             elif np.linalg.norm(cube - ee) > 0.01:
+                self.expert_phase = "descend"
                 a[:3] = toward(cube)
-                a[6] = -1.0
             else:
+                self.expert_phase = "grasp"
                 a[6] = 1.0
             return a.astype(np.float32)
         # grasped
         a[6] = 1.0
         if self.task == "lift":
-            a[:3] = toward(np.array([ee[0], ee[1], self.LIFT_HEIGHT + 0.05]))
+            self.expert_phase = "lift"
+            a[:3] = toward(np.array([ee[0], ee[1], height]))
             return a.astype(np.float32)
         pad = self.pad_pos
         if np.linalg.norm(ee[:2] - pad[:2]) > 0.01:
-            if ee[2] < height - 0.01:
-                a[:3] = toward(np.array([ee[0], ee[1], height]))
-            else:
-                a[:3] = toward(np.array([pad[0], pad[1], height]))
+            # travel to the pad while rising to the carrying height, then (still travelling)
+            # sinking towards the pad: an arc whose peak is ``height``
+            self.expert_phase = "transport"
+            if ee[2] >= height - 1e-6:
+                self._carry_peaked = True
+            z = self.CUBE_HALF + 0.03 - self._grasp_offset[2] if self._carry_peaked else height
+            a[:3] = toward(np.array([pad[0], pad[1], z]))
         elif cube[2] > self.CUBE_HALF + 0.003:
+            self.expert_phase = "lower"
             a[:3] = toward(np.array([pad[0], pad[1], self.CUBE_HALF - self._grasp_offset[2]]))
         else:
+            self.expert_phase = "release"
             a[6] = -1.0
         return a.astype(np.float32)
