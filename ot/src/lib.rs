@@ -1,0 +1,16 @@
+//! Native optimal-transport solvers for fitting steermap artifacts (exporter side).
+//!
+//! The runtime (`steermap`) only applies stored transport; this crate computes it. Every solver
+//! takes the two sample clouds (rows = source, cols = target), squared-Euclidean cost, and
+//! returns the plan in the form the format stores (spec §4.1): sparse for exact OT, dense for
+//! Sinkhorn, factored (Q, R, g) for low-rank Sinkhorn.
+
+pub mod cost;
+mod error;
+pub mod exact;
+pub mod lowrank;
+mod par;
+
+pub use cost::{Mat, sqeuclidean_cost};
+pub use error::{OtError, Result};
+pub use exact::{Algorithm, ExactOptions, ExactSolution, SparsePlan, emd};

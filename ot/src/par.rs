@@ -1,0 +1,42 @@
+//! Work splitting over `std::thread::scope` with fixed-size blocks, so that every result is
+//! computed in the same order whatever the number of threads (deterministic reductions).
+
+/// Threads to use: `requested`, or the machine's parallelism when 0 (at most 64).
+pub fn thread_count(requested: usize) -> usize {
+    let auto = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let n = if requested == 0 { auto } else { requested };
+    n.clamp(1, 64)
+}
+
+/// Calls `work(block_index, chunk)` for each `block`-sized chunk of `data` (the last may be
+/// shorter), spread over `threads` threads. Each chunk is processed by exactly one call, so the
+/// result does not depend on the thread count.
+pub fn for_each_chunk<T: Send, F>(data: &mut [T], block: usize, threads: usize, work: F)
+where
+    F: Fn(usize, &mut [T]) + Sync,
+{
+    let block = block.max(1);
+    let chunks = data.len().div_ceil(block);
+    if threads <= 1 || chunks <= 1 {
+        for (b, chunk) in data.chunks_mut(block).enumerate() {
+            work(b, chunk);
+        }
+        return;
+    }
+    // Hand the chunks out through a shared queue: a mutex-protected iterator.
+    let queue = std::sync::Mutex::new(data.chunks_mut(block).enumerate());
+    std::thread::scope(|scope| {
+        for _ in 0..threads.min(chunks) {
+            scope.spawn(|| {
+                loop {
+                    let next = match queue.lock() {
+                        Ok(mut it) => it.next(),
+                        Err(_) => None,
+                    };
+                    let Some((b, chunk)) = next else { break };
+                    work(b, chunk);
+                }
+            });
+        }
+    });
+}
