@@ -5,12 +5,16 @@
 //! returns the plan in the form the format stores (spec §4.1): sparse for exact OT, dense for
 //! Sinkhorn, factored (Q, R, g) for low-rank Sinkhorn.
 
+pub mod barycentric;
 pub mod cost;
 mod error;
 pub mod exact;
 pub mod lowrank;
 mod par;
+pub mod sinkhorn;
 
+pub use barycentric::{barycentric_dense, barycentric_sparse};
 pub use cost::{Mat, sqeuclidean_cost};
 pub use error::{OtError, Result};
 pub use exact::{Algorithm, ExactOptions, ExactSolution, SparsePlan, emd};
+pub use sinkhorn::{SinkhornOptions, SinkhornSolution, sinkhorn};
