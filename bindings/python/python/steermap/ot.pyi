@@ -1,0 +1,75 @@
+from typing import Any, NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+__all__ = [
+    "EmdResult",
+    "SinkhornResult",
+    "barycentric_images",
+    "emd",
+    "emd_with_cost",
+    "sinkhorn",
+    "sinkhorn_with_cost",
+    "sqeuclidean_cost",
+]
+
+class EmdResult(NamedTuple):
+    rows: np.ndarray
+    cols: np.ndarray
+    values: np.ndarray
+    shape: tuple[int, int]
+    cost: float
+    info: dict[str, Any]
+
+class SinkhornResult(NamedTuple):
+    plan: np.ndarray
+    info: dict[str, Any]
+
+def sqeuclidean_cost(xs: ArrayLike, xt: ArrayLike, *, threads: int = 0) -> np.ndarray: ...
+def emd_with_cost(
+    M: ArrayLike,
+    a: ArrayLike | None = None,
+    b: ArrayLike | None = None,
+    *,
+    algorithm: str = "auto",
+    max_iter: int = 100_000_000,
+) -> EmdResult: ...
+def emd(
+    xs: ArrayLike,
+    xt: ArrayLike,
+    a: ArrayLike | None = None,
+    b: ArrayLike | None = None,
+    *,
+    algorithm: str = "auto",
+    max_iter: int = 100_000_000,
+    threads: int = 0,
+) -> EmdResult: ...
+def sinkhorn_with_cost(
+    M: ArrayLike,
+    reg: float,
+    a: ArrayLike | None = None,
+    b: ArrayLike | None = None,
+    *,
+    stop_thr: float = 1e-9,
+    max_iter: int = 10_000,
+    eps_scaling: int = 3,
+    eps_scaling_factor: float = 4.0,
+    threads: int = 0,
+) -> SinkhornResult: ...
+def sinkhorn(
+    xs: ArrayLike,
+    xt: ArrayLike,
+    reg: float,
+    a: ArrayLike | None = None,
+    b: ArrayLike | None = None,
+    *,
+    stop_thr: float = 1e-9,
+    max_iter: int = 10_000,
+    eps_scaling: int = 3,
+    eps_scaling_factor: float = 4.0,
+    threads: int = 0,
+) -> SinkhornResult: ...
+def barycentric_images(
+    plan: EmdResult | SinkhornResult | ArrayLike, targets: ArrayLike, *, threads: int = 0
+) -> np.ndarray: ...
