@@ -180,6 +180,11 @@ class FitConfig:
     steps: Any = _opt("all", "all | comma-separated steps (others never fire)")
     alpha: float | None = _opt(None, "default alpha (default: 0.5 dimas, 1.0 baselines)")
     seed: int = _opt(0, "seed of the gate's folds and the tail subsampling")
+    jobs: int | None = _opt(
+        None,
+        "steps fitted in parallel, one process each (default: the CPU count, 1 for small inputs); "
+        "never changes the result",
+    )
     data_description: str | None = _opt(help="recorded as provenance.data.description (default: the input's)")
     target: TargetBinding = field(default_factory=TargetBinding)
     storage: StorageConfig = field(default_factory=StorageConfig)
@@ -223,6 +228,10 @@ class FitConfig:
             raise ExportError("invalid_argument", f"gate_cv must be an integer >= 2, got {g.cv!r}")
         if not (isinstance(t.min_samples, numbers.Integral) and t.min_samples >= 1):
             raise ExportError("invalid_argument", "min_tail_samples must be an integer >= 1")
+        if self.jobs is not None and not (
+            isinstance(self.jobs, numbers.Integral) and not isinstance(self.jobs, bool) and self.jobs >= 1
+        ):
+            raise ExportError("invalid_argument", f"jobs must be an integer >= 1 or None, got {self.jobs!r}")
         if t.max_samples is not None and not (isinstance(t.max_samples, numbers.Integral) and t.max_samples >= 1):
             raise ExportError("invalid_argument", "max_tail_samples must be a positive integer or None")
 
@@ -304,6 +313,7 @@ _KWARGS = {
     "steps": (None, "steps"),
     "alpha": (None, "alpha"),
     "seed": (None, "seed"),
+    "jobs": (None, "jobs"),
     "data_description": (None, "data_description"),
     "solver": ("solver", "name"),
     "solver_params": ("solver", "params"),

@@ -14,8 +14,13 @@ input fails in seconds with an :class:`~steermap_export.errors.ExportError`.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import numbers
+import os
+import pickle
+import warnings
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,7 +38,16 @@ from .splits import Split, make_split
 from .step_tensors import PLAN_KIND
 from .tails import Tails, apply_tails, compute_tails
 
-__all__ = ["Prepared", "fit_artifact", "parse_steps", "prepare"]
+__all__ = [
+    "Prepared",
+    "cpu_count",
+    "fit_artifact",
+    "limit_threads",
+    "parse_steps",
+    "prepare",
+    "process_context",
+    "resolve_jobs",
+]
 
 
 def parse_steps(steps, num_steps: int) -> list[int]:
@@ -236,16 +250,139 @@ class StepsResult:
     disabled: list  # the steps not fitted
 
 
-def fit_steps(prep: Prepared, cfg: FitConfig, progress: bool = False) -> StepsResult:
-    """Fit every selected step (in order), then add the never-firing ones."""
-    res = StepsResult({}, [], [], [], [], [])
-    it = prep.steps
-    if progress:
-        from tqdm import tqdm
+def cpu_count() -> int:
+    """The CPUs this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - macOS, Windows
+        return os.cpu_count() or 1
 
-        it = tqdm(prep.steps, desc=f"fit {cfg.method}", unit="step")
-    for m in it:
-        gate_t, gate, step = _fit_step(m, prep, cfg)
+
+#: below this many tail values (rows x d) per step, ``jobs=None`` fits in this process: starting
+#: a Python worker (numpy, scikit-learn, POT imports) costs more than such a step
+AUTO_PARALLEL_MIN_VALUES = 1_000_000
+
+
+def resolve_jobs(jobs: int | None, n_tasks: int, values_per_task: int | None = None) -> int:
+    """Worker processes for ``n_tasks`` tasks: ``jobs``, at most one per task. ``None``: the CPU
+    count, or 1 when the tasks are small (``values_per_task < AUTO_PARALLEL_MIN_VALUES``)."""
+    if jobs is None:
+        small = values_per_task is not None and values_per_task < AUTO_PARALLEL_MIN_VALUES
+        jobs = 1 if small else cpu_count()
+    return max(1, min(int(jobs), n_tasks))
+
+
+def limit_threads(threads: int) -> None:
+    """Pin this process's BLAS/OpenMP pools (threadpoolctl) and a not yet started Rayon pool to ``threads``.
+
+    Parallel workers each get ``cpu_count() // jobs`` threads, so ``jobs`` processes never
+    oversubscribe the machine; the results do not depend on it (a step's numbers never depend
+    on how many threads computed them: the test compares artifacts fitted with 1 and 2 jobs)."""
+    from threadpoolctl import threadpool_limits
+
+    os.environ["RAYON_NUM_THREADS"] = str(threads)
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    threadpool_limits(limits=threads)
+
+
+def _slim(prep: Prepared, m: int) -> Prepared:
+    """What one step's worker needs: ``prep`` with only step ``m``'s hidden states (and no feature)."""
+    return dataclasses.replace(prep, data=_OneStep({m: prep.data.hidden[m]}), feature=None)
+
+
+@dataclass
+class _OneStep:
+    hidden: dict  # {step: [N, d]}
+
+
+def _step_worker(m: int, prep: Prepared, cfg: FitConfig, threads: int):
+    """Runs in a worker process; ExportError does not survive pickling (its args are one string),
+    so it travels as (code, message) and is raised again by the parent."""
+    limit_threads(threads)
+    try:
+        return m, _fit_step(m, prep, cfg), None
+    except ExportError as e:
+        return m, None, (e.code, e.message)
+
+
+def _picklable(obj) -> bool:
+    try:
+        pickle.dumps(obj)
+    except Exception:  # noqa: BLE001 - a custom feature lambda, an open file in meta, ...
+        return False
+    return True
+
+
+#: imported once by the fork server, so that a worker starts in milliseconds, not seconds
+_PRELOAD = ["steermap_export.fit.fitter", "sklearn.svm", "sklearn.calibration", "ot"]
+
+
+def process_context():
+    """The multiprocessing context of the step and sweep pools: ``forkserver`` where the OS has it
+    (the workers fork from a clean single-threaded server that imported :data:`_PRELOAD`, so a
+    native thread pool started here never reaches them), else ``spawn``."""
+    import multiprocessing
+
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(_PRELOAD)
+        return ctx
+    return multiprocessing.get_context("spawn")  # pragma: no cover - Windows
+
+
+def _fit_steps_parallel(prep: Prepared, cfg: FitConfig, jobs: int, bar, done: dict) -> None:
+    """Steps in ``jobs`` worker processes, into ``done``; each step's data goes to its worker."""
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    threads = max(1, cpu_count() // jobs)
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=process_context()) as pool:
+        futures = [pool.submit(_step_worker, m, _slim(prep, m), cfg, threads) for m in prep.steps]
+        try:
+            for fut in as_completed(futures):
+                m, out, err = fut.result()
+                if err is not None:
+                    raise ExportError(*err)
+                done[m] = out
+                bar.update(1)
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
+
+
+def fit_steps(prep: Prepared, cfg: FitConfig, progress: bool = False) -> StepsResult:
+    """Fit every selected step (in ``cfg.jobs`` processes), then add the never-firing ones.
+
+    The steps are merged in step order whatever order they finish in, so the artifact does not
+    depend on ``jobs``. ``progress``: a bar per step on stderr (only when it is a terminal)."""
+    from tqdm import tqdm
+
+    res = StepsResult({}, [], [], [], [], [])
+    values = (len(prep.src_idx) + len(prep.tgt_idx)) * prep.data.hidden_size
+    jobs = resolve_jobs(cfg.jobs, len(prep.steps), values)
+    if jobs > 1 and not _picklable(cfg):  # a lambda feature: cannot reach a spawned worker
+        jobs = 1
+    with tqdm(
+        total=len(prep.steps), desc=f"fit {cfg.method}", unit="step", disable=True if not progress else None
+    ) as bar:
+        done: dict = {}
+        if jobs > 1:
+            try:
+                _fit_steps_parallel(prep, cfg, jobs, bar, done)
+            except BrokenProcessPool as e:
+                warnings.warn(
+                    f"the step worker processes stopped ({e}); fitting the remaining steps in this process. "
+                    "A script that fits with jobs != 1 needs the `if __name__ == '__main__':` guard "
+                    "(its workers import it), or pass jobs=1",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
+        for m in prep.steps:
+            if m not in done:
+                done[m] = _fit_step(m, prep, cfg)
+                bar.update(1)
+    for m in prep.steps:
+        gate_t, gate, step = done[m]
         res.tensors |= gate_t
         res.tensors |= step.tensors
         res.gates.append(gate)

@@ -1,0 +1,156 @@
+"""Gate benchmark: the scikit-learn gate (fit/gate.py) against one OT solve, same data, one run.
+
+    nice -n 10 python python-export/benchmarks/gate.py --n 3500 --d 720 --solver emd
+
+Data: two tails of ``n`` rows each in R^d. ``--data overlap`` (default) draws N(0, I) with the
+source tail shifted by ``--shift`` along a random unit direction (Bayes accuracy Phi(shift/2), about
+0.84 at 2: tails that overlap like real activations, where the SVM keeps many support vectors);
+``--data synthetic`` takes the high and low speed tails of ``steermap_export.data.make_synthetic``
+(well separated clusters).
+
+Rows timed: the gate as the fitter runs it (calibration + out-of-fold accuracy, and without the
+accuracy), scikit-learn variants that could replace it (a larger libsvm kernel cache, a precomputed
+Gram matrix, liblinear's hinge-loss LinearSVC), each with ``max |p - p_gate|`` over held-out rows
+against the current gate's ``predict_proba``, and ``transport.solve`` at the same n and d.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+import warnings
+
+import numpy as np
+from sklearn.calibration import CalibratedClassifierCV
+from sklearn.model_selection import StratifiedKFold, cross_val_predict
+from sklearn.svm import SVC, LinearSVC
+
+from steermap_export.data import make_synthetic, resolve_feature
+from steermap_export.fit import transport
+from steermap_export.fit.gate import fit_gate
+from steermap_export.fit.tails import compute_tails
+
+
+def overlap_tails(n: int, d: int, shift: float, seed: int):
+    rng = np.random.default_rng(seed)
+    u = rng.normal(size=d)
+    u /= np.linalg.norm(u)
+    src = rng.normal(size=(2 * n, d)) + shift * u
+    tgt = rng.normal(size=(2 * n, d))
+    return src[:n], tgt[:n], src[n:], tgt[n:]  # train source/target, held-out source/target
+
+
+def synthetic_tails(n: int, d: int, seed: int):
+    frames = 40
+    episodes = int(np.ceil(8.8 * n / frames)) + 1
+    data = make_synthetic(
+        d=d, num_steps=1, n_suites=1, tasks_per_suite=1, episodes_per_task=episodes, frames=frames, seed=seed
+    )
+    t = compute_tails(resolve_feature("speed")(data.action), 0.25)
+    X = np.asarray(data.hidden[0], dtype=np.float64)
+    if len(t.high) < 2 * n or len(t.low) < 2 * n:
+        raise SystemExit(f"not enough tail rows ({len(t.high)}, {len(t.low)}) for n={n}")
+    return X[t.high[:n]], X[t.low[:n]], X[t.high[n : 2 * n]], X[t.low[n : 2 * n]]
+
+
+def _cv(cv, seed):
+    return StratifiedKFold(n_splits=cv, shuffle=True, random_state=seed)
+
+
+def _calibrated(est, X, y, cv, seed):
+    model = CalibratedClassifierCV(est, method="sigmoid", ensemble=False, cv=_cv(cv, seed))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model.fit(X, y)
+    return model
+
+
+def variant_cached(X, y, Xte, C, cv, seed):
+    m = _calibrated(SVC(kernel="linear", C=C, cache_size=2000), X, y, cv, seed)
+    return m.predict_proba(Xte)[:, 1]
+
+
+def variant_precomputed(X, y, Xte, C, cv, seed):
+    K = X @ X.T  # one GEMM instead of libsvm's row-by-row dot products
+    m = _calibrated(SVC(kernel="precomputed", C=C, cache_size=2000), K, y, cv, seed)
+    cc = m.calibrated_classifiers_[0]
+    svc, cal = cc.estimator, cc.calibrators[0]
+    w = (svc.dual_coef_ @ X[svc.support_]).ravel()  # what SVC(kernel="linear").coef_ computes
+    s = Xte @ w + svc.intercept_[0]
+    return 1.0 / (1.0 + np.exp(cal.a_ * s + cal.b_))
+
+
+def variant_liblinear(X, y, Xte, C, cv, seed):
+    est = LinearSVC(loss="hinge", C=C, dual=True, intercept_scaling=100.0, tol=1e-6, max_iter=200_000)
+    m = _calibrated(est, X, y, cv, seed)
+    return m.predict_proba(Xte)[:, 1]
+
+
+def timed(fn, *a, **kw):
+    t0 = time.perf_counter()
+    out = fn(*a, **kw)
+    return time.perf_counter() - t0, out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, default=3500, help="rows per tail")
+    ap.add_argument("--d", type=int, default=720)
+    ap.add_argument("--data", choices=("overlap", "synthetic"), default="overlap")
+    ap.add_argument("--shift", type=float, default=2.0)
+    ap.add_argument("--C", type=float, default=0.1)
+    ap.add_argument("--cv", type=int, default=5)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--solver", action="append", help="transport.solve names to time (default: emd)")
+    ap.add_argument("--skip", action="append", default=[], help="variants to leave out")
+    ap.add_argument("--json", help="write the rows here")
+    a = ap.parse_args(argv)
+    if a.data == "overlap":
+        Xs, Xt, Hs, Ht = overlap_tails(a.n, a.d, a.shift, a.seed)
+    else:
+        Xs, Xt, Hs, Ht = synthetic_tails(a.n, a.d, a.seed)
+    X = np.concatenate([Xs, Xt])
+    y = np.r_[np.ones(len(Xs), np.int64), np.zeros(len(Xt), np.int64)]
+    Xte = np.concatenate([Hs, Ht])
+    rows = []
+
+    def row(name, sec, proba=None, extra=""):
+        diff = None if proba is None else float(np.max(np.abs(proba - p_ref)))
+        rows.append({"what": name, "seconds": round(sec, 3), "max_abs_dp": diff, "note": extra})
+        d = "" if diff is None else f"  max|dp| = {diff:.2e}"
+        print(f"{name:<44} {sec:9.2f} s{d}  {extra}", flush=True)
+
+    print(f"n = {a.n} per tail, d = {a.d}, data = {a.data}, C = {a.C}, cv = {a.cv}", flush=True)
+    sec, gate = timed(fit_gate, Xs, Xt, C=a.C, cv=a.cv, seed=a.seed, oof_accuracy=True)
+    p_ref = gate.proba(Xte)
+    n_sv = int(gate.model.calibrated_classifiers_[0].estimator.support_.size)
+    row("gate as fitted (calibration + OOF accuracy)", sec, None, f"oof acc {gate.oof_accuracy:.3f}, {n_sv} SVs")
+    sec, g2 = timed(fit_gate, Xs, Xt, C=a.C, cv=a.cv, seed=a.seed, oof_accuracy=False)
+    row("gate without OOF accuracy", sec, g2.proba(Xte))
+    variants = {
+        "svc linear, cache_size=2000": variant_cached,
+        "svc precomputed Gram (X @ X.T)": variant_precomputed,
+        "LinearSVC hinge (liblinear)": variant_liblinear,
+    }
+    for name, fn in variants.items():
+        if name.split()[0] in a.skip:
+            continue
+        sec, p = timed(fn, X, y, Xte, a.C, a.cv, a.seed)
+        row(name + " (calibration only)", sec, p)
+    t0 = time.perf_counter()
+    _ = cross_val_predict(SVC(kernel="linear", C=a.C), X, y, cv=_cv(a.cv, a.seed), method="decision_function")
+    row("of which one cross_val_predict (cv fits)", time.perf_counter() - t0)
+    for name in a.solver or ["emd"]:
+        if name not in transport.SOLVERS:
+            print(f"{name}: not a solver here (known: {', '.join(transport.SOLVERS)})")
+            continue
+        sec, res = timed(transport.solve, name, Xs, Xt)
+        row(f"transport.solve({name!r})", sec, None, f"converged={res.info.get('converged')}")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump({"args": vars(a), "rows": rows}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
