@@ -33,7 +33,7 @@ impl Default for SinkhornOptions {
         SinkhornOptions {
             stop_thr: 1e-9,
             max_iter: 10_000,
-            eps_scaling: 3,
+            eps_scaling: 0,
             eps_scaling_factor: 4.0,
             threads: 0,
         }
@@ -95,6 +95,37 @@ fn exp(x: f64) -> f64 {
     if x < -700.0 { 0.0 } else { y }
 }
 
+fn arch() -> pulp::Arch {
+    static ARCH: std::sync::OnceLock<pulp::Arch> = std::sync::OnceLock::new();
+    *ARCH.get_or_init(pulp::Arch::new)
+}
+
+/// `sum_j exp((fi + g_j - c_j) * inv)` in eight interleaved partial sums (vectorisable; a fixed
+/// order, so the same on every machine with the same instruction set).
+#[inline(always)]
+fn row_sum(row: &[f64], g: &[f64], fi: f64, inv: f64) -> f64 {
+    let mut acc = [0.0f64; 8];
+    let (rc, gc) = (row.chunks_exact(8), g.chunks_exact(8));
+    let (rr, gr) = (rc.remainder(), gc.remainder());
+    for (c8, g8) in rc.zip(gc) {
+        for k in 0..8 {
+            acc[k] += exp((fi + g8[k] - c8[k]) * inv);
+        }
+    }
+    let mut tail = 0.0;
+    for (&c, &gj) in rr.iter().zip(gr) {
+        tail += exp((fi + gj - c) * inv);
+    }
+    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
+}
+
+#[inline(always)]
+fn col_accumulate(sums: &mut [f64], row: &[f64], g: &[f64], fi: f64, inv: f64) {
+    for ((s, &c), &gj) in sums.iter_mut().zip(row).zip(g) {
+        *s += exp((fi + gj - c) * inv);
+    }
+}
+
 fn sum_ok(s: f64) -> bool {
     s.is_finite() && s > 1e-290
 }
@@ -118,11 +149,7 @@ fn row_sums(
                 continue;
             }
             let row = cost.get(i * m..(i + 1) * m).unwrap_or(&[]);
-            *s = row
-                .iter()
-                .zip(g)
-                .map(|(&c, &gj)| exp((fi + gj - c) * inv))
-                .sum();
+            *s = arch().dispatch(|| row_sum(row, g, fi, inv));
         }
     });
 }
@@ -147,9 +174,7 @@ fn col_sums(
                 continue;
             }
             let row = cost.get(i * m + j0..i * m + j0 + w).unwrap_or(&[]);
-            for ((s, &c), &gj) in chunk.iter_mut().zip(row).zip(gb) {
-                *s += exp((fi + gj - c) * inv);
-            }
+            arch().dispatch(|| col_accumulate(chunk, row, gb, fi, inv));
         }
     });
 }
