@@ -181,6 +181,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(f, FIT_SECTIONS, FitConfig)
     _add_aliases(f, {**_FIT_ALIASES, **_TARGET_ALIASES}, _FIT_SWITCHES)
     _alias(f, "--no-progress", "progress", action="store_const", const=False)
+    f.add_argument(
+        "--quiet", dest="progress", action="store_const", const=False, default=argparse.SUPPRESS, help="no progress bar"
+    )
     f.set_defaults(func=_cmd_fit)
 
     c = sub.add_parser("convert-legacy", help="convert an authors' FM_steering_vecs_OT_*.pt file")
@@ -203,8 +206,99 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--frames", type=int, default=20)
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(func=_cmd_synth)
+    _add_sweep(sub)
     _register_lerobot(sub)
     return ap
+
+
+#: the sweep's axis flags: flag -> grid option (comma-separated values)
+_SWEEP_AXES = {
+    "feature": "feature",
+    "direction": "direction",
+    "layer": "layer",
+    "method": "method",
+    "solver": "solver.name",
+    "tau": "tails.tau",
+    "alpha": "alpha",
+}
+
+
+def _add_sweep(sub) -> None:
+    w = sub.add_parser(
+        "sweep",
+        help="fit a grid of artifacts (features x directions x layers x methods x solvers ...)",
+        description="Fit one artifact per grid cell into OUT/cells/ and write OUT/index.json and "
+        "OUT/index.csv (docs/sweeps.md). Axis values are comma-separated; --grid FILE (JSON or TOML) "
+        "and --set add axes or fixed options.",
+    )
+    w.add_argument("--input", required=True, help="input file (as for fit); with a layer axis a path with {layer}")
+    w.add_argument("--output", required=True, metavar="OUT", help="output folder")
+    w.add_argument("--grid", metavar="FILE", help='JSON/TOML: {"grid": {option: [values]}, "base": {option: value}}')
+    for flag, opt in _SWEEP_AXES.items():
+        w.add_argument(f"--{flag}", dest=f"axis:{opt}", metavar="V1,V2", help=f"values of {opt}")
+    w.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="OPTION=V1[,V2]",
+        help="any other fit option (gate.C=0.05,0.1; seed=0,1; storage.plan=true): one value fixes it, more make an axis",
+    )
+    w.add_argument("--executor", choices=("local", "ray"), default="local")
+    w.add_argument("--jobs", type=int, default=None, help="local executor: worker processes (default: the CPU count)")
+    w.add_argument("--ray-address", default=None, help="ray: the cluster address (default: start or join a local one)")
+    w.add_argument("--resume", action="store_true", help="keep cells whose artifact and record are already there")
+    w.add_argument("--quiet", action="store_true", help="no progress bar")
+    w.set_defaults(func=_cmd_sweep)
+
+
+def _sweep_value(s: str):
+    """One comma-separated value: a JSON scalar (1, 0.25, true, null) or else the string."""
+    try:
+        v = json.loads(s)
+    except ValueError:
+        return s
+    return v if not isinstance(v, (dict, list)) else s
+
+
+def _cmd_sweep(a) -> int:
+    from .fit.sweep import load_grid, run_sweep
+
+    grid, base = load_grid(a.grid) if a.grid else ({}, {})
+    grid, base = dict(grid), dict(base)
+    given = [(k.split(":", 1)[1], v) for k, v in vars(a).items() if k.startswith("axis:") and v is not None]
+    for item in a.set:
+        if "=" not in item:
+            raise ExportError("invalid_argument", f"--set takes OPTION=VALUES, got {item!r}")
+        k, v = item.split("=", 1)
+        given.append((k.strip(), v))
+    for opt, text in given:
+        values = [_sweep_value(x.strip()) for x in text.split(",") if x.strip()]
+        if not values:
+            raise ExportError("invalid_argument", f"no values for {opt}")
+        base.pop(opt, None)
+        if len(values) == 1 and opt not in _SWEEP_AXES.values():
+            base[opt] = values[0]
+        else:
+            grid[opt] = values
+    if os.environ.get("STEERMAP_CREATED_AT") and "storage.created_at" not in base:
+        base["storage.created_at"] = os.environ["STEERMAP_CREATED_AT"]
+
+    rows = run_sweep(
+        a.input,
+        grid,
+        a.output,
+        base=base,
+        executor=a.executor,
+        jobs=a.jobs,
+        ray_address=a.ray_address,
+        resume=a.resume,
+        progress=not a.quiet,
+    )
+    bad = [r for r in rows if r["status"] != "ok"]
+    for r in bad:
+        print(f"{r['cell']}: error[{r['error_code']}]: {r['error_message']}", file=sys.stderr)
+    print(f"wrote {len(rows) - len(bad)} of {len(rows)} artifacts and the index to {a.output} ({len(bad)} failed)")
+    return 0
 
 
 def _register_lerobot(sub) -> None:
