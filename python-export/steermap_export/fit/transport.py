@@ -1,4 +1,4 @@
-"""Discrete optimal transport between the two tails (POT), selectable by name.
+"""Discrete optimal transport between the two tails, selectable by name.
 
 All solvers take uniform weights a = 1/n, b = 1/k, squared-Euclidean cost, and
 return a :class:`Plan` oriented ``rows x cols`` as solved. DiMaS (and the
@@ -7,14 +7,25 @@ authors' code) solve with the HIGH tail as rows and the LOW tail as columns;
 normalisation for the low-to-high direction). Images are the barycentric
 projection ``Y_i = sum_j P_ij t_j / sum_j P_ij`` (spec §4.4).
 
+The plain names run the native solvers of the ``steermap`` wheel
+(``steermap.ot``, Rust crate ``steermap-ot``); the ``pot-`` names run POT, kept
+for cross-checks.
+
 =============  =====================================================  ==========
 name           call                                                   plan kind
 =============  =====================================================  ==========
+lowrank        ``steermap.ot.lowrank_sinkhorn`` with POT's parameters  low-rank
+               (native reproduction of the paper's solver)
 pot-lowrank    ``ot.lowrank.lowrank_sinkhorn(reg=1e-4, numItermax=     low-rank
                5000, rank=min(n, k))`` (the paper's)
-emd            ``ot.emd(numItermax=1e7)`` exact network simplex       sparse
-sinkhorn       ``ot.sinkhorn(method="sinkhorn_log", reg=eps_rel *     dense
-               median(C))`` entropic, log-domain
+emd            ``steermap.ot.emd``: exact; Jonker-Volgenant assignment  sparse
+               (n == k), network simplex otherwise
+pot-emd        ``ot.emd(numItermax=1e7)`` exact network simplex       sparse
+sinkhorn       ``steermap.ot.sinkhorn_with_cost(reg=eps_rel *         dense
+               median(C))`` log-domain, eps-scaling, stops on the L1
+               marginal error < stopThr
+pot-sinkhorn   ``ot.sinkhorn(method="sinkhorn_log", reg=eps_rel *     dense
+               median(C))`` (POT's stop: L2 column error < stopThr)
 =============  =====================================================  ==========
 """
 
@@ -27,24 +38,37 @@ import numpy as np
 
 from ..errors import ExportError
 
-__all__ = ["Plan", "TransportResult", "SOLVERS", "DEFAULT_PARAMS", "solve", "check_solver"]
+__all__ = ["Plan", "TransportResult", "SOLVERS", "DEFAULT_PARAMS", "PLAN_KINDS", "solve", "check_solver"]
 
+_LOWRANK_PARAMS = {
+    "reg": 1e-4,
+    "numItermax": 5000,
+    "rank": None,
+    "alpha": 1e-10,
+    "rescale_cost": True,
+    "init": "random",
+    "reg_init": 0.1,
+    "seed_init": 49,
+    "gamma_init": "rescale",
+    "stopThr": 1e-7,
+}
+_SINKHORN_PARAMS = {"eps_rel": 0.01, "scale": "median", "numItermax": 10_000, "stopThr": 1e-9}
 DEFAULT_PARAMS = {
-    "pot-lowrank": {
-        "reg": 1e-4,
-        "numItermax": 5000,
-        "rank": None,
-        "alpha": 1e-10,
-        "rescale_cost": True,
-        "init": "random",
-        "reg_init": 0.1,
-        "seed_init": 49,
-        "gamma_init": "rescale",
-        "stopThr": 1e-7,
-        "dtype": "float64",
-    },
-    "emd": {"numItermax": 10_000_000, "numThreads": 1},
-    "sinkhorn": {"eps_rel": 0.01, "scale": "median", "numItermax": 10_000, "stopThr": 1e-9},
+    "pot-lowrank": {**_LOWRANK_PARAMS, "dtype": "float64"},
+    "lowrank": dict(_LOWRANK_PARAMS),
+    "emd": {"algorithm": "auto", "numItermax": 100_000_000},
+    "pot-emd": {"numItermax": 10_000_000, "numThreads": 1},
+    "sinkhorn": {**_SINKHORN_PARAMS, "eps_scaling": 0, "eps_scaling_factor": 4.0},
+    "pot-sinkhorn": dict(_SINKHORN_PARAMS),
+}
+#: The stored plan form of each solver (spec §4.1).
+PLAN_KINDS = {
+    "pot-lowrank": "low-rank",
+    "lowrank": "low-rank",
+    "emd": "sparse",
+    "pot-emd": "sparse",
+    "sinkhorn": "dense",
+    "pot-sinkhorn": "dense",
 }
 SOLVERS = tuple(DEFAULT_PARAMS)
 
@@ -58,18 +82,19 @@ def check_solver(name: str, params: dict | None = None) -> dict:
         if k not in merged:
             raise ExportError("unknown_solver", f"solver {name!r} has no parameter {k!r}; known: {sorted(merged)}")
         merged[k] = v
-    if name == "sinkhorn":
+    if name in ("sinkhorn", "pot-sinkhorn"):
         if merged["scale"] not in ("median", "mean", "max", "absolute"):
             raise ExportError(
                 "invalid_argument", f"sinkhorn scale must be median|mean|max|absolute, got {merged['scale']!r}"
             )
         if not float(merged["eps_rel"]) > 0:
             raise ExportError("invalid_argument", "sinkhorn eps_rel must be > 0")
-    if name == "pot-lowrank":
-        if merged["dtype"] not in ("float64", "float32"):
-            raise ExportError("invalid_argument", "pot-lowrank dtype must be float64 or float32")
-        if merged["rank"] is not None and int(merged["rank"]) < 1:
-            raise ExportError("invalid_argument", "pot-lowrank rank must be >= 1")
+    if name == "pot-lowrank" and merged["dtype"] not in ("float64", "float32"):
+        raise ExportError("invalid_argument", "pot-lowrank dtype must be float64 or float32")
+    if name in ("lowrank", "pot-lowrank") and merged["rank"] is not None and int(merged["rank"]) < 1:
+        raise ExportError("invalid_argument", f"{name} rank must be >= 1")
+    if name == "emd" and merged["algorithm"] not in ("auto", "assignment", "network_simplex"):
+        raise ExportError("invalid_argument", "emd algorithm must be auto|assignment|network_simplex")
     return merged
 
 
@@ -224,10 +249,7 @@ def _solve_sinkhorn(Xr, Xc, p):
     import ot
 
     M = ot.dist(np.asarray(Xr, np.float64), np.asarray(Xc, np.float64))
-    scale = {"median": np.median, "mean": np.mean, "max": np.max, "absolute": lambda _m: 1.0}[p["scale"]](M)
-    reg = float(p["eps_rel"]) * float(scale)
-    if not reg > 0:
-        raise ExportError("solver_failed", f"sinkhorn regularisation {reg} is not positive (all costs zero?)")
+    reg = _reg_from_scale(M, p)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         G, log = ot.sinkhorn(
@@ -256,7 +278,108 @@ def _solve_sinkhorn(Xr, Xc, p):
     return plan, info
 
 
-_IMPL = {"pot-lowrank": _solve_lowrank, "emd": _solve_emd, "sinkhorn": _solve_sinkhorn}
+def _native_ot():
+    try:
+        from steermap import ot as native
+    except ImportError as e:  # the wheel is a dependency; a broken install is a clear error
+        raise ExportError("solver_failed", f"native solvers need the steermap wheel (steermap.ot): {e}") from e
+    return native
+
+
+def _native_call(fn, *args, **kw):
+    import steermap
+
+    try:
+        return fn(*args, **kw)
+    except steermap.SteermapError as e:
+        code = e.code if e.code in ("invalid_argument", "solver_failed") else "solver_failed"
+        raise ExportError(code, f"native solver: {e}") from e
+
+
+def _reg_from_scale(M, p):
+    scale = {"median": np.median, "mean": np.mean, "max": np.max, "absolute": lambda _m: 1.0}[p["scale"]](M)
+    reg = float(p["eps_rel"]) * float(scale)
+    if not reg > 0:
+        raise ExportError("solver_failed", f"sinkhorn regularisation {reg} is not positive (all costs zero?)")
+    return reg
+
+
+def _solve_native_emd(Xr, Xc, p):
+    native = _native_ot()
+    res = _native_call(native.emd, Xr, Xc, algorithm=str(p["algorithm"]), max_iter=int(p["numItermax"]))
+    plan = Plan(
+        "sparse",
+        res.shape,
+        rows=np.asarray(res.rows, np.int64),
+        cols=np.asarray(res.cols, np.int64),
+        values=np.asarray(res.values, np.float64),
+    )
+    info = {
+        "iterations": int(res.info["iterations"]),
+        "algorithm": str(res.info["algorithm"]),
+        "converged": bool(res.info["converged"]),
+        "cost": float(res.cost),
+        "max_dual_violation": float(res.info["max_dual_violation"]),
+        "nonzeros": int(len(res.rows)),
+    }
+    return plan, info
+
+
+def _solve_native_sinkhorn(Xr, Xc, p):
+    native = _native_ot()
+    M = _native_call(native.sqeuclidean_cost, Xr, Xc)
+    reg = _reg_from_scale(M, p)
+    res = _native_call(
+        native.sinkhorn_with_cost,
+        M,
+        reg,
+        stop_thr=float(p["stopThr"]),
+        max_iter=int(p["numItermax"]),
+        eps_scaling=int(p["eps_scaling"]),
+        eps_scaling_factor=float(p["eps_scaling_factor"]),
+    )
+    plan = Plan("dense", res.plan.shape, dense=np.asarray(res.plan, np.float64))
+    info = {
+        "iterations": int(res.info["iterations"]),
+        "final_iterations": int(res.info["final_iterations"]),
+        "converged": bool(res.info["converged"]),
+        "reg": reg,
+        "stop_error": float(res.info["marginal_error"]),
+    }
+    return plan, info
+
+
+def _solve_native_lowrank(Xr, Xc, p):
+    native = _native_ot()
+    if not hasattr(native, "lowrank_sinkhorn"):
+        raise ExportError("solver_failed", "this steermap build has no native lowrank_sinkhorn; use pot-lowrank")
+    Q, R, g, log = _native_call(native.lowrank_sinkhorn, np.asarray(Xr, np.float64), np.asarray(Xc, np.float64), **p)
+    plan = Plan(
+        "low-rank",
+        (len(Xr), len(Xc)),
+        q=np.asarray(Q, np.float64),
+        r=np.asarray(R, np.float64),
+        g=np.asarray(g, np.float64),
+    )
+    log = dict(log or {})
+    info = {
+        "iterations": log.get("iterations"),
+        "converged": bool(log.get("converged", False)),
+        "value": float(log["value"]) if "value" in log else None,
+        "rank": int(plan.q.shape[1]),
+    }
+    info.update({k: v for k, v in log.items() if k in ("inner_not_converged", "inner_iterations")})
+    return plan, info
+
+
+_IMPL = {
+    "pot-lowrank": _solve_lowrank,
+    "lowrank": _solve_native_lowrank,
+    "emd": _solve_native_emd,
+    "pot-emd": _solve_emd,
+    "sinkhorn": _solve_native_sinkhorn,
+    "pot-sinkhorn": _solve_sinkhorn,
+}
 
 
 def solve(name: str, X_rows, X_cols, params: dict | None = None) -> TransportResult:

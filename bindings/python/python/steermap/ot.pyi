@@ -53,7 +53,7 @@ def sinkhorn_with_cost(
     *,
     stop_thr: float = 1e-9,
     max_iter: int = 10_000,
-    eps_scaling: int = 3,
+    eps_scaling: int = 0,
     eps_scaling_factor: float = 4.0,
     threads: int = 0,
 ) -> SinkhornResult: ...
@@ -66,7 +66,7 @@ def sinkhorn(
     *,
     stop_thr: float = 1e-9,
     max_iter: int = 10_000,
-    eps_scaling: int = 3,
+    eps_scaling: int = 0,
     eps_scaling_factor: float = 4.0,
     threads: int = 0,
 ) -> SinkhornResult: ...
