@@ -1,23 +1,19 @@
-"""The paper's speed and height steering, end to end, offline (``python examples/paper_demo/run.py``).
+"""The paper's speed and height protocol, end to end, offline (``python examples/paper_demo/run.py``).
 
-Stages (each prints progress; outputs under ``--out``, default ``out/paper-demo``):
+Per policy seed (``checkpoints/seed<N>``, trained by :mod:`.train`; nothing is retrained here):
 
-1. load the shipped policy (``checkpoint/``, trained by :mod:`.train`; nothing is retrained);
-2. record baseline rollouts on the training init states with the expert's layer -2 captured
-   (a LeRobotDataset, ``rollouts/``);
-3. fit speed and z-displacement artifacts, both directions, with DiMaS (exact OT, ``emd``; the
-   paper uses ``pot-lowrank``), mean-difference and ridge regression (``artifacts/``);
-4. validate every artifact with the Rust CLI (``steermap validate --deep``) and the wasm build in
-   Node (``tests/wasm/validate-files.mjs``);
-5. steered rollouts on the held-out init states at alpha = 0.5 for every artifact, with the native
-   runtime (the ``steermap`` wheel) as the in-policy backend; every call is also run through the
-   Python reference and compared (:class:`.stages.CheckedBackend`);
-6. the alpha sweep (0, 0.3, 0.5, 0.7, 1.0) for the DiMaS artifacts;
-7. native vs reference: the per-call comparisons of every steered run, summarised;
-8. the report: ``report.md``, ``results.json``, box plots per feature, ``alpha-sweep.png``.
-
-The stages are in :mod:`.stages`, the report in :mod:`.report`; :func:`run` runs them in order
-(the order of the rollouts is part of the result: keep it).
+1. load the shipped policy;
+2. record rollouts on the training init states with the expert's layer -2 captured (``rollouts/``);
+3. fit every row of :data:`.conditions.ROWS` for speed and z-displacement, both directions:
+   DiMaS with the paper's low-rank Sinkhorn (primary), DiMaS with exact OT, the target-mean
+   control, DiMaS on shuffled labels (null), FM mean-difference, a random direction with its
+   norm (null), FM regression (``artifacts/``); Setting 3: DiMaS fitted on lift rollouts only;
+4. validate every artifact with the Rust CLI (``steermap validate --deep``) and the wasm build;
+5. held-out rollouts: the baseline, every artifact (native runtime in the loop, every call
+   checked against the Python reference, per-episode ||dh||), the prompt baselines, and the
+   Setting 3 artifacts on place;
+6. ``episodes.csv`` (one line per episode), then :func:`.stats.table` on it (``table.md``,
+   ``table.json``: Holm over every test), ``results.json`` and ``report.md``.
 """
 
 from __future__ import annotations
@@ -27,247 +23,289 @@ import json
 import os
 import shutil
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from .conditions import DIRECTIONS, FEATURES, PROMPTS, ROW, ROWS, SETTINGS
 from .envs import HELD_OUT, N_TRAIN_INIT
-from .report import fmt_p, plot_features, sweep_plot, write_report
 from .stages import (
-    DIRECTIONS,
-    FEATURES,
-    fit_all,
+    fit_rows,
     held_out_runs,
     log,
     record_baseline,
     steered_condition,
     steermap_cli,
+    task_rows,
     validate_native,
     validate_wasm,
 )
+from .stats import baseline_summary, markdown, table, write_csv
 
-SWEEP = (0.0, 0.3, 0.5, 0.7, 1.0)
-
-
-@dataclass
-class Baseline:
-    """The unsteered held-out episodes every condition is paired with."""
-
-    episodes: list
-    values: dict  # feature -> per-episode values
-    success_rate: float
+FULL = {"seeds": (0, 1, 2), "n_fit": N_TRAIN_INIT, "n_eval": len(HELD_OUT), "settings": (2, 3)}
+QUICK = {"seeds": (0,), "n_fit": 10, "n_eval": 5, "settings": (2,)}
 
 
-def condition_row(base: Baseline, feature: str, direction: str, method: str, alpha: float, eps, layer: int) -> dict:
-    """One row of the report's table: a steered condition against the baseline."""
-    from steermap_export.lerobot.evaluate import episode_values, paired_p
+def episode_record(
+    ep,
+    *,
+    seed: int,
+    setting: int,
+    feature="",
+    direction="",
+    row="baseline",
+    kind="",
+    alpha=0.0,
+    task="",
+    init_state=-1,
+    layer=None,
+    pert=None,
+) -> dict:
+    from steermap_export.data.features import episode_speed, episode_z_displacement
 
-    v = episode_values(eps, feature)
-    rates = [e.gate_rate(layer) for e in eps]
-    rates = [r for r in rates if not np.isnan(r)]
-    p = paired_p(base.values[feature], v)
-    bm = float(base.values[feature].mean())
-    delta = float(v.mean() - bm)
-    sign = -1 if direction == "decrease" else 1
+    a = ep.actions
+    z = episode_z_displacement(a)
+    g = ep.gate_rate(layer) if layer is not None else float("nan")
+    p = pert or {}
     return {
+        "policy_seed": seed,
+        "setting": setting,
         "feature": feature,
-        "method": method,
         "direction": direction,
-        "alpha": alpha,
-        "success_rate": float(np.mean([e.success for e in eps])),
-        "sr_base": base.success_rate,
-        "base_mean": bm,
-        "mean": float(v.mean()),
-        "delta": delta,
-        "delta_pct": 100 * delta / bm if bm else float("nan"),
-        "p_value": p,
-        "gate_fire_rate": float(np.mean(rates)) if rates else None,
-        "frames_base": float(np.mean([len(e.frames) for e in base.episodes])),
-        "frames": float(np.mean([len(e.frames) for e in eps])),
-        "intended_significant": bool(p is not None and p < 0.01 and sign * delta > 0),
+        "row": row,
+        "kind": kind,
+        "alpha": float(alpha),
+        "task": task,
+        "init_state": int(init_state),
+        "env_seed": int(ep.seed),
+        "success": bool(ep.success),
+        "frames": float(len(ep.frames)),
+        "speed": episode_speed(a),
+        "z_sum": z,
+        "z_per_frame": z / len(ep.frames) if ep.frames else float("nan"),
+        "gate_fire_rate": g,
+        "mean_dh": p.get("mean_dh", float("nan")),
+        "mean_h": p.get("mean_h", float("nan")),
+        "steered_fraction": p.get("steered_fraction", float("nan")),
     }
 
 
 def _fresh_out(out: Path) -> None:
     if out.exists() and any(out.iterdir()):
-        if not ((out / "results.json").exists() or (out / "rollouts").exists()):
+        if not ((out / "results.json").exists() or any(out.glob("seed*"))):
             raise SystemExit(f"{out} exists and is not a previous paper-demo output; choose another --out")
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
 
 
-def _header(quick: bool, checkpoint: Path) -> dict:
-    res: dict = {
-        "started": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-        "quick": quick,
-        "machine": f"{os.cpu_count()} CPU cores, torch threads 1",
-        "checkpoint": str(checkpoint.name),
-    }
-    tj = checkpoint / "training.json"
-    if tj.exists():
-        res["trained_success"] = json.loads(tj.read_text()).get("held_out_success")
-    return res
+def run_seed(
+    seed: int, out: Path, cli: Path, n_fit: int, n_eval: int, rows, settings, prompts: bool, res: dict, checkpoints=None
+):
+    """Everything for one policy seed; returns its per-episode records."""
+    from steermap_export.lerobot.dataset_io import load_step_data
+    from steermap_export.lerobot.evaluate import run_condition
 
+    from .policy import checkpoint_of, load_policy
+    from .stages import LAYER
 
-def _record_and_fit(policy, pre, post, out: Path, n_fit: int, res: dict) -> dict:
-    log(f"2/8 recording baseline rollouts for fitting ({n_fit} per task, training init states 0..{n_fit - 1})")
-    fit_eps = record_baseline(policy, pre, post, out / "rollouts", n_fit)
-    res["n_fit_episodes"] = len(fit_eps)
-    res["fit_success_rate"] = float(np.mean([e.success for e in fit_eps]))
-    log(f"   {len(fit_eps)} episodes, success {100 * res['fit_success_rate']:.0f} %")
+    sres = res["seeds"][str(seed)] = {}
+    sdir = out / f"seed{seed}"
+    ck = checkpoint_of(seed, checkpoints)
+    tj = ck / "training.json"
+    sres["training"] = json.loads(tj.read_text()) if tj.exists() else None
+    log(f"[seed {seed}] 1/5 loading {ck}")
+    policy, pre, post = load_policy(ck)
 
-    log("3/8 fitting speed and z-displacement artifacts (DiMaS emd, mean-difference, regression; both directions)")
-    # the paper fits on successful rollouts; with too few of them (a weak policy, --quick) use all
-    res["fit_success_only"] = res["fit_success_rate"] >= 0.3
-    return fit_all(out / "rollouts", out / "artifacts", success_only=res["fit_success_only"])
+    log(f"[seed {seed}] 2/5 recording rollouts for fitting ({n_fit} per task, training init states 0..{n_fit - 1})")
+    fit_eps = record_baseline(policy, pre, post, sdir / "rollouts", n_fit)
+    sres["fit_episodes"] = len(fit_eps)
+    sres["fit_success_rate"] = float(np.mean([e.success for e in fit_eps]))
+    # the authors' code fits on successful rollouts; with too few of them (--quick) use all
+    success_only = sres["fit_success_rate"] >= 0.3
+    sres["fit_success_only"] = success_only
+    log(f"   {len(fit_eps)} episodes, success {100 * sres['fit_success_rate']:.0f} %")
 
+    log(f"[seed {seed}] 3/5 fitting {len(rows)} rows x {len(FEATURES)} features x 2 directions")
+    data = load_step_data(sdir / "rollouts", layer=LAYER)
+    t = time.time()
+    arts = {(2, *k): v for k, v in fit_rows(data, sdir / "artifacts", seed, success_only, rows).items()}
+    if 3 in settings:
+        lift = task_rows(data, "pick up the red cube")
+        arts |= {(3, *k): v for k, v in fit_rows(lift, sdir / "artifacts", seed, success_only, ["dimas"], 3).items()}
+    sres["fit_seconds"] = time.time() - t
 
-def _validate(cli: Path, paths: list, res: dict) -> None:
-    log("4/8 validating with the Rust CLI (--deep) and the wasm build (Node)")
-    res["validate_native"] = validate_native(cli, paths)
-    res["validate_wasm"] = validate_wasm(paths)
+    log(f"[seed {seed}] 4/5 validating {len(arts)} artifacts (Rust CLI --deep, wasm in Node)")
+    paths = list(arts.values())
+    sres["validate_native"] = validate_native(cli, paths)
+    sres["validate_wasm"] = validate_wasm(paths)
     log(
-        f"   native {sum(v['ok'] for v in res['validate_native'].values())}/{len(paths)}, "
-        f"wasm {sum(v['ok'] for v in res['validate_wasm'].values())}/{len(paths)}"
+        f"   native {sum(v['ok'] for v in sres['validate_native'].values())}/{len(paths)}, "
+        f"wasm {sum(v['ok'] for v in sres['validate_wasm'].values())}/{len(paths)}"
     )
 
-
-def _steer_at_half(policy, pre, post, arts: dict, n_eval: int, res: dict):
-    """The baseline and every artifact at alpha 0.5: (runs, baseline, conditions per feature, call logs)."""
-    from steermap_export.lerobot.evaluate import episode_values, run_condition
-
-    log(f"5/8 baseline and steered rollouts at alpha 0.5 on held-out init states ({n_eval} per task)")
+    log(f"[seed {seed}] 5/5 held-out rollouts ({n_eval} per task, {2 * n_eval} pairs per condition)")
     runs = held_out_runs(n_eval)
-    res["n_eval_episodes"] = len(runs)
-    eps = run_condition(policy, runs, preprocessor=pre, postprocessor=post, desc="baseline")
-    base = Baseline(eps, {f: episode_values(eps, f) for f in FEATURES}, float(np.mean([e.success for e in eps])))
-    res["baseline"] = {"success_rate": base.success_rate, **{f: float(base.values[f].mean()) for f in FEATURES}}
-    conditions = {f: {"baseline": base.episodes} for f in FEATURES}
-    rows, logs = [], {}
-    for (feature, method, direction), path in arts.items():
-        name = f"{method} {direction}"
-        eps, checked, layer = steered_condition(policy, pre, post, runs, path, 0.5, f"{feature} {name} a=0.5")
-        conditions[feature][name] = eps
-        logs[(feature, method, direction, 0.5)] = (path, checked)
-        r = condition_row(base, feature, direction, method, 0.5, eps, layer)
-        rows.append(r)
-        log(
-            f"   {feature} {name}: SR {100 * r['success_rate']:.0f} %, change {r['delta_pct']:+.1f} %, "
-            f"p {fmt_p(r['p_value'])}"
+    recs = []
+    eps = run_condition(policy, [r[:2] for r in runs], preprocessor=pre, postprocessor=post, desc="baseline")
+    for ep, r in zip(eps, runs, strict=True):
+        recs.append(episode_record(ep, seed=seed, setting=2, task=r[2], init_state=r[3]))
+    log(f"   baseline success {100 * np.mean([e.success for e in eps]):.0f} %")
+    agreement = sres["agreement"] = {}
+    for (setting, feature, row, direction), path in arts.items():
+        rr = [r for r in runs if setting == 2 or r[2] == "place"]
+        spec = ROW[row]
+        eps, pert, ag, layer = steered_condition(
+            policy, pre, post, rr, path, spec.alpha, f"s{seed} {feature} {row} {direction} (setting {setting})"
         )
-    res["rows"] = rows
-    return runs, base, conditions, logs
-
-
-def _sweep(policy, pre, post, arts: dict, runs, base: Baseline, sweep_alphas, logs: dict, res: dict) -> dict:
-    """DiMaS at every alpha of the sweep (0 is the baseline itself, 0.5 is reused from stage 5)."""
-    log(f"6/8 alpha sweep {list(sweep_alphas)} (DiMaS)")
-    sweep = {}
-    for feature in FEATURES:
-        for direction in DIRECTIONS:
-            pts = []
-            path = arts[(feature, "dimas", direction)]
-            for a in sweep_alphas:
-                if a == 0.0:
-                    r = condition_row(base, feature, direction, "dimas", 0.0, base.episodes, layer=-1)
-                elif a == 0.5:
-                    r = next(
-                        x
-                        for x in res["rows"]
-                        if (x["feature"], x["method"], x["direction"]) == (feature, "dimas", direction)
+        for ep, r, pr in zip(eps, rr, pert, strict=True):
+            recs.append(
+                episode_record(
+                    ep,
+                    seed=seed,
+                    setting=setting,
+                    feature=feature,
+                    direction=direction,
+                    row=row,
+                    kind=spec.kind,
+                    alpha=spec.alpha,
+                    task=r[2],
+                    init_state=r[3],
+                    layer=layer,
+                    pert=pr,
+                )
+            )
+        agreement[path.name] = ag.summary()
+    if prompts:
+        for (feature, direction), suffix in PROMPTS.items():
+            eps = run_condition(
+                policy,
+                [r[:2] for r in runs],
+                task_suffix=suffix,
+                preprocessor=pre,
+                postprocessor=post,
+                desc=f"s{seed} prompt{suffix}",
+            )
+            for ep, r in zip(eps, runs, strict=True):
+                recs.append(
+                    episode_record(
+                        ep,
+                        seed=seed,
+                        setting=2,
+                        feature=feature,
+                        direction=direction,
+                        row=f"prompt:{suffix.strip()}",
+                        kind="prompt",
+                        task=r[2],
+                        init_state=r[3],
                     )
-                else:
-                    eps, checked, layer = steered_condition(
-                        policy, pre, post, runs, path, a, f"{feature} dimas {direction} a={a:g}"
-                    )
-                    logs[(feature, "dimas", direction, a)] = (path, checked)
-                    r = condition_row(base, feature, direction, "dimas", a, eps, layer)
-                pts.append({k: r[k] for k in ("alpha", "success_rate", "mean", "delta_pct", "p_value", "frames")})
-            sweep[f"{feature}|{direction}"] = pts
-    res["sweep"] = sweep
-    return sweep
-
-
-def _agreement(logs: dict, res: dict) -> None:
-    log(f"7/8 native vs reference on every steered call ({len(logs)} steered runs)")
-    agreement = {}
-    for (_feature, _method, _direction, a), (path, checked) in logs.items():
-        agreement[f"{path.name}@{a:g}"] = checked.summary()
-    res["agreement"] = agreement
+                )
+    for env, *_ in runs:
+        env.close()
+    n_calls = sum(x["calls"] for x in agreement.values())
     log(
-        f"   {sum(x['calls'] for x in agreement.values())} calls, max |diff| "
-        f"{max(x['max_abs_diff'] for x in agreement.values()):.1e}, all agree: "
+        f"   native vs reference: {n_calls} calls, max |diff| "
+        f"{max((x['max_abs_diff'] for x in agreement.values()), default=0):.1e}, all agree: "
         f"{all(x['agree'] for x in agreement.values())}"
     )
+    return recs
 
 
 def run(
     out: Path,
+    seeds,
+    n_fit: int,
+    n_eval: int,
+    rows=None,
+    settings=(2, 3),
+    prompts: bool = True,
     quick: bool = False,
-    n_fit: int | None = None,
-    n_eval: int | None = None,
-    checkpoint: Path | None = None,
-    sweep_alphas=SWEEP,
+    checkpoints=None,
 ) -> dict:
-    """Every stage in order; returns (and writes to ``out/results.json``) the results."""
+    """Every stage for every seed; writes ``episodes.csv``, ``table.*``, ``results.json`` and ``report.md``."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
 
     torch.set_num_threads(1)
-    from .policy import CHECKPOINT, load_policy
+    from .report import write_report
 
     t0 = time.time()
-    n_fit = n_fit or (3 if quick else N_TRAIN_INIT)
-    n_eval = n_eval or (2 if quick else len(HELD_OUT))
-    checkpoint = Path(checkpoint or CHECKPOINT)
+    rows = [r.name for r in ROWS] if rows is None else list(rows)
     _fresh_out(out)
     cli = steermap_cli()
     if cli is None:
         raise SystemExit(
             "steermap CLI not found: build it (scripts/setup.sh or cargo build --release) or set STEERMAP_CLI"
         )
-    res = _header(quick, checkpoint)
-
-    log("1/8 loading the shipped policy")
-    policy, pre, post = load_policy(checkpoint)
-    arts = _record_and_fit(policy, pre, post, out, n_fit, res)
-    _validate(cli, list(arts.values()), res)
-    runs, base, conditions, logs = _steer_at_half(policy, pre, post, arts, n_eval, res)
-    sweep = _sweep(policy, pre, post, arts, runs, base, sweep_alphas, logs, res)
-    for env, _ in runs:
-        env.close()
-    _agreement(logs, res)
-
-    log("8/8 writing the report")
-    plot_features(conditions, out)
-    sweep_plot(sweep, out / "alpha-sweep.png")
+    res: dict = {
+        "started": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "quick": quick,
+        "machine": f"{os.cpu_count()} CPU cores, torch threads 1",
+        "policy_seeds": list(seeds),
+        "n_fit_per_task": n_fit,
+        "n_eval_per_task": n_eval,
+        "rows": rows,
+        "settings": {str(s): SETTINGS[s] for s in settings},
+        "seeds": {},
+    }
+    recs = []
+    for seed in seeds:
+        recs += run_seed(seed, out, cli, n_fit, n_eval, rows, settings, prompts, res, checkpoints)
+        write_csv(out / "episodes.csv", recs)  # after every seed: a partial run keeps its data
+    tab, base = table(recs), baseline_summary(recs)
+    (out / "table.json").write_text(json.dumps({"baseline": base, "rows": tab}, indent=2))
+    (out / "table.md").write_text(markdown(tab, base))
+    res["baseline"] = base
+    res["table"] = tab
     res["wall_s"] = time.time() - t0
     (out / "results.json").write_text(json.dumps(res, indent=2, default=str))
-    rep = write_report(out, res)
-    log(f"done in {res['wall_s']:.0f} s: {rep}")
+    write_report(res, out)
+    log(f"done in {res['wall_s']:.0f} s: {out / 'report.md'}")
     return res
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="examples/paper_demo/run.py", description=__doc__.split("\n")[0])
     p.add_argument("--out", default="out/paper-demo")
-    p.add_argument("--quick", action="store_true", help="few episodes (the CI test)")
-    p.add_argument("--fit-episodes", type=int, default=None, help="baseline rollouts per task for fitting")
-    p.add_argument("--eval-episodes", type=int, default=None, help="held-out init states per task (<= 10)")
-    p.add_argument("--checkpoint", default=None)
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--quick", action="store_true", help=f"one seed, few episodes ({QUICK})")
+    mode.add_argument("--full", action="store_true", help=f"the committed run ({FULL})")
+    p.add_argument("--seeds", default=None, help="comma-separated policy seeds (checkpoints/seed<N>)")
+    p.add_argument("--fit-episodes", type=int, default=None, help="fitting rollouts per task")
+    p.add_argument(
+        "--eval-episodes", type=int, default=None, help=f"held-out init states per task (<= {len(HELD_OUT)})"
+    )
+    p.add_argument("--rows", default=None, help="comma-separated rows of conditions.ROWS (default: all)")
+    p.add_argument("--settings", default=None, help="comma-separated settings (2, 3)")
+    p.add_argument("--no-prompts", action="store_true")
+    p.add_argument("--checkpoints", default=None, help="folder of seed<N>/ checkpoints (default: the shipped ones)")
     a = p.parse_args(argv)
+    cfg = dict(QUICK if a.quick else FULL)
+    if a.seeds:
+        cfg["seeds"] = tuple(int(s) for s in a.seeds.split(","))
+    if a.fit_episodes:
+        cfg["n_fit"] = a.fit_episodes
+    if a.eval_episodes:
+        cfg["n_eval"] = min(a.eval_episodes, len(HELD_OUT))
+    if a.settings:
+        cfg["settings"] = tuple(int(s) for s in a.settings.split(","))
     res = run(
         Path(a.out),
+        cfg["seeds"],
+        cfg["n_fit"],
+        cfg["n_eval"],
+        rows=a.rows.split(",") if a.rows else None,
+        settings=cfg["settings"],
+        prompts=not a.no_prompts,
         quick=a.quick,
-        n_fit=a.fit_episodes,
-        n_eval=a.eval_episodes,
-        checkpoint=Path(a.checkpoint) if a.checkpoint else None,
-        sweep_alphas=(0.0, 0.5, 1.0) if a.quick else SWEEP,
+        checkpoints=Path(a.checkpoints) if a.checkpoints else None,
     )
-    ok = (
-        all(v["ok"] for v in res["validate_native"].values())
-        and all(v["ok"] for v in res["validate_wasm"].values())
-        and all(x["agree"] for x in res["agreement"].values())
+    ok = all(
+        all(v["ok"] for v in s["validate_native"].values())
+        and all(v["ok"] for v in s["validate_wasm"].values())
+        and all(x["agree"] for x in s["agreement"].values())
+        for s in res["seeds"].values()
     )
     return 0 if ok else 1
+
+
+__all__ = ["DIRECTIONS", "FULL", "QUICK", "main", "run"]

@@ -13,8 +13,8 @@ SEEDS = (0, 1, 2)
 CHECKPOINT = CHECKPOINTS / "seed0"
 
 
-def checkpoint_of(seed: int) -> Path:
-    return CHECKPOINTS / f"seed{seed}"
+def checkpoint_of(seed: int, root: Path | None = None) -> Path:
+    return Path(root or CHECKPOINTS) / f"seed{seed}"
 
 
 def load_policy(path: str | Path = CHECKPOINT):

@@ -1,170 +1,191 @@
-"""The paper demo's report: ``report.md``, the alpha-sweep plot and the per-feature box plots."""
+"""The paper demo's ``report.md`` and one plot (change per row, every seed), from the results.
+
+Every number comes from ``results.json`` / ``table.json``, which :mod:`.stats` recomputes from
+``episodes.csv``.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
+from .conditions import DIMAS_SOLVER, EXACT_SOLVER, ROWS
+from .stats import markdown
 
-from .envs import TASKS
-from .stages import DIRECTIONS, FEATURES
+__all__ = ["DIFFERENCES", "plot_changes", "write_report"]
 
-__all__ = ["fmt_p", "plot_features", "sweep_plot", "write_report"]
+#: every difference from the paper, one line each (aspect, paper, this demo)
+DIFFERENCES = (
+    (
+        "model",
+        "SmolVLA (450 M, pretrained SmolVLM) and pi0.5 (3 B), LIBERO-finetuned",
+        "a 1.2 M-parameter SmolVLA: random, frozen vision encoder and random text model (never pretrained), "
+        "trained on scripted demos; privileged object positions in the state, so the vision-language part is "
+        "vestigial and the paper's arguments about pretrained representations are not tested",
+    ),
+    (
+        "data",
+        "LIBERO demonstrations (human teleoperation)",
+        "scripted expert with per-episode horizontal speed, vertical speed and lift/carrying height "
+        "(tail_check.md: the tails see those within the same phases)",
+    ),
+    (
+        "tasks",
+        "LIBERO suites (10 tasks each, 50 init states)",
+        "2 MuJoCo tabletop tasks (lift with a 10-step hold, place); 40 training and 25 held-out init states each",
+    ),
+    (
+        "solver",
+        "POT low-rank Sinkhorn, reg 1e-4, rank min(n, m)",
+        f"primary row: {DIMAS_SOLVER} at those parameters on <= 600 samples per tail; "
+        f"second row: exact OT ({EXACT_SOLVER})",
+    ),
+    (
+        "placement",
+        "DiMaS in the action expert; mean-difference in the VLM at every layer (token-averaged); regression in both",
+        "everything in the action expert at layer -2 (of 4), tokens 0..4 (the executed "
+        "actions); the paper's VLM-side mean-difference is NOT run",
+    ),
+    ("alpha", "0.5 for DiMaS; baselines at full strength", "the same (0.5; 1.0)"),
+    ("chunk", "50 actions (SmolVLA, 1 executed) / 10 (pi0.5)", "10 actions, 5 executed, 10 flow steps"),
+    (
+        "controls",
+        "none",
+        "target-mean blend (control), DiMaS on shuffled labels and a random direction of "
+        "mean-difference's norm (nulls), mean ||dh|| per row",
+    ),
+    (
+        "statistics",
+        "per-condition tests, uncorrected",
+        "paired t-test over (seed, task, init state) pairs, Holm over every test of the table",
+    ),
+    (
+        "settings",
+        "4 generalisation settings",
+        "Setting 2 (held-out init states, both tasks) and Setting 3 "
+        "(fit on lift, evaluate on place); Settings 1 and 4 not run",
+    ),
+    ("policy seeds", "one released checkpoint per model", "see the run's policy seeds and their training"),
+)
 
 
-def fmt_p(p):
-    if p is None:
-        return "n/a"
-    return "<1e-4" if p < 1e-4 else f"{p:.4f}"
-
-
-def sweep_plot(sweep: dict, path: Path) -> Path:
+def plot_changes(tab: list[dict], path: Path) -> Path | None:
+    """Change (%) of the paper's metric per row, one panel per (feature, direction), Setting 2."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(FEATURES), figsize=(5.2 * len(FEATURES), 4.0), dpi=100)
-    for ax, feature in zip(np.atleast_1d(axes), FEATURES):
-        for direction, color in zip(DIRECTIONS, ("#1f77b4", "#d62728")):
-            pts = sweep.get(f"{feature}|{direction}", [])
-            if not pts:
-                continue
-            x = [p["delta_pct"] for p in pts]
-            y = [100 * p["success_rate"] for p in pts]
-            ax.plot(x, y, "-o", color=color, label=f"DiMaS {direction}")
-            for p, xi, yi in zip(pts, x, y):
-                sig = p["p_value"] is not None and p["p_value"] < 0.01
-                ax.annotate(
-                    f"α={p['alpha']:g}{'*' if sig else ''}",
-                    (xi, yi),
-                    textcoords="offset points",
-                    xytext=(4, 4),
-                    fontsize=8,
-                )
-        ax.axvline(0, color="#999", lw=0.8)
-        ax.set_xlabel(f"{feature}: change vs baseline (%)")
-        ax.set_ylabel("success rate (%)")
-        ax.set_title(f"{feature}: trade-off over α (* p < 0.01)")
-        ax.set_ylim(-5, 105)
-        ax.legend(fontsize=8)
+    panels = [(f, d) for f in ("speed", "z-displacement") for d in ("decrease", "increase")]
+    fig, axes = plt.subplots(1, 4, figsize=(17, 4.2), dpi=100, sharey=False)
+    metric = {"speed": "speed", "z-displacement": "z_sum"}
+    for ax, (f, d) in zip(axes, panels, strict=True):
+        rows = [
+            r
+            for r in tab
+            if r["setting"] == 2 and r["feature"] == f and r["direction"] == d and r["metric"] == metric[f]
+        ]
+        names = [r["row"] for r in rows]
+        for i, r in enumerate(rows):
+            color = {
+                "paper": "#1f77b4",
+                "variant": "#6baed6",
+                "control": "#ff7f0e",
+                "null": "#999999",
+                "baseline": "#2ca02c",
+                "prompt": "#9467bd",
+            }.get(r["kind"], "k")
+            ax.bar(i, r["delta_pct"], color=color, alpha=0.9 if r["intended_and_significant"] else 0.4)
+            for v in r["delta_pct_per_seed"].values():
+                ax.plot(i, v, "k.", ms=4)
+        ax.axhline(0, color="k", lw=0.8)
+        ax.set_xticks(range(len(names)), names, rotation=55, ha="right", fontsize=8)
+        ax.set_title(f"{f} {d}", fontsize=10)
+        ax.set_ylabel("change vs baseline (%)")
+    fig.suptitle("Setting 2; opaque = intended direction, Holm p < 0.05; dots = policy seeds", fontsize=10)
     fig.tight_layout()
+    path = Path(path)
     fig.savefig(path)
     plt.close(fig)
     return path
 
 
-def write_report(out: Path, res: dict) -> Path:
-    L = []
-    L.append("# steermap paper demo: speed and height steering of a tiny SmolVLA\n")
-    L.append(
-        f"Run {res['started']} on {res['machine']}, wall time {res['wall_s']:.0f} s"
-        f"{' (--quick)' if res['quick'] else ''}. Policy: `{res['checkpoint']}` "
-        f"(held-out success when trained: {res.get('trained_success')}). Tasks {', '.join(TASKS)}; "
-        f"fit on {res['n_fit_episodes']} baseline rollouts from training init states "
-        f"({'successful episodes only' if res['fit_success_only'] else 'all episodes: too few succeeded'}); evaluated on "
-        f"{res['n_eval_episodes']} held-out init states (paired: same state and noise seed per condition). "
-        "Steering at layer -2 of the action expert, every flow-matching step, the executed tokens; "
-        "in-policy backend: the native runtime (the `steermap` wheel), every call checked against the Python reference.\n"
-    )
-    L.append(
-        "Per-episode features (the paper's): speed = mean over frames of |a_xyz|; z-displacement = "
-        "sum over frames of |dz|. p: paired t-test vs baseline. DiMaS uses exact OT (`emd`); the "
-        "paper uses `pot-lowrank`. α = 0.5 for every method here (the paper's appendix uses α = 1 for "
-        "the linear baselines).\n"
-    )
-    b = res["baseline"]
-    L.append(
-        f"Baseline: success {100 * b['success_rate']:.0f} %, speed {b['speed']:.3f}, "
-        f"z-displacement {b['z-displacement']:.3f}.\n"
-    )
-    L.append(
-        "| feature | method | direction | α | SR base | SR steered | feature base | steered | change | p | "
-        "gate fired | frames/episode base → steered | intended direction, p < 0.01 |"
-    )
-    L.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for r in res["rows"]:
-        ok = "yes" if r["intended_significant"] else "no"
-        L.append(
-            f"| {r['feature']} | {r['method']} | {r['direction']} | {r['alpha']:g} | "
-            f"{100 * r['sr_base']:.0f} % | {100 * r['success_rate']:.0f} % | {r['base_mean']:.3f} | "
-            f"{r['mean']:.3f} | {r['delta_pct']:+.1f} % | {fmt_p(r['p_value'])} | "
-            f"{'n/a' if r['gate_fire_rate'] is None else f'{100 * r["gate_fire_rate"]:.0f} %'} | "
-            f"{r['frames_base']:.0f} → {r['frames']:.0f} | {ok} |"
-        )
-    L.append("")
-    L.append("## Verdict (what this run measured)\n")
-    for r in res["rows"]:
-        if r["method"] != "dimas":
-            continue
-        moved = "shifted" if r["intended_significant"] else "did not significantly shift"
-        L.append(
-            f"- DiMaS {r['feature']} {r['direction']}: {moved} the feature in the intended direction "
-            f"({r['delta_pct']:+.1f} %, p = {fmt_p(r['p_value'])}); success rate "
-            f"{100 * r['sr_base']:.0f} % → {100 * r['success_rate']:.0f} % "
-            f"({100 * (r['success_rate'] - r['sr_base']):+.0f} points); episodes {r['frames_base']:.0f} → "
-            f"{r['frames']:.0f} frames on average."
-        )
-    L.append(
-        "\nBoth features are the paper's per-episode definitions: z-displacement accumulates |dz| over the "
-        "episode, so a steered policy that fails or dawdles (longer episodes) accumulates more of it; read "
-        "it together with the success rate and the episode length.\n"
-    )
-    L.append("## Alpha sweep (DiMaS)\n")
-    L.append("| feature | direction | α | SR | feature mean | change | p | frames/episode |")
-    L.append("|---|---|---|---|---|---|---|---|")
-    for key, pts in res["sweep"].items():
-        f, d = key.split("|")
-        for p in pts:
-            L.append(
-                f"| {f} | {d} | {p['alpha']:g} | {100 * p['success_rate']:.0f} % | {p['mean']:.3f} | "
-                f"{p['delta_pct']:+.1f} % | {fmt_p(p['p_value'])} | {p['frames']:.0f} |"
+def _verdicts(tab: list[dict]) -> list[str]:
+    out = []
+    for r in tab:
+        if r["kind"] == "paper" and r["metric"] in ("speed", "z_sum"):
+            ok = (
+                "moves it as intended"
+                if r["intended_and_significant"]
+                else "does not move it significantly as intended"
             )
-    L.append("\nα = 0 is the baseline run itself (at α = 0 the hooks leave the residual bit-identical).\n")
-    L.append("![alpha sweep](alpha-sweep.png)\n")
-    for f in FEATURES:
-        L.append(f"![{f}]({f}.png)\n")
-    L.append("## Checks\n")
-    nv = all(v["ok"] for v in res["validate_native"].values())
-    wv = all(v["ok"] for v in res["validate_wasm"].values())
-    L.append(
-        f"- `steermap validate --deep`: {sum(v['ok'] for v in res['validate_native'].values())}/"
-        f"{len(res['validate_native'])} valid{'' if nv else ' (FAILURES: see results.json)'}."
+            out.append(
+                f"- Setting {r['setting']}, {r['feature']} {r['direction']}: DiMaS ({DIMAS_SOLVER}) {ok} "
+                f"({r['delta_pct']:+.1f} %, Holm p {r['p_holm']:.3g}, SR {100 * r['success_rate']:.0f} %)."
+            )
+    nulls = [r for r in tab if r["kind"] == "null" and r["intended_and_significant"]]
+    out.append(
+        f"- Nulls that moved the feature in the intended direction after Holm: {len(nulls)}"
+        + (
+            ": " + ", ".join(f"{r['feature']} {r['direction']} {r['row']} ({r['metric']})" for r in nulls)
+            if nulls
+            else ""
+        )
+        + "."
     )
-    L.append(
-        f"- wasm (Node) load + deep validate + prepare: {sum(v['ok'] for v in res['validate_wasm'].values())}/"
-        f"{len(res['validate_wasm'])}{'' if wv else ' (FAILURES: see results.json)'}."
-    )
-    ag = res["agreement"]
-    tot = sum(a["calls"] for a in ag.values())
-    mx = max((a["max_abs_diff"] for a in ag.values()), default=0.0)
-    mism = sum(a["steered_set_mismatches"] for a in ag.values())
-    L.append(
-        f"- native (in the loop) vs Python reference on every steered call of every steered run: "
-        f"{tot} calls ({sum(a['calls_with_steering'] for a in ag.values())} with the gate firing), "
-        f"max |diff| = {mx:.1e} (max |diff| / max(1, |value|) = "
-        f"{max((a['max_rel_diff'] for a in ag.values()), default=0.0):.1e}; the blend's f32 rounding), "
-        f"steered-token sets differing: {mism}."
-    )
-    L.append("")
-    L.append("## How this differs from the paper\n")
-    L.append(
-        "- Policy: a ~1.2 M-parameter SmolVLA (random-init tiny SmolVLM backbone, expert width 96, "
-        "chunk 10, 5 executed actions) trained from scratch for minutes on CPU, not SmolVLA/pi0.5 "
-        "fine-tuned on LIBERO.\n- Task: this repository's MuJoCo tabletop (mocap gripper, one cube), "
-        "not LIBERO; the state includes the cube and pad positions (privileged state).\n"
-        "- Data: tens of rollouts, not thousands; OT with `emd` on a few hundred samples per tail, not "
-        "low-rank OT on the paper's sets; α = 0.5 for all methods."
-    )
-    p = out / "report.md"
-    p.write_text("\n".join(L) + "\n")
-    return p
+    return out
 
 
-def plot_features(conditions: dict, out: Path) -> None:
-    """One box plot per feature of the baseline and every steered condition at alpha = 0.5."""
-    from steermap_export.lerobot.evaluate import plot, summarize
-
-    for f in FEATURES:
-        st = summarize(conditions[f], f)
-        plot(conditions[f], st, f, out / f"{f}.png", title=f"{f}: per-episode, held-out init states (α = 0.5)")
+def write_report(res: dict, out: Path) -> Path:
+    tab = res["table"]
+    png = plot_changes(tab, out / "changes.png")
+    seeds = res["seeds"]
+    n_art = sum(len(s["validate_native"]) for s in seeds.values())
+    ok_n = sum(sum(v["ok"] for v in s["validate_native"].values()) for s in seeds.values())
+    ok_w = sum(sum(v["ok"] for v in s["validate_wasm"].values()) for s in seeds.values())
+    ag = [x for s in seeds.values() for x in s["agreement"].values()]
+    lines = [
+        "# Paper demo: DiMaS speed and height steering in a toy setting",
+        "",
+        f"Run started {res['started']} on {res['machine']}; {res['wall_s'] / 60:.1f} min; "
+        f"{'QUICK run (one seed, few episodes): not evidence' if res['quick'] else 'run'}. Policy seeds "
+        f"{res['policy_seeds']}, {res['n_fit_per_task']} fitting rollouts and {res['n_eval_per_task']} "
+        "held-out episodes per task and condition.",
+        "",
+        "Settings: " + "; ".join(res["settings"].values()) + ".",
+        "",
+        "Rows: " + "; ".join(f"`{r.name}` = {r.label} (alpha {r.alpha:g})" for r in ROWS) + ".",
+        "",
+        "## What the numbers say",
+        "",
+        *_verdicts(tab),
+        "",
+        "## Table (recomputed by `python examples/paper_demo/stats.py episodes.csv`)",
+        "",
+        markdown(tab, res["baseline"]),
+        f"![changes]({png.name})" if png else "",
+        "",
+        "## Checks",
+        "",
+        f"- {ok_n}/{n_art} artifacts pass `steermap validate --deep` (Rust CLI), {ok_w}/{n_art} load, "
+        "deep-validate and prepare in the wasm build (Node).",
+        f"- Native runtime in the loop: {sum(x['calls'] for x in ag)} steered calls, each also run through the "
+        f"Python reference: max |diff| {max((x['max_abs_diff'] for x in ag), default=0):.1e}, "
+        f"{sum(x['steered_set_mismatches'] for x in ag)} calls with a different steered set; all agree: "
+        f"{all(x['agree'] for x in ag)}.",
+        "",
+        "## Policy seeds",
+        "",
+    ]
+    for s, d in seeds.items():
+        tr = d.get("training") or {}
+        lines.append(
+            f"- seed {s}: held-out success at training {tr.get('held_out_success')}, steps {tr.get('steps')}, "
+            f"init {tr.get('init') or 'from scratch'}; fitting rollouts succeed {100 * d['fit_success_rate']:.0f} %, "
+            f"fits took {d['fit_seconds']:.0f} s."
+        )
+    lines += ["", "## Differences from the paper", "", "| aspect | paper | this demo |", "|---|---|---|"]
+    lines += [f"| {a} | {b} | {c} |" for a, b, c in DIFFERENCES]
+    lines.append("")
+    path = out / "report.md"
+    path.write_text("\n".join(x for x in lines if x is not None))
+    return path

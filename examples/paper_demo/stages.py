@@ -15,7 +15,6 @@ import numpy as np
 
 from steermap_export.fit import (
     DIRECTIONS,
-    METHODS,
     FitConfig,
     SolverConfig,
     SplitConfig,
@@ -26,9 +25,18 @@ from steermap_export.fit import (
 )
 from steermap_export.native import find_cli, find_node
 
+from .conditions import (
+    BASELINE_ALPHA,
+    DIMAS_ALPHA,
+    DIMAS_SOLVER,
+    EXACT_SOLVER,
+    FEATURES,
+    MAX_TAIL_SAMPLES,
+    ROWS,
+    artifact_name,
+)
 from .envs import HELD_OUT, TASKS, DemoEnv, seed_of
 
-FEATURES = ("speed", "z-displacement")
 LAYER = -2
 #: the git checkout this example lives in (its Rust build, wasm build and Node scripts)
 REPO = Path(__file__).resolve().parents[2]
@@ -37,13 +45,14 @@ __all__ = [
     "DIRECTIONS",
     "FEATURES",
     "LAYER",
-    "METHODS",
     "REPO",
     "Agreement",
     "CheckedBackend",
     "artifact_name",
-    "fit_all",
-    "fit_config",
+    "baseline_config",
+    "dimas_config",
+    "fit_rows",
+    "task_rows",
     "held_out_runs",
     "log",
     "record_baseline",
@@ -63,10 +72,6 @@ def steermap_cli() -> Path | None:
     return find_cli(prefer=[REPO / "target" / "release" / "steermap"])
 
 
-def artifact_name(feature: str, method: str, direction: str) -> str:
-    return f"{feature}-{method}-{direction}.steer.safetensors"
-
-
 class Agreement:
     """Native vs reference over the calls of one steered run."""
 
@@ -77,6 +82,11 @@ class Agreement:
         self.max_rel_diff = 0.0
         self.steered_set_mismatches = 0
         self.alphas: set[float] = set()
+        # how far steering moves the residual, on the artifact's selected tokens of every call
+        self.dh_sum = 0.0  # sum of ||h_out - h_in|| over (call, selected token)
+        self.h_sum = 0.0  # sum of ||h_in|| over the same rows (for scale)
+        self.rows = 0  # (call, selected token) pairs
+        self.rows_steered = 0  # of which the gate fired
 
     def add(self, out: np.ndarray, steered, ref: np.ndarray, ref_steered, alpha: float) -> None:
         self.calls += 1
@@ -120,6 +130,12 @@ class CheckedBackend:
         ref, ref_steered = self.oracle.apply(step, x, n_tokens, alpha)
         out = np.asarray(out, dtype=np.float32).reshape(x.shape)
         self.agreement.add(out, steered, np.asarray(ref, dtype=np.float32).reshape(x.shape), ref_steered, alpha)
+        toks = [t for t in self.manifest["target"]["tokens"] if t < x.shape[0]]
+        a = self.agreement
+        a.dh_sum += float(np.linalg.norm(out[toks].astype(np.float64) - x[toks], axis=1).sum())
+        a.h_sum += float(np.linalg.norm(x[toks].astype(np.float64), axis=1).sum())
+        a.rows += len(toks)
+        a.rows_steered += len(steered)
         return out, steered
 
 
@@ -144,35 +160,100 @@ def record_baseline(policy, pre, post, root: Path, n_per_task: int):
     return eps
 
 
-def fit_config(feature: str, method: str, direction: str, seed: int = 0, success_only: bool = True) -> FitConfig:
-    """The paper's fit, with exact OT (``emd``) on at most 600 samples per tail for DiMaS."""
-    kw = {}
-    if method == "dimas":
-        kw = dict(solver=SolverConfig("emd"), storage=StorageConfig(plan=True), tails=TailConfig(max_samples=600))
+def dimas_config(feature: str, direction: str, solver: str, seed: int, success_only: bool) -> FitConfig:
+    """The paper's DiMaS fit (tau 0.25, linear SVC gate C = 0.1) with ``solver`` on at most
+    :data:`.conditions.MAX_TAIL_SAMPLES` samples per tail; the plan is stored (``validate --deep``)."""
+    return FitConfig(
+        feature=feature,
+        direction=direction,
+        method="dimas",
+        seed=seed,
+        alpha=DIMAS_ALPHA,
+        solver=SolverConfig(solver),
+        storage=StorageConfig(plan=True),
+        tails=TailConfig(max_samples=MAX_TAIL_SAMPLES),
+        split=SplitConfig(success_only=success_only),
+    )
+
+
+def baseline_config(feature: str, method: str, direction: str, seed: int, success_only: bool) -> FitConfig:
     return FitConfig(
         feature=feature,
         direction=direction,
         method=method,
         seed=seed,
+        alpha=BASELINE_ALPHA,
         split=SplitConfig(success_only=success_only),
-        **kw,
     )
 
 
-def fit_all(rollouts: Path, art_dir: Path, seed: int = 0, success_only: bool = True) -> dict:
-    from steermap_export.lerobot.dataset_io import load_step_data
+def task_rows(data, task: str):
+    """``data`` restricted to the rows of one task (Setting 3: fit on one task only)."""
+    import dataclasses
 
-    data = load_step_data(rollouts, layer=LAYER)
+    names = data.meta.get("tasks") or {}
+    ids = [int(k) for k, v in (names.items() if isinstance(names, dict) else enumerate(names)) if v == task]
+    if not ids:
+        raise SystemExit(f"task {task!r} is not in the rollouts ({names})")
+    keep = np.flatnonzero(np.isin(data.task_index, ids))
+
+    def sub(x):
+        return None if x is None else np.asarray(x)[keep]
+
+    return dataclasses.replace(
+        data,
+        hidden=[h[keep] for h in data.hidden],
+        action=data.action[keep],
+        episode_index=data.episode_index[keep],
+        task_index=data.task_index[keep],
+        success=data.success[keep],
+        suite_index=sub(data.suite_index),
+        frame_index=sub(data.frame_index),
+        _validated=False,
+    )
+
+
+def fit_rows(data, art_dir: Path, seed: int = 0, success_only: bool = True, rows=None, setting: int = 2) -> dict:
+    """Every row of :data:`.conditions.ROWS` (or ``rows``), both features and directions:
+    {(feature, row, direction): path}. Controls are built from the fitted artifacts."""
+    from steermap_export.fit.baselines import random_direction_control, shuffle_feature_labels, target_mean_control
+
     art_dir.mkdir(parents=True, exist_ok=True)
+    names = [r.name for r in ROWS] if rows is None else list(rows)
+    shuffled = shuffle_feature_labels(data, seed) if "dimas-shuffled" in names else None
     out = {}
     for feature in FEATURES:
-        for method in METHODS:
-            for direction in DIRECTIONS:
+        for direction in DIRECTIONS:
+            fitted = {}
+            for row in names:
                 t = time.time()
-                art = fit_artifact(data, fit_config(feature, method, direction, seed, success_only))
-                path = art_dir / artifact_name(feature, method, direction)
+                if row == "dimas" or (row == "target-mean" and "dimas" not in fitted):
+                    fitted["dimas"] = art = fit_artifact(
+                        data, dimas_config(feature, direction, DIMAS_SOLVER, seed, success_only)
+                    )
+                if row == "dimas":
+                    pass
+                elif row == "dimas-exact":
+                    art = fit_artifact(data, dimas_config(feature, direction, EXACT_SOLVER, seed, success_only))
+                elif row == "target-mean":
+                    art = target_mean_control(fitted["dimas"])
+                elif row == "dimas-shuffled":
+                    art = fit_artifact(shuffled, dimas_config(feature, direction, DIMAS_SOLVER, seed, success_only))
+                elif row in ("mean-difference", "random-direction"):
+                    if "mean-difference" not in fitted:
+                        fitted["mean-difference"] = fit_artifact(
+                            data, baseline_config(feature, "mean-difference", direction, seed, success_only)
+                        )
+                    art = fitted["mean-difference"]
+                    if row == "random-direction":
+                        art = random_direction_control(art, seed)
+                elif row == "regression":
+                    art = fit_artifact(data, baseline_config(feature, "regression", direction, seed, success_only))
+                else:
+                    raise ValueError(f"unknown row {row!r}")
+                path = art_dir / artifact_name(feature, row, direction, setting)
                 write_artifact(path, art)
-                out[(feature, method, direction)] = path
+                out[(feature, row, direction)] = path
                 log(f"fitted {path.name} in {time.time() - t:.1f} s")
     return out
 
@@ -205,13 +286,19 @@ def validate_wasm(paths: list[Path]) -> dict:
     return res
 
 
-def held_out_runs(n_per_task: int):
-    return [(DemoEnv(t), seed_of(t, HELD_OUT[i])) for t in TASKS for i in range(n_per_task)]
+def held_out_runs(n_per_task: int, tasks=TASKS):
+    """[(env, seed, task, init index)] over the first ``n_per_task`` held-out init states."""
+    return [(DemoEnv(t), seed_of(t, HELD_OUT[i]), t, HELD_OUT[i]) for t in tasks for i in range(n_per_task)]
 
 
 def steered_condition(policy, pre, post, runs, path: Path, alpha: float, desc: str):
     """Rollouts steered by the native runtime (the ``steermap`` wheel), each call checked against
-    the reference: (episodes, :class:`Agreement`, layer)."""
+    the reference: (episodes, per-episode perturbation dicts, :class:`Agreement`, layer).
+
+    Episodes run one at a time so that each gets its own perturbation size (mean ||dh|| over
+    its (call, selected token) rows, gate firing or not)."""
+    from tqdm.auto import tqdm
+
     from steermap_export.lerobot.evaluate import run_condition
     from steermap_export.lerobot.steering import BACKENDS, load_steering
 
@@ -219,5 +306,17 @@ def steered_condition(policy, pre, post, runs, path: Path, alpha: float, desc: s
         raise SystemExit("the steermap wheel is not installed: scripts/build-python-wheel.sh (or scripts/setup.sh)")
     plan = load_steering(policy, path, alpha=alpha, backend="native")
     plan.backend = CheckedBackend(plan.backend, BACKENDS["reference"](str(path)))
-    eps = run_condition(policy, runs, steering=plan, preprocessor=pre, postprocessor=post, desc=desc)
-    return eps, plan.backend.agreement, plan.layer
+    ag = plan.backend.agreement
+    eps, pert = [], []
+    for run in tqdm(runs, desc=desc):
+        before = (ag.dh_sum, ag.h_sum, ag.rows, ag.rows_steered)
+        eps += run_condition(policy, [run[:2]], steering=plan, preprocessor=pre, postprocessor=post, progress=False)
+        dh, h, n, ns = (x - y for x, y in zip((ag.dh_sum, ag.h_sum, ag.rows, ag.rows_steered), before, strict=True))
+        pert.append(
+            {
+                "mean_dh": dh / n if n else float("nan"),
+                "mean_h": h / n if n else float("nan"),
+                "steered_fraction": ns / n if n else float("nan"),
+            }
+        )
+    return eps, pert, ag, plan.layer

@@ -56,6 +56,7 @@ def train_args(
     return [
         "--dataset.repo_id=local/paper_demo_demos",
         f"--dataset.root={dataset_root}",
+        "--dataset.video_backend=pyav",  # explicit: the default probes torchcodec (loading tracebacks)
         *arch,
         "--policy.device=cpu",
         "--policy.push_to_hub=false",

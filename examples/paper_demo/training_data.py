@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from steermap_export.sim.demonstrations import features, record_episode
+from steermap_export.sim.demonstrations import VIDEO_BACKEND, features, record_episode
 
 from .envs import DEMO_STATE_DIM, N_TRAIN_INIT, TASKS, DemoEnv, seed_of
 
@@ -39,7 +39,9 @@ def collect(
     feats = features(64, False)
     feats["observation.state"] = {"dtype": "float32", "shape": (DEMO_STATE_DIM,), "names": None}
     rng = np.random.default_rng(seed)
-    ds = LeRobotDataset.create(repo_id=repo_id, fps=20, features=feats, root=root, use_videos=False)
+    ds = LeRobotDataset.create(
+        repo_id=repo_id, fps=20, features=feats, root=root, use_videos=False, video_backend=VIDEO_BACKEND
+    )
     todo = [(t, i) for _ in range(repeats) for t in tasks for i in range(episodes)]
     n_ok = 0
     for task, i in tqdm(todo, desc="demos", disable=not progress):

@@ -1,12 +1,14 @@
-"""The paper demo (``python examples/paper_demo/run.py --quick``): every stage produces valid output.
+"""The paper demo's pipeline on one shipped policy and few episodes: every stage, every row.
 
-Reduced version of the README's main job: the shipped checkpoint, few episodes, sweep (0, 0.5, 1).
-Checks the recorded LeRobotDataset, the 12 artifacts (reference reader, Rust CLI ``validate --deep``,
-wasm in Node), native-vs-reference agreement on every steered call, the report and its plots.
+Checks the recorded LeRobotDataset, every row's artifacts (reference reader, Rust CLI
+``validate --deep``, wasm in Node, the controls' construction), native-vs-reference agreement
+on every steered call, the per-episode CSV and that :mod:`paper_demo.stats` recomputes the
+table from it, and the report.
 """
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import os
@@ -19,120 +21,148 @@ from helpers.skip_policy import require
 os.environ.setdefault("MUJOCO_GL", "egl")
 torch = require("torch", "lerobot", "mujoco", "matplotlib")
 
-from paper_demo import pipeline, stages  # noqa: E402 - examples/ is on sys.path (conftest.py)
-from paper_demo.policy import CHECKPOINT  # noqa: E402
+from paper_demo import conditions, pipeline, stages, stats  # noqa: E402 - examples/ is on sys.path
+from paper_demo.policy import CHECKPOINTS, SEEDS  # noqa: E402
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+N_FIT, N_EVAL = 4, 1
 
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
-    """The quick pipeline; also keeps every condition's per-episode feature values (``run[2]``).
-
-    ``pipeline.condition_row`` is the one place each steered condition meets the baseline; a
-    wrapper records what it compares: {(feature, method, direction, alpha): (steered, baseline)}."""
-    from steermap_export.lerobot.evaluate import episode_values
-
     if stages.steermap_cli() is None:
         pytest.fail("the steermap CLI is not built (scripts/setup.sh or cargo build --release)")
-    if not (CHECKPOINT / "model.safetensors").exists():
-        pytest.fail(f"the shipped checkpoint is missing at {CHECKPOINT}")
     out = tmp_path_factory.mktemp("paper_demo") / "out"
-    values = {}
-    orig = pipeline.condition_row
-
-    def recording_row(base, feature, direction, method, alpha, eps, layer):
-        values[(feature, method, direction, alpha)] = (episode_values(eps, feature), base.values[feature].copy())
-        return orig(base, feature, direction, method, alpha, eps, layer)
-
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(pipeline, "condition_row", recording_row)
-        res = pipeline.run(out, quick=True, sweep_alphas=(0.0, 0.5, 1.0))
-    return out, res, values
+    res = pipeline.run(out, seeds=(SEEDS[0],), n_fit=N_FIT, n_eval=N_EVAL, settings=(2, 3), quick=True)
+    return out, res
 
 
-def test_checkpoint_is_small_and_complete():
-    files = {p.name for p in CHECKPOINT.iterdir()}
-    assert {
-        "config.json",
-        "model.safetensors",
-        "policy_preprocessor.json",
-        "policy_postprocessor.json",
-        "training.json",
-    } <= files
-    assert (CHECKPOINT / "vlm" / "tokenizer.json").exists()
-    size = sum(p.stat().st_size for p in CHECKPOINT.rglob("*") if p.is_file())
-    assert size < 8 * 2**20, size
+@pytest.mark.parametrize("seed", SEEDS)
+def test_shipped_checkpoints_are_small_and_complete(seed):
+    ck = CHECKPOINTS / f"seed{seed}"
+    files = {p.name for p in ck.iterdir()}
+    assert {"config.json", "model.safetensors", "policy_preprocessor.json", "training.json"} <= files
+    assert (ck / "vlm" / "tokenizer.json").exists()
+    assert sum(p.stat().st_size for p in ck.rglob("*") if p.is_file()) < 8 * 2**20
+    assert json.loads((ck / "training.json").read_text())["seed"] == seed
 
 
-def test_baseline_recording_is_a_lerobot_dataset(run):
+def test_rollouts_are_a_lerobot_dataset(run):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    out, res, _ = run
-    ds = LeRobotDataset("local/steermap_rollouts", root=out / "rollouts")
-    assert ds.num_episodes == res["n_fit_episodes"] == 2 * 3
+    out, res = run
+    ds = LeRobotDataset("local/steermap_rollouts", root=out / "seed0" / "rollouts", video_backend="pyav")
+    assert ds.num_episodes == res["seeds"]["0"]["fit_episodes"] == 2 * N_FIT
     assert "steermap.activations.layer_" in " ".join(ds.features)
-    meta = json.loads((out / "rollouts" / "meta" / "steermap.json").read_text())
-    assert meta["policy_type"] == "smolvla" and meta["num_steps"] == 10
 
 
-def test_every_artifact_fits_and_validates_natively_and_in_wasm(run):
+def test_every_row_fits_and_validates_natively_and_in_wasm(run):
     from steermap_export.reference import read_file
 
-    out, res, _ = run
-    arts = sorted((out / "artifacts").glob("*.steer.safetensors"))
-    assert len(arts) == 12
+    out, res = run
+    s = res["seeds"]["0"]
+    arts = sorted((out / "seed0" / "artifacts").glob("*.steer.safetensors"))
+    # every row x feature x direction in Setting 2, DiMaS x feature x direction in Setting 3
+    assert len(arts) == len(conditions.ROWS) * 4 + 4
     for p in arts:
         man = read_file(p).manifest
-        assert man["feature"]["name"] in stages.FEATURES
-        assert res["validate_native"][p.name]["ok"], res["validate_native"][p.name]
-        # node or wasm/pkg missing reads as not ok: a failure, not a skipped check
-        assert res["validate_wasm"][p.name]["ok"], res["validate_wasm"][p.name]
+        assert s["validate_native"][p.name]["ok"], s["validate_native"][p.name]
+        assert s["validate_wasm"][p.name]["ok"], s["validate_wasm"][p.name]
+        control = man["provenance"].get("control", {}).get("kind")
+        row = p.name.split("-", 2)[-1] if p.name.startswith("speed-") else p.name[len("z-displacement-") :]
+        if row.startswith("dimas-") and not row.startswith(("dimas-exact", "dimas-shuffled")):  # the primary row
+            assert man["provenance"]["solver"]["name"] == conditions.DIMAS_SOLVER
+        if row.startswith("dimas-exact"):
+            assert man["provenance"]["solver"]["name"] == conditions.EXACT_SOLVER
+        if row.startswith("target-mean"):
+            assert control == "target-mean" and man["map"]["plan"] == "none"
+        if row.startswith("random-direction"):
+            assert control == "random-direction" and man["method"] == "mean-difference"
+        if row.startswith(("mean-difference", "regression", "random-direction")):
+            assert man["alpha"] == conditions.BASELINE_ALPHA
 
 
 def test_native_runtime_agrees_with_reference_on_every_steered_call(run):
-    _, res, _ = run
-    ag = res["agreement"]
-    assert len(ag) == 12 + 4  # every artifact at 0.5, the DiMaS ones at 1.0
-    assert all(a["calls"] > 0 for a in ag.values())
+    _, res = run
+    ag = res["seeds"]["0"]["agreement"]
+    assert len(ag) == len(conditions.ROWS) * 4 + 4
     assert sum(a["calls_with_steering"] for a in ag.values()) > 0
     for name, a in ag.items():
-        assert a["agree"], (name, a)
+        assert a["calls"] > 0 and a["agree"], (name, a)
 
 
-def test_report_table_plots_and_sweep(run):
-    out, res, _ = run
-    assert len(res["rows"]) == 12
-    for r in res["rows"]:
-        assert 0.0 <= r["success_rate"] <= 1.0 and math.isfinite(r["mean"])
-        assert r["p_value"] is None or 0.0 <= r["p_value"] <= 1.0
-    assert set(res["sweep"]) == {f"{f}|{d}" for f in stages.FEATURES for d in stages.DIRECTIONS}
-    assert all([p["alpha"] for p in pts] == [0.0, 0.5, 1.0] for pts in res["sweep"].values())
+def test_csv_has_every_episode_and_stats_recomputes_the_table(run):
+    out, res = run
+    rows = stats.read_csv(out / "episodes.csv")
+    n_pairs = 2 * N_EVAL
+    steered = len(conditions.ROWS) * 4 * n_pairs + 4 * N_EVAL  # Setting 3 runs on place only
+    prompts = len(conditions.PROMPTS) * n_pairs
+    assert len(rows) == n_pairs + steered + prompts
+    with open(out / "episodes.csv") as f:
+        assert tuple(next(csv.reader(f))) == stats.COLUMNS
+    tab = stats.table(rows)
+    assert json.loads((out / "table.json").read_text())["rows"] == json.loads(json.dumps(tab))
+    # Holm over every test: 1 speed metric, 2 z metrics per row
+    per_dir = (len(conditions.ROWS) + 1) * (1 + 2)
+    assert len(tab) == 2 * per_dir + 2 * (1 + 2)
+    for r in tab:
+        assert r["p_holm"] >= r["p"] or math.isnan(r["p"])
+        if r["kind"] not in ("prompt",):
+            assert r["mean_dh"] >= 0 and math.isfinite(r["mean_dh"]), r
+    # a steered row moves the residual; the same gate and alpha move it less toward one point
+    md = {(r["feature"], r["direction"]): r["mean_dh"] for r in tab if r["row"] == "mean-difference"}
+    rd = {(r["feature"], r["direction"]): r["mean_dh"] for r in tab if r["row"] == "random-direction"}
+    for k in md:
+        if md[k] > 0:  # same norm, same gate: the random direction's ||dh|| equals mean-difference's
+            assert rd[k] == pytest.approx(md[k], rel=0.5)
+
+
+def test_report_and_plot(run):
+    out, res = run
     rep = (out / "report.md").read_text()
-    lines = rep.splitlines()
-    for f in stages.FEATURES:
-        for m in stages.METHODS:
-            for d in stages.DIRECTIONS:
-                assert sum(ln.startswith(f"| {f} | {m} | {d} | 0.5 |") for ln in lines) == 1, (f, m, d)
-    assert "Verdict" in rep and "How this differs from the paper" in rep
-    for png in ("speed.png", "z-displacement.png", "alpha-sweep.png"):
-        assert (out / png).read_bytes()[:8] == PNG_MAGIC
-        assert png in rep
-    assert json.loads((out / "results.json").read_text())["quick"] is True
+    assert "Differences from the paper" in rep and "Holm" in rep and "QUICK run" in rep
+    assert (out / "changes.png").read_bytes()[:8] == PNG_MAGIC
+    for r in conditions.ROWS:
+        assert f"`{r.name}`" in rep
 
 
-def test_every_steered_condition_changes_episodes_and_its_gate_fires(run):
-    """An effect, not a range: each artifact at each alpha > 0 changes the per-episode feature values
-    of the paired held-out episodes (same init states, same noise as the baseline), and its gate
-    fired on some steps; at alpha 0 the sweep reuses the baseline itself."""
-    _, res, values = run
-    steered = {k: v for k, v in values.items() if k[3] > 0}
-    assert len(steered) == 12 + 4  # every artifact at 0.5, the DiMaS ones at 1.0
-    for key, (v, base) in steered.items():
-        assert v.shape == base.shape == (res["n_eval_episodes"],), key
-        assert not np.array_equal(v, base), f"{key}: steering left every episode's feature unchanged"
-    for r in res["rows"]:
-        assert r["gate_fire_rate"] is not None and r["gate_fire_rate"] > 0, (r["feature"], r["method"], r["direction"])
-    for key, (v, base) in values.items():
-        if key[3] == 0.0:
-            assert np.array_equal(v, base), key
+def test_holm_matches_a_worked_example():
+    # p = (0.01, 0.04, 0.03, 0.005), m = 4: sorted 0.005*4, 0.01*3, 0.03*2, 0.04*1 -> monotone
+    assert stats.holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
+    assert stats.holm([0.5, 0.9]) == pytest.approx([1.0, 0.9])
+
+
+def test_stats_pairs_by_seed_task_and_init_state():
+    base = dict(feature="", direction="", kind="", alpha=0.0, setting=2, gate_fire_rate=float("nan"))
+    rows = []
+    for i in range(6):
+        b = dict(
+            base,
+            policy_seed=0,
+            row="baseline",
+            task="lift",
+            init_state=40 + i,
+            success=True,
+            frames=40.0,
+            speed=1.0 + 0.1 * i,
+            z_sum=5.0,
+            z_per_frame=0.1,
+            mean_dh=float("nan"),
+            mean_h=float("nan"),
+        )
+        s = dict(
+            b,
+            row="dimas",
+            kind="paper",
+            feature="speed",
+            direction="decrease",
+            alpha=0.5,
+            speed=b["speed"] * 0.9,
+            mean_dh=1.0,
+            mean_h=10.0,
+        )
+        rows += [b, s]
+    tab = stats.table(rows)
+    assert len(tab) == 1 and tab[0]["n_pairs"] == 6
+    assert tab[0]["delta_pct"] == pytest.approx(-10.0) and tab[0]["intended_and_significant"]
+    assert np.isclose(tab[0]["delta_pct_per_unit_dh"], -10.0)

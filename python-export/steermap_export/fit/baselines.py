@@ -12,7 +12,14 @@ import numpy as np
 
 from ..errors import ExportError
 
-__all__ = ["mean_difference", "fit_ridge", "regression_target"]
+__all__ = [
+    "fit_ridge",
+    "mean_difference",
+    "random_direction_control",
+    "regression_target",
+    "shuffle_feature_labels",
+    "target_mean_control",
+]
 
 
 def mean_difference(X_source, X_target) -> np.ndarray:
@@ -50,3 +57,79 @@ def fit_ridge(X, phi, *, alpha: float = 1.0, standardize: bool = False) -> tuple
 
 def regression_target(direction: str, q_low: float, q_high: float) -> float:
     return float(q_low if direction == "decrease" else q_high)
+
+
+# ---------------------------------------------------------------- null / mechanism controls
+# Not methods of the paper: artifacts built from a fitted one to test what an effect is made
+# of. Each stays a valid artifact of an existing method (so every runtime applies it) and says
+# what it is in ``provenance.control``.
+
+
+def _copy(artifact):
+    import copy
+
+    from ..reference import Artifact
+
+    return Artifact(copy.deepcopy(artifact.manifest), {k: np.array(v, copy=True) for k, v in artifact.tensors.items()})
+
+
+def target_mean_control(artifact):
+    """CONTROL: a DiMaS artifact whose every image is the target-tail mean of its step, same
+    gate and alpha, plan dropped: ``h <- (1 - a) h + a mean(target)`` where the gate fires.
+    Tests whether a DiMaS effect is more than a gated blend toward the target mean (what a
+    low-rank plan that collapses every image onto one point does). Needs stored target samples."""
+    if artifact.manifest.get("method") != "dimas":
+        raise ExportError("invalid_argument", "target_mean_control needs a dimas artifact")
+    out = _copy(artifact)
+    n = artifact.manifest["target"]["num_steps"]
+    for m in range(n):
+        tgt = out.tensors.get(f"steps.{m}.target")
+        if tgt is None:
+            raise ExportError(
+                "invalid_argument", "target_mean_control needs the target samples (fit with plan storage)"
+            )
+        img = out.tensors[f"steps.{m}.image"]
+        mu = np.asarray(tgt, dtype=np.float64).mean(axis=0)
+        out.tensors[f"steps.{m}.image"] = np.ascontiguousarray(np.broadcast_to(mu, img.shape), dtype=img.dtype)
+        for k in [k for k in out.tensors if k.startswith(f"steps.{m}.plan.")]:
+            del out.tensors[k]
+    out.manifest["map"]["plan"] = "none"
+    out.manifest["provenance"]["control"] = {
+        "kind": "target-mean",
+        "what": "every image replaced by the mean of the step's stored target samples; plan dropped",
+        "from_solver": artifact.manifest["provenance"].get("solver", {}).get("name"),
+    }
+    return out
+
+
+def random_direction_control(artifact, seed: int = 0):
+    """CONTROL (null): a mean-difference artifact whose shift at each step is a uniformly random
+    direction with the fitted shift's norm; same gate. Any effect it has is what a perturbation
+    of that size does whatever its direction."""
+    if artifact.manifest.get("method") != "mean-difference":
+        raise ExportError("invalid_argument", "random_direction_control needs a mean-difference artifact")
+    out = _copy(artifact)
+    rng = np.random.default_rng(seed)
+    for m in range(artifact.manifest["target"]["num_steps"]):
+        shift = np.asarray(out.tensors[f"steps.{m}.shift"], dtype=np.float64)
+        u = rng.standard_normal(shift.shape)
+        u *= np.linalg.norm(shift) / np.linalg.norm(u)
+        out.tensors[f"steps.{m}.shift"] = u.astype(np.float32)
+    out.manifest["provenance"]["control"] = {
+        "kind": "random-direction",
+        "what": "each step's shift replaced by a random direction of the same norm (numpy default_rng(seed))",
+        "seed": int(seed),
+    }
+    return out
+
+
+def shuffle_feature_labels(data, seed: int = 0):
+    """CONTROL (null) input: a copy of ``StepData`` whose action rows are permuted (numpy
+    ``default_rng(seed)``), so the feature tails are random frames; fitting DiMaS on it gives a
+    map and gate of the same form that encode no behaviour."""
+    import dataclasses
+
+    perm = np.random.default_rng(seed).permutation(data.num_rows)
+    meta = dict(data.meta)
+    meta["control"] = f"feature labels shuffled (action rows permuted, seed {seed})"
+    return dataclasses.replace(data, action=np.asarray(data.action)[perm], meta=meta, _validated=False)

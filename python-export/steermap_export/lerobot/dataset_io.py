@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .record import META_FILE, activation_key
+from .record import META_FILE, VIDEO_BACKEND, activation_key
 
 
 def read_capture_meta(root: str | Path) -> dict:
@@ -58,7 +58,9 @@ def load_step_data(root: str | Path, layer: int | None = None, repo_id: str = "l
     meta = read_capture_meta(root)
     i, info = _resolve(meta, layer)
     key = info.get("key", activation_key(i))
-    ds = LeRobotDataset(repo_id, root=root)  # metadata (tasks, episodes); columns via pyarrow below
+    ds = LeRobotDataset(
+        repo_id, root=root, video_backend=VIDEO_BACKEND
+    )  # metadata (tasks, episodes); columns via pyarrow below
     tab = _read_columns(root, [key, "action", "episode_index", "task_index", "next.success", "frame_index", "index"])
     n = len(tab["index"])
     M, d = meta["num_steps"], meta["hidden_size"]

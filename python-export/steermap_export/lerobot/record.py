@@ -30,6 +30,11 @@ import numpy as np
 from .hooks import ExpertHooks
 from .rollout import Episode, run_episode
 
+#: the video decoder named to LeRobot explicitly: its default probes torchcodec, which prints
+#: one loading traceback per FFmpeg version where FFmpeg's shared libraries are missing (our
+#: datasets store images, so the decoder is only a formality)
+VIDEO_BACKEND = "pyav"
+
 ACTION_NAMES_7 = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
 META_FILE = "meta/steermap.json"
 
@@ -187,6 +192,7 @@ def record(
                     features=features,
                     root=root,
                     use_videos=use_videos,
+                    video_backend=VIDEO_BACKEND,
                 )
             for fr in ep.frames:
                 ds.add_frame(frame_dict(fr, ep, ds.features, layer_idx, steer_layers))

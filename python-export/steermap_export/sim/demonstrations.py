@@ -19,6 +19,10 @@ import numpy as np
 
 from .env import ACTION_DIM, STATE_DIM, TabletopEnv, init_state
 
+#: LeRobot's video decoder, named explicitly (its default probes torchcodec, which prints
+#: loading tracebacks where FFmpeg's libraries are missing; these datasets store images)
+VIDEO_BACKEND = "pyav"
+
 ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
 
 
@@ -90,6 +94,7 @@ def collect(
         features=features(image_size, use_videos),
         root=root,
         use_videos=use_videos,
+        video_backend=VIDEO_BACKEND,
     )
     todo = [(t, i) for t in tasks for i in range(episodes)]
     for task, i in tqdm(todo, desc="demos", disable=not progress):

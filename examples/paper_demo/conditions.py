@@ -1,0 +1,66 @@
+"""Every row of the demo's table: what is fitted, how strongly it is applied, and what it tests.
+
+One config value per choice, so that a row can be switched without touching the pipeline:
+:data:`DIMAS_SOLVER` is the primary DiMaS row's OT solver (POT's low-rank Sinkhorn at the
+paper's parameters, reg 1e-4, rank min(n, m); switch to the native ``"lowrank"`` when it lands),
+:data:`EXACT_SOLVER` the second DiMaS row's.
+
+Kinds: ``paper`` (the paper's method), ``variant`` (the paper's method with another solver),
+``baseline`` (the paper's linear baselines, here in the flow-matching expert at layer -2, full
+strength as in the paper's appendix), ``control`` (tests what an effect is made of) and ``null``
+(should do nothing specific: an effect of a null is what any perturbation of that size does).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+#: the primary DiMaS row's solver (the paper's low-rank Sinkhorn; "lowrank" = native, when landed)
+DIMAS_SOLVER = "pot-lowrank"
+#: the exact-OT DiMaS row's solver
+EXACT_SOLVER = "emd"
+#: at most this many samples per tail go into the OT (the paper's tails here are ~1 500 frames)
+MAX_TAIL_SAMPLES = 600
+DIMAS_ALPHA = 0.5  # the paper's default
+BASELINE_ALPHA = 1.0  # the paper's appendix: the baselines' full shift, no interpolation
+FEATURES = ("speed", "z-displacement")
+DIRECTIONS = ("decrease", "increase")
+
+
+@dataclass(frozen=True)
+class Row:
+    name: str
+    kind: str  # paper | variant | baseline | control | null
+    alpha: float
+    label: str
+
+
+ROWS = (
+    Row("dimas", "paper", DIMAS_ALPHA, f"DiMaS, {DIMAS_SOLVER} (the paper's solver and parameters)"),
+    Row("dimas-exact", "variant", DIMAS_ALPHA, f"DiMaS, exact OT ({EXACT_SOLVER})"),
+    Row("target-mean", "control", DIMAS_ALPHA, "CONTROL: DiMaS's gate, blend toward the target-tail mean"),
+    Row("dimas-shuffled", "null", DIMAS_ALPHA, f"NULL: DiMaS ({DIMAS_SOLVER}) fitted on shuffled feature labels"),
+    Row("mean-difference", "baseline", BASELINE_ALPHA, "FM mean-difference (layer -2, full shift)"),
+    Row("random-direction", "null", BASELINE_ALPHA, "NULL: random direction, mean-difference's norm and gate"),
+    Row("regression", "baseline", BASELINE_ALPHA, "FM regression (layer -2, full shift)"),
+)
+ROW = {r.name: r for r in ROWS}
+
+#: the paper's prompt baseline, one instruction suffix per (feature, direction)
+PROMPTS = {
+    ("speed", "decrease"): " Move slower.",
+    ("speed", "increase"): " Move faster.",
+    ("z-displacement", "decrease"): " Lift lower.",
+    ("z-displacement", "increase"): " Lift higher.",
+}
+
+#: the paper's generalisation settings (DiMaS §4.2) run here
+SETTINGS = {
+    2: "Setting 2: fit on rollouts from the training init states of both tasks, evaluate on held-out init states",
+    3: "Setting 3 (held-out task): fit on lift rollouts only, evaluate on place",
+}
+
+
+def artifact_name(feature: str, row: str, direction: str, setting: int = 2) -> str:
+    tag = "" if setting == 2 else f"-setting{setting}"
+    return f"{feature}-{row}-{direction}{tag}.steer.safetensors"
