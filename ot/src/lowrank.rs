@@ -26,7 +26,7 @@ mod rng;
 use faer::MatRef;
 
 use crate::{OtError, Result};
-use kernels::{dykstra_pass, gradient_pass, kernel_pass, matmul_par, scale_pass};
+use kernels::{DykstraSide, dykstra_step, gradient_pass, kernel_pass, matmul_par, scale_pass};
 
 /// POT's fixed number of outer (mirror-descent) iterations.
 pub const OUTER_ITERATIONS: usize = 100;
@@ -404,30 +404,31 @@ fn lr_dykstra(
         let first = iterations == 0;
         let prev1 = (!first).then_some(u1.as_slice());
         let prev2 = (!first).then_some(u2.as_slice());
-        let e1 = dykstra_pass(
-            eps1,
+        let e = dykstra_step(
+            [
+                DykstraSide {
+                    eps: eps1,
+                    v: &v1,
+                    p: p1,
+                    u_prev: prev1,
+                    u_new: &mut u1_new,
+                    t: &mut t1,
+                },
+                DykstraSide {
+                    eps: eps2,
+                    v: &v2,
+                    p: p2,
+                    u_prev: prev2,
+                    u_new: &mut u2_new,
+                    t: &mut t2,
+                },
+            ],
             rank,
-            &v1,
-            p1,
-            prev1,
-            &mut u1_new,
-            &mut t1,
-            &mut partial,
-            threads,
-        );
-        let e2 = dykstra_pass(
-            eps2,
-            rank,
-            &v2,
-            p2,
-            prev2,
-            &mut u2_new,
-            &mut t2,
             &mut partial,
             threads,
         );
         if !first {
-            err = e1 + e2;
+            err = e;
         }
         if err.is_nan() {
             return Err(failed(format!(

@@ -88,55 +88,130 @@ pub(crate) fn dot(x: &[f64], y: &[f64]) -> f64 {
     (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
 }
 
-/// One fused Dykstra half-step on a factor `eps` (n points x r, point-major):
-/// `s = eps v`, `u_new = p / s`, `t = eps^T u_new`, and, when `u_prev` is given, the marginal
-/// error of the previous iterate `sum_i |u_prev_i s_i - p_i|` (POT's `err1`/`err2`, which is
-/// measured with the same `eps v`). Returns that error (0 without `u_prev`).
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn dykstra_pass(
-    eps: &[f64],
+/// Below this many factor entries a pass runs on the calling thread (spawning costs more).
+const PARALLEL_MIN_ELEMENTS: usize = 1 << 16;
+
+/// One side of a fused Dykstra step: the kernel `eps` (n points x r, point-major), the current
+/// `v`, the marginal `p`, the accepted `u` of the last iteration (if any), and outputs.
+pub(crate) struct DykstraSide<'a> {
+    pub eps: &'a [f64],
+    pub v: &'a [f64],
+    pub p: &'a [f64],
+    pub u_prev: Option<&'a [f64]>,
+    pub u_new: &'a mut [f64],
+    pub t: &'a mut [f64],
+}
+
+/// Dot product in a fixed summation order (eight interleaved partial sums, so that it
+/// vectorises; inlined into the SIMD-dispatched callers).
+#[inline(always)]
+fn dot8(x: &[f64], y: &[f64]) -> f64 {
+    let mut acc = [0.0f64; 8];
+    let xc = x.chunks_exact(8);
+    let yc = y.chunks_exact(8);
+    let (xr, yr) = (xc.remainder(), yc.remainder());
+    for (a, b) in xc.zip(yc) {
+        for l in 0..8 {
+            acc[l] += a[l] * b[l];
+        }
+    }
+    let mut tail = 0.0;
+    for (a, b) in xr.iter().zip(yr) {
+        tail += a * b;
+    }
+    ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7])) + tail
+}
+
+/// One block of points of a Dykstra side: `s_i = eps_i . v`, error term `|u_prev_i s_i - p_i|`,
+/// `u_i = p_i / s_i`, `acc += u_i eps_i`.
+#[inline(always)]
+fn dykstra_block(
+    eps_b: &[f64],
     rank: usize,
     v: &[f64],
-    p: &[f64],
-    u_prev: Option<&[f64]>,
-    u_new: &mut [f64],
-    t: &mut [f64],
+    p_b: &[f64],
+    prev_b: Option<&[f64]>,
+    u_b: &mut [f64],
+    acc: &mut [f64],
+) -> f64 {
+    let mut e = 0.0;
+    for (local, (row, u)) in eps_b.chunks_exact(rank).zip(u_b.iter_mut()).enumerate() {
+        let s = dot8(row, v);
+        if let Some(prev) = prev_b {
+            e += (prev[local] * s - p_b[local]).abs();
+        }
+        let ui = p_b[local] / s;
+        *u = ui;
+        for (a, x) in acc.iter_mut().zip(row) {
+            *a += ui * x;
+        }
+    }
+    e
+}
+
+/// A fused Dykstra step on both sides at once (one parallel region): for each side
+/// `s = eps v`, `u_new = p / s`, `t = eps^T u_new`, and, when `u_prev` is given, the marginal
+/// error of the previous iterate `sum_i |u_prev_i s_i - p_i|` (POT's `err1 + err2`, measured
+/// with the same `eps v`). Returns that error summed over both sides (0 without `u_prev`).
+pub(crate) fn dykstra_step(
+    sides: [DykstraSide<'_>; 2],
+    rank: usize,
     partial: &mut Vec<f64>,
     threads: usize,
 ) -> f64 {
-    let n = p.len();
-    let blocks = n.div_ceil(POINT_BLOCK);
-    partial.clear();
-    partial.resize(blocks * rank, 0.0);
-    let mut errors = vec![0.0f64; blocks];
-    let items: Vec<_> = eps
-        .chunks(POINT_BLOCK * rank)
-        .zip(u_new.chunks_mut(POINT_BLOCK))
-        .zip(partial.chunks_mut(rank))
-        .zip(errors.iter_mut())
-        .enumerate()
+    let blocks: Vec<usize> = sides
+        .iter()
+        .map(|s| s.p.len().div_ceil(POINT_BLOCK))
         .collect();
-    for_each_par(items, threads, |(block, (((eps_b, u_b), acc), err))| {
-        let first = block * POINT_BLOCK;
-        let mut e = 0.0;
-        for (local, (row, u)) in eps_b.chunks_exact(rank).zip(u_b.iter_mut()).enumerate() {
-            let i = first + local;
-            let s = dot(row, v);
-            if let Some(prev) = u_prev {
-                e += (prev[i] * s - p[i]).abs();
-            }
-            let ui = p[i] / s;
-            *u = ui;
-            for (a, x) in acc.iter_mut().zip(row) {
-                *a += ui * x;
-            }
+    let total_blocks = blocks[0] + blocks[1];
+    partial.clear();
+    partial.resize(total_blocks * rank, 0.0);
+    let mut errors = vec![0.0f64; total_blocks];
+    let elements = (sides[0].p.len() + sides[1].p.len()) * rank;
+    let threads = if elements < PARALLEL_MIN_ELEMENTS {
+        1
+    } else {
+        threads
+    };
+    let (partial0, partial1) = partial.split_at_mut(blocks[0] * rank);
+    let (errors0, errors1) = errors.split_at_mut(blocks[0]);
+    let mut items = Vec::with_capacity(total_blocks);
+    let [side0, side1] = sides;
+    let mut ts = Vec::with_capacity(2);
+    for (side, part, errs) in [(side0, partial0, errors0), (side1, partial1, errors1)] {
+        let DykstraSide {
+            eps,
+            v,
+            p,
+            u_prev,
+            u_new,
+            t,
+        } = side;
+        ts.push(t);
+        for (block, (((eps_b, u_b), acc), err)) in eps
+            .chunks(POINT_BLOCK * rank)
+            .zip(u_new.chunks_mut(POINT_BLOCK))
+            .zip(part.chunks_mut(rank))
+            .zip(errs.iter_mut())
+            .enumerate()
+        {
+            let range = block * POINT_BLOCK..(block * POINT_BLOCK + u_b.len());
+            let p_b = &p[range.clone()];
+            let prev_b = u_prev.map(|u| &u[range]);
+            items.push((eps_b, v, p_b, prev_b, u_b, acc, err));
         }
-        *err = e;
+    }
+    let arch = pulp::Arch::new();
+    for_each_par(items, threads, |(eps_b, v, p_b, prev_b, u_b, acc, err)| {
+        *err = arch.dispatch(|| dykstra_block(eps_b, rank, v, p_b, prev_b, u_b, acc));
     });
-    t.iter_mut().for_each(|x| *x = 0.0);
-    for acc in partial.chunks_exact(rank) {
-        for (tk, a) in t.iter_mut().zip(acc) {
-            *tk += a;
+    let (partial0, partial1) = partial.split_at(blocks[0] * rank);
+    for (t, part) in ts.into_iter().zip([partial0, partial1]) {
+        t.iter_mut().for_each(|x| *x = 0.0);
+        for acc in part.chunks_exact(rank) {
+            for (tk, a) in t.iter_mut().zip(acc) {
+                *tk += a;
+            }
         }
     }
     errors.iter().sum()

@@ -72,3 +72,39 @@ class Steerer:
         self, step: int, rows: Block, n_tokens: int, alpha: float | None = None
     ) -> list[int] | list[list[int]]:
         """``apply`` on the selected rows only ((len(T), d) or (batch, len(T), d)), in place."""
+
+# Low-rank Sinkhorn (steermap_ot::lowrank); public API: steermap.ot.lowrank_sinkhorn.
+def ot_lowrank_sinkhorn(
+    x_s: npt.NDArray[np.float64],
+    x_t: npt.NDArray[np.float64],
+    a: npt.NDArray[np.float64] | None = None,
+    b: npt.NDArray[np.float64] | None = None,
+    *,
+    reg: float,
+    rank: int | None = None,
+    alpha: float = 1e-10,
+    rescale_cost: bool = True,
+    init: str = "random",
+    seed: int = 49,
+    q0: npt.NDArray[np.float64] | None = None,
+    r0: npt.NDArray[np.float64] | None = None,
+    g0: npt.NDArray[np.float64] | None = None,
+    gamma_init: str = "rescale",
+    num_iter_max: int = 2000,
+    stop_thr: float = 1e-7,
+    threads: int = 0,
+) -> dict[str, Any]:
+    """POT's low-rank Sinkhorn natively; ``init`` "random" (native SplitMix64 generator),
+    "deterministic" or "given" (``q0``, ``r0``, ``g0``). Returns ``Q``, ``R``, ``g``, ``rank``,
+    ``inner_iterations``, ``converged``, ``dykstra_error``, ``marginal_error``, ``value``,
+    ``value_linear``."""
+
+def ot_lowrank_barycentric(
+    q: npt.NDArray[np.float64],
+    r: npt.NDArray[np.float64],
+    g: npt.NDArray[np.float64],
+    x_t: npt.NDArray[np.float64],
+    *,
+    threads: int = 0,
+) -> npt.NDArray[np.float64]:
+    """Barycentric images under ``Q diag(1/g) R^T`` without forming the plan."""
