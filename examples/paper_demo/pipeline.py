@@ -27,7 +27,16 @@ from pathlib import Path
 
 import numpy as np
 
-from .conditions import DIRECTIONS, FEATURES, PROMPTS, ROW, ROWS, SETTINGS
+from .conditions import (
+    DIRECTIONS,
+    FEATURES,
+    MAX_TAIL_SAMPLES,
+    PROMPTS,
+    QUICK_MAX_TAIL_SAMPLES,
+    ROW,
+    ROWS,
+    SETTINGS,
+)
 from .envs import HELD_OUT, N_TRAIN_INIT
 from .stages import (
     fit_rows,
@@ -42,8 +51,14 @@ from .stages import (
 )
 from .stats import baseline_summary, markdown, table, write_csv
 
-FULL = {"seeds": (0, 1, 2), "n_fit": N_TRAIN_INIT, "n_eval": len(HELD_OUT), "settings": (2, 3)}
-QUICK = {"seeds": (0,), "n_fit": 10, "n_eval": 5, "settings": (2,)}
+FULL = {
+    "seeds": (0, 1, 2),
+    "n_fit": N_TRAIN_INIT,
+    "n_eval": len(HELD_OUT),
+    "settings": (2, 3),
+    "max_tail": MAX_TAIL_SAMPLES,
+}
+QUICK = {"seeds": (0,), "n_fit": 6, "n_eval": 3, "settings": (2,), "max_tail": QUICK_MAX_TAIL_SAMPLES}
 
 
 def episode_record(
@@ -99,7 +114,17 @@ def _fresh_out(out: Path) -> None:
 
 
 def run_seed(
-    seed: int, out: Path, cli: Path, n_fit: int, n_eval: int, rows, settings, prompts: bool, res: dict, checkpoints=None
+    seed: int,
+    out: Path,
+    cli: Path,
+    n_fit: int,
+    n_eval: int,
+    rows,
+    settings,
+    prompts: bool,
+    res: dict,
+    checkpoints=None,
+    max_tail: int = MAX_TAIL_SAMPLES,
 ):
     """Everything for one policy seed; returns its per-episode records."""
     from steermap_export.lerobot.dataset_io import load_step_data
@@ -111,8 +136,11 @@ def run_seed(
     sres = res["seeds"][str(seed)] = {}
     sdir = out / f"seed{seed}"
     ck = checkpoint_of(seed, checkpoints)
-    tj = ck / "training.json"
-    sres["training"] = json.loads(tj.read_text()) if tj.exists() else None
+    if not (ck / "model.safetensors").exists():
+        raise SystemExit(
+            f"no policy for seed {seed} at {ck}: train it with "
+            f"`cd examples && python -m paper_demo.train --seed {seed}` (see docs/paper-demo.md)"
+        )
     log(f"[seed {seed}] 1/5 loading {ck}")
     policy, pre, post = load_policy(ck)
 
@@ -128,10 +156,13 @@ def run_seed(
     log(f"[seed {seed}] 3/5 fitting {len(rows)} rows x {len(FEATURES)} features x 2 directions")
     data = load_step_data(sdir / "rollouts", layer=LAYER)
     t = time.time()
-    arts = {(2, *k): v for k, v in fit_rows(data, sdir / "artifacts", seed, success_only, rows).items()}
+    arts = {(2, *k): v for k, v in fit_rows(data, sdir / "artifacts", seed, success_only, rows, 2, max_tail).items()}
     if 3 in settings:
         lift = task_rows(data, "pick up the red cube")
-        arts |= {(3, *k): v for k, v in fit_rows(lift, sdir / "artifacts", seed, success_only, ["dimas"], 3).items()}
+        arts |= {
+            (3, *k): v
+            for k, v in fit_rows(lift, sdir / "artifacts", seed, success_only, ["dimas"], 3, max_tail).items()
+        }
     sres["fit_seconds"] = time.time() - t
 
     log(f"[seed {seed}] 4/5 validating {len(arts)} artifacts (Rust CLI --deep, wasm in Node)")
@@ -201,6 +232,8 @@ def run_seed(
                 )
     for env, *_ in runs:
         env.close()
+    tj = ck / "training.json"
+    sres["training"] = json.loads(tj.read_text()) if tj.exists() else None
     n_calls = sum(x["calls"] for x in agreement.values())
     log(
         f"   native vs reference: {n_calls} calls, max |diff| "
@@ -220,6 +253,7 @@ def run(
     prompts: bool = True,
     quick: bool = False,
     checkpoints=None,
+    max_tail: int = MAX_TAIL_SAMPLES,
 ) -> dict:
     """Every stage for every seed; writes ``episodes.csv``, ``table.*``, ``results.json`` and ``report.md``."""
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -244,12 +278,13 @@ def run(
         "n_fit_per_task": n_fit,
         "n_eval_per_task": n_eval,
         "rows": rows,
+        "max_tail_samples": max_tail,
         "settings": {str(s): SETTINGS[s] for s in settings},
         "seeds": {},
     }
     recs = []
     for seed in seeds:
-        recs += run_seed(seed, out, cli, n_fit, n_eval, rows, settings, prompts, res, checkpoints)
+        recs += run_seed(seed, out, cli, n_fit, n_eval, rows, settings, prompts, res, checkpoints, max_tail)
         write_csv(out / "episodes.csv", recs)  # after every seed: a partial run keeps its data
     tab, base = table(recs), baseline_summary(recs)
     (out / "table.json").write_text(json.dumps({"baseline": base, "rows": tab}, indent=2))
@@ -277,6 +312,7 @@ def main(argv=None) -> int:
     p.add_argument("--rows", default=None, help="comma-separated rows of conditions.ROWS (default: all)")
     p.add_argument("--settings", default=None, help="comma-separated settings (2, 3)")
     p.add_argument("--no-prompts", action="store_true")
+    p.add_argument("--max-tail-samples", type=int, default=None, help="OT samples per tail (DiMaS rows)")
     p.add_argument("--checkpoints", default=None, help="folder of seed<N>/ checkpoints (default: the shipped ones)")
     a = p.parse_args(argv)
     cfg = dict(QUICK if a.quick else FULL)
@@ -286,6 +322,8 @@ def main(argv=None) -> int:
         cfg["n_fit"] = a.fit_episodes
     if a.eval_episodes:
         cfg["n_eval"] = min(a.eval_episodes, len(HELD_OUT))
+    if a.max_tail_samples:
+        cfg["max_tail"] = a.max_tail_samples
     if a.settings:
         cfg["settings"] = tuple(int(s) for s in a.settings.split(","))
     res = run(
@@ -298,6 +336,7 @@ def main(argv=None) -> int:
         prompts=not a.no_prompts,
         quick=a.quick,
         checkpoints=Path(a.checkpoints) if a.checkpoints else None,
+        max_tail=cfg["max_tail"],
     )
     ok = all(
         all(v["ok"] for v in s["validate_native"].values())

@@ -33,7 +33,15 @@ def run(tmp_path_factory):
     if stages.steermap_cli() is None:
         pytest.fail("the steermap CLI is not built (scripts/setup.sh or cargo build --release)")
     out = tmp_path_factory.mktemp("paper_demo") / "out"
-    res = pipeline.run(out, seeds=(SEEDS[0],), n_fit=N_FIT, n_eval=N_EVAL, settings=(2, 3), quick=True)
+    res = pipeline.run(
+        out,
+        seeds=(SEEDS[0],),
+        n_fit=N_FIT,
+        n_eval=N_EVAL,
+        settings=(2, 3),
+        quick=True,
+        max_tail=conditions.QUICK_MAX_TAIL_SAMPLES,
+    )
     return out, res
 
 
