@@ -8,10 +8,11 @@ source tail shifted by ``--shift`` along a random unit direction (Bayes accuracy
 ``--data synthetic`` takes the high and low speed tails of ``steermap_export.data.make_synthetic``
 (well separated clusters).
 
-Rows timed: the gate as the fitter runs it (calibration + out-of-fold accuracy, and without the
-accuracy), scikit-learn variants that could replace it (a larger libsvm kernel cache, a precomputed
-Gram matrix, liblinear's hinge-loss LinearSVC), each with ``max |p - p_gate|`` over held-out rows
-against the current gate's ``predict_proba``, and ``transport.solve`` at the same n and d.
+Timed, the reference last: ``fit_gate`` as the fitter runs it (calibration + out-of-fold accuracy,
+libsvm on a precomputed Gram matrix), other scikit-learn candidates (a larger libsvm kernel cache,
+liblinear's hinge-loss LinearSVC), ``transport.solve`` at the same n and d, and the gate as it was
+before (``SVC(kernel="linear")``); each gate with ``max |p - p_ref|`` over held-out rows against
+the linear-kernel gate.
 """
 
 from __future__ import annotations
@@ -67,29 +68,39 @@ def _calibrated(est, X, y, cv, seed):
 
 
 def variant_cached(X, y, Xte, C, cv, seed):
-    m = _calibrated(SVC(kernel="linear", C=C, cache_size=2000), X, y, cv, seed)
+    """The gate with libsvm's kernel cache large enough for every row (calibration + OOF)."""
+    m = _calibrated(SVC(kernel="linear", C=C, cache_size=4000), X, y, cv, seed)
+    cross_val_predict(SVC(kernel="linear", C=C, cache_size=4000), X, y, cv=_cv(cv, seed), method="decision_function")
     return m.predict_proba(Xte)[:, 1]
 
 
-def variant_precomputed(X, y, Xte, C, cv, seed):
-    K = X @ X.T  # one GEMM instead of libsvm's row-by-row dot products
-    m = _calibrated(SVC(kernel="precomputed", C=C, cache_size=2000), K, y, cv, seed)
+def linear_kernel_gate(Xs, Xt, C, cv, seed):
+    """The gate before the Gram matrix (fit/gate.py up to issue 13): SVC(kernel="linear") in
+    CalibratedClassifierCV, and the out-of-fold decision values for the accuracy. Returns
+    (w, b, A, B, n_support)."""
+    X = np.concatenate([Xs, Xt])
+    y = np.r_[np.ones(len(Xs), np.int64), np.zeros(len(Xt), np.int64)]
+    m = _calibrated(SVC(kernel="linear", C=C), X, y, cv, seed)
+    cross_val_predict(SVC(kernel="linear", C=C), X, y, cv=_cv(cv, seed), method="decision_function")
     cc = m.calibrated_classifiers_[0]
     svc, cal = cc.estimator, cc.calibrators[0]
-    w = (svc.dual_coef_ @ X[svc.support_]).ravel()  # what SVC(kernel="linear").coef_ computes
-    s = Xte @ w + svc.intercept_[0]
-    return 1.0 / (1.0 + np.exp(cal.a_ * s + cal.b_))
+    return svc.coef_.ravel(), float(svc.intercept_[0]), float(cal.a_), float(cal.b_), int(svc.support_.size)
 
 
 def variant_liblinear(X, y, Xte, C, cv, seed):
+    """liblinear's hinge-loss SVM (its intercept is regularised: not the same problem)."""
     est = LinearSVC(loss="hinge", C=C, dual=True, intercept_scaling=100.0, tol=1e-6, max_iter=200_000)
     m = _calibrated(est, X, y, cv, seed)
     return m.predict_proba(Xte)[:, 1]
 
 
+CPU = {}  # what -> CPU seconds of this process (all its threads): wall time lies on a loaded machine
+
+
 def timed(fn, *a, **kw):
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     out = fn(*a, **kw)
+    CPU["last"] = time.process_time() - c0
     return time.perf_counter() - t0, out
 
 
@@ -103,7 +114,7 @@ def main(argv=None):
     ap.add_argument("--cv", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--solver", action="append", help="transport.solve names to time (default: emd)")
-    ap.add_argument("--skip", action="append", default=[], help="variants to leave out")
+    ap.add_argument("--skip", action="append", default=[], help="leave out: cached, liblinear, reference")
     ap.add_argument("--json", help="write the rows here")
     a = ap.parse_args(argv)
     if a.data == "overlap":
@@ -114,39 +125,47 @@ def main(argv=None):
     y = np.r_[np.ones(len(Xs), np.int64), np.zeros(len(Xt), np.int64)]
     Xte = np.concatenate([Hs, Ht])
     rows = []
+    p_ref = np.zeros(len(Xte))
 
     def row(name, sec, proba=None, extra=""):
         diff = None if proba is None else float(np.max(np.abs(proba - p_ref)))
-        rows.append({"what": name, "seconds": round(sec, 3), "max_abs_dp": diff, "note": extra})
+        cpu = CPU.get("last")
+        rows.append({"what": name, "seconds": round(sec, 3), "cpu_seconds": cpu, "max_abs_dp": diff, "note": extra})
         d = "" if diff is None else f"  max|dp| = {diff:.2e}"
-        print(f"{name:<44} {sec:9.2f} s{d}  {extra}", flush=True)
+        print(f"{name:<56} {sec:9.2f} s wall {cpu:9.2f} s CPU{d}  {extra}", flush=True)
 
     print(f"n = {a.n} per tail, d = {a.d}, data = {a.data}, C = {a.C}, cv = {a.cv}", flush=True)
+    # the candidates first and the reference last (the slowest), so that a long run reports early
+    probas = {}
     sec, gate = timed(fit_gate, Xs, Xt, C=a.C, cv=a.cv, seed=a.seed, oof_accuracy=True)
-    p_ref = gate.proba(Xte)
-    n_sv = int(gate.model.calibrated_classifiers_[0].estimator.support_.size)
-    row("gate as fitted (calibration + OOF accuracy)", sec, None, f"oof acc {gate.oof_accuracy:.3f}, {n_sv} SVs")
-    sec, g2 = timed(fit_gate, Xs, Xt, C=a.C, cv=a.cv, seed=a.seed, oof_accuracy=False)
-    row("gate without OOF accuracy", sec, g2.proba(Xte))
+    probas["fit_gate"] = gate.proba(Xte)
+    name = "fit_gate: Gram-matrix SVC (calibration + OOF)"
+    rows.append({"what": name, "seconds": round(sec, 3), "cpu_seconds": CPU["last"], "key": "fit_gate"})
+    print(f"{name:<56} {sec:9.2f} s wall {CPU['last']:9.2f} s CPU  oof acc {gate.oof_accuracy:.3f}", flush=True)
     variants = {
-        "svc linear, cache_size=2000": variant_cached,
-        "svc precomputed Gram (X @ X.T)": variant_precomputed,
-        "LinearSVC hinge (liblinear)": variant_liblinear,
+        "cached": ("linear-kernel gate, cache_size=4000 MB (calib. + OOF)", variant_cached),
+        "liblinear": ("LinearSVC hinge, liblinear (calibration only)", variant_liblinear),
     }
-    for name, fn in variants.items():
-        if name.split()[0] in a.skip:
+    for key, (name, fn) in variants.items():
+        if key in a.skip:
             continue
-        sec, p = timed(fn, X, y, Xte, a.C, a.cv, a.seed)
-        row(name + " (calibration only)", sec, p)
-    t0 = time.perf_counter()
-    _ = cross_val_predict(SVC(kernel="linear", C=a.C), X, y, cv=_cv(a.cv, a.seed), method="decision_function")
-    row("of which one cross_val_predict (cv fits)", time.perf_counter() - t0)
+        sec, probas[key] = timed(fn, X, y, Xte, a.C, a.cv, a.seed)
+        rows.append({"what": name, "seconds": round(sec, 3), "cpu_seconds": CPU["last"], "key": key})
+        print(f"{name:<56} {sec:9.2f} s wall {CPU['last']:9.2f} s CPU", flush=True)
     for name in a.solver or ["emd"]:
         if name not in transport.SOLVERS:
             print(f"{name}: not a solver here (known: {', '.join(transport.SOLVERS)})")
             continue
         sec, res = timed(transport.solve, name, Xs, Xt)
         row(f"transport.solve({name!r})", sec, None, f"converged={res.info.get('converged')}")
+    if "reference" not in a.skip:
+        sec, (w, b, A, B, n_sv) = timed(linear_kernel_gate, Xs, Xt, a.C, a.cv, a.seed)
+        p_ref[:] = 1.0 / (1.0 + np.exp(A * (Xte @ w + b) + B))
+        row("linear-kernel gate (before; calibration + OOF)", sec, None, f"{n_sv} SVs")
+        for r in rows:
+            if "key" in r:
+                r["max_abs_dp"] = float(np.max(np.abs(probas[r["key"]] - p_ref)))
+                print(f"{r['what']:<56} max |p - p_gate| = {r['max_abs_dp']:.2e}", flush=True)
     if a.json:
         with open(a.json, "w") as f:
             json.dump({"args": vars(a), "rows": rows}, f, indent=1)

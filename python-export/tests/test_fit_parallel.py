@@ -38,6 +38,20 @@ def test_one_and_two_jobs_give_the_same_bytes(tmp_path, data, method, solver):
     assert one == two
 
 
+def test_blas_threads_do_not_change_the_bytes(tmp_path):
+    """This input's POT cost matrix differs in the last bit between 1 and 2 OpenBLAS threads, which
+    changes an exact plan: steps are fitted with one BLAS thread whatever the caller's setting."""
+    from threadpoolctl import threadpool_limits
+
+    d64 = small_data(d=64, num_steps=4, episodes_per_task=10, frames=20)
+    kw = dict(feature="z-displacement", solver=SolverConfig("pot-emd"), jobs=1)
+    with threadpool_limits(limits=2, user_api="blas"):
+        two_threads = _bytes(tmp_path, "t2", d64, **kw)
+    with threadpool_limits(limits=1, user_api="blas"):
+        one_thread = _bytes(tmp_path, "t1", d64, **kw)
+    assert two_threads == one_thread == _bytes(tmp_path, "j2", d64, **(kw | {"jobs": 2}))
+
+
 def test_a_failing_step_in_a_worker_raises_its_export_error(data):
     # every step of this input has a constant hidden state: the Sinkhorn cost is all zeros
     flat = small_data(d=8, num_steps=2, episodes_per_task=6, frames=14)

@@ -35,8 +35,8 @@ from .gate import check_gate_inputs, fit_gate
 from .methods import STEP_FITTERS, StepFit
 from .provenance import fit_provenance
 from .splits import Split, make_split
-from .step_tensors import PLAN_KIND
 from .tails import Tails, apply_tails, compute_tails
+from .transport import PLAN_KINDS
 
 __all__ = [
     "Prepared",
@@ -181,7 +181,7 @@ def prepare(data, cfg: FitConfig) -> Prepared:
     tl, th = apply_tails(phi_all[test_rows], tails.q_low, tails.q_high, cfg.tails.low_rule)
     test_src, test_tgt = (test_rows[th], test_rows[tl]) if decrease else (test_rows[tl], test_rows[th])
     ot_high, ot_low = _ot_samples(cfg, tails)
-    plan_kind = PLAN_KIND[cfg.solver.name] if (cfg.method == "dimas" and cfg.storage.plan) else "none"
+    plan_kind = PLAN_KINDS[cfg.solver.name] if (cfg.method == "dimas" and cfg.storage.plan) else "none"
     return Prepared(
         data,
         target,
@@ -209,7 +209,16 @@ class GateFit:
 
 
 def _fit_step(m: int, prep: Prepared, cfg: FitConfig) -> tuple[dict, GateFit, StepFit]:
-    """The gate (fit/gate.py) and the method's map for step ``m``."""
+    """The gate and the method's map for step ``m``, with one BLAS thread: OpenBLAS's sums depend
+    on its thread count (POT's cost matrix differs in the last bit between 1 and 2 threads, enough
+    to change an exact plan), so the artifact would depend on ``jobs`` otherwise."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _fit_step_here(m, prep, cfg)
+
+
+def _fit_step_here(m: int, prep: Prepared, cfg: FitConfig) -> tuple[dict, GateFit, StepFit]:
     X = np.asarray(prep.data.hidden[m][prep.train_rows], dtype=np.float64)
     has_test, threshold = prep.split.has_test, cfg.threshold
     gate = fit_gate(
@@ -273,16 +282,11 @@ def resolve_jobs(jobs: int | None, n_tasks: int, values_per_task: int | None = N
 
 
 def limit_threads(threads: int) -> None:
-    """Pin this process's BLAS/OpenMP pools (threadpoolctl) and a not yet started Rayon pool to ``threads``.
-
-    Parallel workers each get ``cpu_count() // jobs`` threads, so ``jobs`` processes never
-    oversubscribe the machine; the results do not depend on it (a step's numbers never depend
-    on how many threads computed them: the test compares artifacts fitted with 1 and 2 jobs)."""
-    from threadpoolctl import threadpool_limits
-
+    """Give this worker process ``threads`` threads for OpenMP and a not yet started Rayon pool
+    (the native solvers, whose results do not depend on it). BLAS is pinned to one thread inside
+    every step (:func:`_fit_step`), in the parent as in a worker."""
     os.environ["RAYON_NUM_THREADS"] = str(threads)
     os.environ["OMP_NUM_THREADS"] = str(threads)
-    threadpool_limits(limits=threads)
 
 
 def _slim(prep: Prepared, m: int) -> Prepared:

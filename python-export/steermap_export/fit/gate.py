@@ -11,6 +11,11 @@ parameters reproduce scikit-learn's ``predict_proba[:, 1]`` exactly::
     p_source = 1 / (1 + exp(A·s + B))    (_SigmoidCalibration: expit(-(a_·s + b_)))
 
 which is the artifact's gate (spec §6.2) with (A, B) = (a_, b_).
+
+The SVM runs on a precomputed Gram matrix (``LinearGram``: ``K = X X^T``, one GEMM per
+fit, fit/gram.py) -- the same problem libsvm solves for ``kernel="linear"``, whose row-by-row dot products
+are the gate's cost at d = 720 (benchmarks/gate.py) -- and ``w = dual_coef_ @ X[support_]`` is
+what ``SVC(kernel="linear").coef_`` computes.
 """
 
 from __future__ import annotations
@@ -90,9 +95,20 @@ def _cv(cv: int, seed: int):
 
 
 def _svc(C: float):
+    """``SVC(kernel="linear", C)`` as libsvm on a precomputed Gram matrix: same SVM, one GEMM."""
+    from sklearn.pipeline import Pipeline
     from sklearn.svm import SVC
 
-    return SVC(kernel="linear", C=C)
+    from .gram import LinearGram
+
+    return Pipeline([("gram", LinearGram()), ("svm", SVC(kernel="precomputed", C=C))])
+
+
+def _weights(pipe, X) -> tuple[np.ndarray, float]:
+    """(w, b) of the fitted pipeline: ``w = dual_coef_ @ X[support_]`` (SVC.coef_ for a linear kernel)."""
+    svm = pipe.named_steps["svm"]
+    w = np.asarray(svm.dual_coef_, dtype=np.float64) @ X[svm.support_]
+    return w.reshape(-1).copy(), float(np.asarray(svm.intercept_).reshape(-1)[0])
 
 
 def fit_gate(
@@ -124,13 +140,13 @@ def fit_gate(
         warnings.simplefilter("ignore", category=FutureWarning)
         model.fit(X, y)
     cc = model.calibrated_classifiers_[0]
-    svc = cc.estimator
     cal = cc.calibrators[0]
     if list(model.classes_) != [0, 1] or len(cc.calibrators) != 1:  # pragma: no cover
         raise ExportError("solver_failed", f"unexpected calibrated classifier layout (classes {model.classes_})")
+    weight, bias = _weights(cc.estimator, X)
     gate = LinearGate(
-        weight=np.asarray(svc.coef_, dtype=np.float64).reshape(-1).copy(),
-        bias=float(np.asarray(svc.intercept_).reshape(-1)[0]),
+        weight=weight,
+        bias=bias,
         A=float(cal.a_),
         B=float(cal.b_),
         model=model,
