@@ -4,6 +4,8 @@
 // and every gate decision shown comes from `Steerer.apply`; analysis.mjs only projects and
 // summarises for display.
 
+import { formatVector, parseVector } from './vector.mjs';
+
 const $ = (sel, root = document) => root.querySelector(sel);
 const statusEl = $('#status');
 const panes = $('#panes');
@@ -35,7 +37,10 @@ function validationBlock(err, deepErr) {
   }
   const e = err ?? deepErr;
   const info = catalogue.get(e.code);
-  const plain = err && NOT_STEERMAP.has(e.code)
+  // A limit broken by the first 8 bytes of a file that is not safetensors (a text file, an image,
+  // an archive: their first bytes read as an absurd header length) also means "not an artifact".
+  const notSteermap = err && (NOT_STEERMAP.has(e.code) || (e.code === 'limit_exceeded' && e.safetensorsLike === false));
+  const plain = notSteermap
     ? el('p', { class: 'not-steermap' }, el('strong', {}, 'This file is not a steermap artifact'),
       e.code === 'missing_manifest' ? ' (a safetensors file without the steermap manifest).'
         : e.code === 'unsupported_format' ? ' (its manifest names another format).' : ' (not a readable safetensors file).')
@@ -70,7 +75,41 @@ function manifestBlock(m) {
     el('section', { 'aria-label': 'gate and calibration' }, el('h4', {}, 'Gate and calibration'), dl([
       ['kind', g.kind], ['calibration', g.calibration], ['threshold', g.threshold], ['aggregation', g.aggregation],
       ...Object.entries(known(g, ['kind', 'calibration', 'threshold', 'aggregation']))])),
-    el('section', { 'aria-label': 'provenance' }, el('h4', {}, 'Provenance'), dl(Object.entries(m.provenance ?? {}))));
+    provenanceBlock(m.provenance ?? {}));
+}
+
+/** Provenance (free-form, SPEC §3.4) as a short reading of the keys steermap-export writes
+ * (writer, data and split, solver, gate fit), like `steermap inspect`; every key under a
+ * disclosure. Unknown layouts are listed key by key. */
+function provenanceBlock(p) {
+  const text = (v) => (v === undefined || v === null ? undefined : typeof v === 'object' ? JSON.stringify(v) : String(v));
+  const join = (parts, sep = ', ') => (parts.filter((x) => x !== undefined && x !== '').join(sep) || undefined);
+  const summary = [];
+  if (p.exporter !== undefined) {
+    summary.push(['written by', join([text(p.exporter), text(p.exporter_version),
+      p.created_at !== undefined ? `created ${p.created_at}` : undefined, p.seed !== undefined ? `seed ${p.seed}` : undefined])]);
+  }
+  const data = p.data;
+  if (data && typeof data === 'object') {
+    const sp = data.split;
+    summary.push(['data', join([text(data.description), sp && typeof sp === 'object'
+      ? `split ${sp.setting ?? '?'} (train ${sp.train_episodes ?? '?'} episodes / ${sp.train_rows ?? '?'} rows, held out ${sp.test_episodes ?? '?'} / ${sp.test_rows ?? '?'})`
+      : undefined], '; ')]);
+  } else if (data !== undefined) summary.push(['data', text(data)]);
+  const sv = p.solver;
+  if (sv && typeof sv === 'object') {
+    const params = sv.params && typeof sv.params === 'object' ? `(${Object.entries(sv.params).map(([k, v]) => `${k}=${v}`).join(', ')})` : undefined;
+    summary.push(['solver', join([text(sv.name), params, sv.converged === true ? 'converged' : sv.converged === false ? 'NOT converged' : undefined,
+      typeof sv.marginal_error === 'number' ? `marginal error ${sv.marginal_error.toExponential(2)}` : undefined], ' ')]);
+  }
+  if (p.gate && typeof p.gate === 'object') summary.push(['gate fit', join([text(p.gate.model), text(p.gate.calibration)], ' + ')]);
+  if (p.gate_accuracy_kind !== undefined) summary.push(['gate accuracy', `${p.gate_accuracy_kind} (per step in the table)`]);
+  const entries = Object.entries(p);
+  const body = summary.length ? dl(summary.filter(([, v]) => v !== undefined))
+    : entries.length ? dl(entries) : el('p', {}, 'none');
+  return el('section', { 'aria-label': 'provenance', class: 'provenance' }, el('h4', {}, 'Provenance'), body,
+    summary.length ? el('details', {}, el('summary', {}, `all ${entries.length} provenance keys`),
+      el('dl', { class: 'manifest' }, entries.flatMap(([k, v]) => [el('dt', {}, k), el('dd', { 'data-raw': k }, typeof v === 'object' && v !== null ? JSON.stringify(v) : fmt(v, 6))]))) : null);
 }
 
 /** A Web Worker (worker.mjs) holding one artifact; `call(op, args)` → Promise of its result. */
@@ -98,21 +137,25 @@ function spawnWorker(onProgress) {
   };
 }
 
-function stepTable(steps) {
+function stepTable(steps, provenance = {}) {
   const rate = (r) => (r ? `${pct(r.rate)}` : '—');
+  // The exporter's gate accuracy per step (provenance, when recorded), next to apply's firing rates.
+  const acc = Array.isArray(provenance.gate_accuracy) ? provenance.gate_accuracy : null;
   return el('table', { class: 'steps' },
     el('caption', { class: 'sr' }, 'per-step statistics'),
     el('thead', {}, el('tr', {}, ['step', 'source n', 'target k', 'gate ‖w‖', 'gate b', 'Platt A', 'Platt B',
-      'fires on source', 'fires on target', 'mean ‖y − x‖'].map((h) => el('th', { scope: 'col' }, h)))),
+      'fires on source', 'fires on target', 'mean ‖y − x‖', ...(acc ? ['gate accuracy (fit)'] : [])].map((h) => el('th', { scope: 'col' }, h)))),
     el('tbody', {}, steps.map((s) => el('tr', { 'data-step': s.m },
       el('th', { scope: 'row' }, s.m), el('td', {}, fmt(s.n)), el('td', {}, fmt(s.k)), el('td', {}, fmt(s.wNorm)),
       el('td', {}, fmt(s.bias)), el('td', {}, s.platt ? fmt(s.platt[0]) : '—'), el('td', {}, s.platt ? fmt(s.platt[1]) : '—'),
       el('td', { title: s.fireSource ? `on ${s.fireSource.of} samples` : '' }, rate(s.fireSource)),
       el('td', { title: s.fireTarget ? `on ${s.fireTarget.of} samples` : '' }, rate(s.fireTarget)),
-      el('td', {}, s.displacement !== null ? fmt(s.displacement) : s.shiftNorm !== null ? `‖δ‖ ${fmt(s.shiftNorm)}` : '—')))));
+      el('td', {}, s.displacement !== null ? fmt(s.displacement) : s.shiftNorm !== null ? `‖δ‖ ${fmt(s.shiftNorm)}` : '—'),
+      acc ? el('td', { title: provenance.gate_accuracy_kind ?? '' }, typeof acc[s.m] === 'number' ? acc[s.m].toFixed(3) : '—') : null))));
 }
 
 const COLORS = { source: '#0b5cad', image: '#c2410c', target: '#6b21a8' };
+const SEGMENTS = 400; // transport segments drawn per step at most
 
 function plotView(ctx, steps) {
   const dimas = steps.filter((s) => s.n !== null);
@@ -128,13 +171,26 @@ function plotView(ctx, steps) {
   const canvas = el('canvas', { class: 'pca', width: 640, height: 640, tabindex: 0, role: 'img',
     'aria-label': 'PCA view of the step: source, image and target samples; click or use the arrow keys to pick a source sample' });
   const readout = el('div', { class: 'readout', 'aria-live': 'polite' });
+  // Paste an activation vector as the point to steer (instead of a stored sample).
+  const vecIn = el('textarea', { id: `${id}-vector`, class: 'vector', rows: 3, spellcheck: 'false',
+    placeholder: `${ctx.d} numbers: 0.12, -0.5, … or [0.12, -0.5, …]`, 'aria-describedby': `${id}-vector-help ${id}-vector-error` });
+  const vecErr = el('p', { id: `${id}-vector-error`, class: 'vector-error', role: 'alert' });
+  const vecUse = el('button', { type: 'button', class: 'use-vector' }, 'Steer this vector');
+  const vecFill = el('button', { type: 'button', class: 'fill-vector' }, 'Copy the current sample here');
+  const pointBox = el('fieldset', { class: 'point' },
+    el('legend', {}, 'Or paste an activation vector'),
+    el('label', { for: vecIn.id, id: `${id}-vector-help` },
+      `d = ${ctx.d} numbers, comma or space separated, or a JSON array (Ctrl+Enter steers it). Picking a sample switches back.`),
+    vecIn, el('div', { class: 'vector-buttons' }, vecUse, vecFill), vecErr);
+  const segNote = el('em', { class: 'seg-note' });
   const legend = el('p', { class: 'legend' },
     el('span', {}, el('i', { style: `background:${COLORS.source}` }), 'source x'),
-    el('span', {}, el('i', { style: `background:${COLORS.image}` }), 'image y (segments x → y)'),
+    el('span', {}, el('i', { style: `background:${COLORS.image}` }), 'image y (segments x → y', segNote, ')'),
     el('span', {}, el('i', { style: `background:${COLORS.target}` }), 'target samples'),
     el('span', {}, el('i', { style: 'background:#111' }), 'steered point (wasm apply)'),
     el('span', {}, el('i', { style: 'background:#16a34a' }), 'gate boundary in the plane'));
-  const state = { view: null, s: null, seq: 0 };
+  // point: {kind: 'sample'} (the number field) or {kind: 'vector', values, n} (the n-th paste).
+  const state = { view: null, s: null, seq: 0, point: { kind: 'sample' }, pastes: 0 };
 
   async function prepare() {
     const s = dimas.find((x) => x.m === Number(stepSel.value));
@@ -148,6 +204,8 @@ function plotView(ctx, steps) {
     const cx = (x0 + x1) / 2, cy = (y0 + y1) / 2;
     state.s = s;
     state.view = { ...v, box: [cx - span / 2, cy - span / 2, span] };
+    const every = Math.ceil(v.source.length / SEGMENTS);
+    segNote.textContent = every > 1 ? `; drawn for every ${every}th sample` : '';
     sampleIn.max = s.n - 1;
     if (Number(sampleIn.value) > s.n - 1) sampleIn.value = 0;
   }
@@ -173,9 +231,11 @@ function plotView(ctx, steps) {
       g.strokeStyle = '#16a34a'; g.lineWidth = 2.5; g.setLineDash([8, 5]);
       g.beginPath(); g.moveTo(...a); g.lineTo(...b); g.stroke(); g.setLineDash([]);
     }
-    g.lineWidth = 1; g.strokeStyle = 'rgba(90,90,90,0.25)';
+    // Transport segments x → y: a readable subset (every k-th plotted sample, at most SEGMENTS).
+    const every = Math.max(1, Math.ceil(pts.source.length / SEGMENTS));
+    g.lineWidth = 1; g.strokeStyle = 'rgba(90,90,90,0.35)';
     g.beginPath();
-    pts.source.forEach((p, i) => { g.moveTo(...toPx(p)); g.lineTo(...toPx(pts.image[i])); });
+    for (let i = 0; i < pts.source.length; i += every) { g.moveTo(...toPx(pts.source[i])); g.lineTo(...toPx(pts.image[i])); }
     g.stroke();
     const dots = (list, color, r) => {
       g.fillStyle = color;
@@ -200,22 +260,47 @@ function plotView(ctx, steps) {
     const s = state.s;
     const i = Math.min(Math.max(0, Math.floor(Number(sampleIn.value) || 0)), s.n - 1);
     const a = Number(alpha.value);
-    const r = await ctx.worker.call('apply', { step: s.m, sample: i, alpha: a, gate });
+    const point = state.point;
+    const args = point.kind === 'vector' ? { vector: point.values } : { sample: i };
+    const r = await ctx.worker.call('apply', { step: s.m, alpha: a, gate, ...args });
     if (seq !== state.seq) return; // a newer request is on its way
-    readout.dataset.step = s.m; readout.dataset.sample = i; readout.dataset.alpha = String(a);
-    readout.dataset.key = `${s.m}/${i}/${a}`;
-    readout.dataset.fires = String(r.fires);
-    readout.dataset.steered = JSON.stringify(Array.from(r.row));
+    const pointKey = point.kind === 'vector' ? `v${point.n}` : String(i);
+    Object.assign(readout.dataset, { step: s.m, point: point.kind, sample: point.kind === 'vector' ? '' : i, alpha: String(a),
+      key: `${s.m}/${pointKey}/${a}`, fires: String(r.fires), score: String(r.score), probability: String(r.probability),
+      steered: JSON.stringify(Array.from(r.row)) });
+    const what = point.kind === 'vector' ? `the pasted vector (${ctx.d} values)` : `source sample ${i} of ${s.n}`;
     readout.replaceChildren(
-      el('div', {}, `step ${s.m}, source sample ${i} of ${s.n}, α = ${a.toFixed(2)}`),
+      el('div', {}, `step ${s.m}, ${what}, α = ${a.toFixed(2)}`),
       el('div', {}, 'gate score s = w·x + b = ', fmt(r.score),
-        r.probability !== null ? `, probability p = ${fmt(r.probability)} (threshold ${gate.threshold})` : ' (calibration none: fires iff s > 0)'),
-      el('div', {}, 'gate (wasm apply): ', el('span', { class: r.fires ? 'fires' : 'nofire' }, r.fires ? 'fires — steered' : 'does not fire — unchanged')),
+        r.probability !== null ? `, probability p = ${fmt(r.probability)} (fires when p > ${gate.threshold})` : ' (calibration none: fires when s > 0)'),
+      el('div', {}, 'gate decision (wasm apply): ', el('span', { class: r.fires ? 'fires' : 'nofire' }, r.fires ? 'fires — steered' : 'does not fire — unchanged')),
       el('div', {}, '‖steered − x‖ = ', el('span', { class: 'moved' }, fmt(r.moved))),
       el('div', { class: 'progress' }, `PCA plane holds ${pct(state.view.gate.inPlane)} of the gate direction; ` +
         `explained variance ${fmt(state.view.variance[0], 3)}, ${fmt(state.view.variance[1], 3)}`));
     draw(r.xy, r.steeredXY);
   }
+
+  const toSample = () => { state.point = { kind: 'sample' }; pointBox.classList.remove('active'); };
+  function useVector() {
+    const parsed = parseVector(vecIn.value, ctx.d);
+    if (parsed.error) {
+      vecErr.textContent = parsed.error;
+      vecIn.setAttribute('aria-invalid', 'true');
+      return;
+    }
+    vecErr.textContent = '';
+    vecIn.removeAttribute('aria-invalid');
+    state.point = { kind: 'vector', values: parsed.values, n: ++state.pastes };
+    pointBox.classList.add('active');
+    update();
+  }
+  vecUse.addEventListener('click', useVector);
+  vecIn.addEventListener('keydown', (ev) => { if (ev.key === 'Enter' && (ev.ctrlKey || ev.metaKey)) { ev.preventDefault(); useVector(); } });
+  vecFill.addEventListener('click', async () => {
+    const i = Math.min(Math.max(0, Math.floor(Number(sampleIn.value) || 0)), state.s.n - 1);
+    vecIn.value = formatVector(await ctx.worker.call('sample', { step: state.s.m, sample: i }));
+    vecIn.focus();
+  });
 
   canvas.addEventListener('click', (ev) => {
     const r = canvas.getBoundingClientRect();
@@ -226,6 +311,7 @@ function plotView(ctx, steps) {
       if (dd < bestD) { bestD = dd; best = k; }
     });
     sampleIn.value = state.view.idx[best];
+    toSample();
     update();
   });
   canvas.addEventListener('keydown', (ev) => {
@@ -233,17 +319,18 @@ function plotView(ctx, steps) {
     if (delta === undefined) return;
     ev.preventDefault();
     sampleIn.value = Math.min(Math.max(0, Number(sampleIn.value) + delta), state.s.n - 1);
+    toSample();
     update();
   });
   stepSel.addEventListener('change', async () => { await prepare(); await update(); });
   alpha.addEventListener('input', update);
-  sampleIn.addEventListener('input', update);
+  sampleIn.addEventListener('input', () => { toSample(); update(); });
   const wrap = el('div', { class: 'plot' },
     el('div', { class: 'plot-controls' },
       el('label', { for: stepSel.id }, 'Step '), stepSel,
       el('label', { for: sampleIn.id }, 'Source sample '), sampleIn,
       el('label', { for: alpha.id }, 'α '), alpha, alphaOut),
-    legend, canvas, readout);
+    legend, canvas, readout, pointBox);
   wrap.ready = prepare().then(update);
   return wrap;
 }
@@ -277,7 +364,8 @@ async function loadInto(name, source) {
   const ctx = { id, worker, manifest: info.manifest, d: info.d, tokens: info.tokens, defaultAlpha: info.defaultAlpha };
   const plot = plotView(ctx, info.steps);
   pane.append(el('h3', {}, 'Validation'), validationBlock(null, info.deepError), el('h3', {}, 'Manifest'), manifestBlock(info.manifest),
-    el('h3', {}, 'Steps'), stepTable(info.steps), el('h3', {}, 'Step view (2-D PCA)'), plot,
+    el('h3', {}, 'Steps'), el('div', { class: 'table-wrap', tabindex: 0, role: 'region', 'aria-label': 'per-step statistics' },
+      stepTable(info.steps, info.manifest.provenance ?? {})), el('h3', {}, 'Step view (2-D PCA)'), plot,
     el('details', {}, el('summary', {}, 'Manifest JSON'), el('pre', {}, JSON.stringify(info.manifest, null, 2))));
   pane.append(progress);
   try { await plot.ready; } catch (e) { progress.textContent = `plot failed: ${e.message}`; }

@@ -1,59 +1,59 @@
-// Builds the single-file viewer: one HTML page with the CSS, the page script, the worker (as a
-// classic script: the only kind of worker Chromium starts from a file:// page) and the wasm
-// module (base64) inlined, so it works offline, over HTTP and from file://. No dependencies.
-// usage: node viewer/bundle.mjs VIEWER_SRC_DIR WASM_PKG_WEB_DIR OUT.html
+// Builds the single-file viewer with esbuild (the exact version pinned in viewer/package.json and
+// package-lock.json): one HTML page with the CSS, the page script, the worker and the wasm module
+// inlined, so it works offline, over HTTP and from file://.
+//   - The worker is bundled as a classic script (IIFE): the only kind of worker Chromium starts
+//     from a blob URL on a file:// page. Its `./wasm-source.mjs` import is swapped for the wasm
+//     module's bytes (esbuild's binary loader), so nothing is fetched.
+//   - The page script is bundled as an IIFE too and reads the worker from an inline script tag.
+// usage: node viewer/bundle.mjs STAGED_DIR OUT.html
+//   STAGED_DIR holds the viewer sources next to steermap_wasm.js and steermap_wasm_bg.wasm (the
+//   wasm runtime's `--target web` build), as scripts/build-viewer.sh lays out target/viewer/dev.
 import { readFileSync, writeFileSync } from 'node:fs';
 import path from 'node:path';
+import * as esbuild from 'esbuild';
 
-const [src, pkg, out] = process.argv.slice(2);
-const read = (dir, f) => readFileSync(path.join(dir, f), 'utf8');
+const [dir, out] = process.argv.slice(2);
 const fail = (msg) => { console.error(`[bundle-viewer] error: ${msg}`); process.exit(1); };
+if (!dir || !out) fail('usage: node viewer/bundle.mjs STAGED_DIR OUT.html');
 
-/** An ES module's text as a function scope returning its exports (only `export function|class|const` and `export {a, b as c}`). */
-function scope(name, text) {
-  const names = [];
-  text = text.replace(/^export (async function|function|class|const|let) ([A-Za-z_$][\w$]*)/gm, (_, kw, id) => { names.push([id, id]); return `${kw} ${id}`; });
-  text = text.replace(/^export \{([^}]*)\};?$/gm, (_, list) => {
-    for (const part of list.split(',')) {
-      const [a, b] = part.trim().split(/\s+as\s+/);
-      if (a) names.push([b ?? a, a]);
-    }
-    return '';
+// In the bundle, `./wasm-source.mjs` exports the module's bytes instead of its URL.
+const inlineWasm = {
+  name: 'inline-wasm',
+  setup(build) {
+    build.onResolve({ filter: /^\.\/wasm-source\.mjs$/ }, () => ({ path: 'wasm-source', namespace: 'inline-wasm' }));
+    build.onLoad({ filter: /.*/, namespace: 'inline-wasm' }, () => ({
+      contents: "export { default as wasmSource } from './steermap_wasm_bg.wasm';", resolveDir: dir, loader: 'js',
+    }));
+  },
+};
+
+async function bundle(entry, plugins = []) {
+  const r = await esbuild.build({
+    entryPoints: [path.join(dir, entry)], bundle: true, write: false, format: 'iife', platform: 'browser',
+    target: ['es2022'], charset: 'utf8', legalComments: 'none', logLevel: 'warning', plugins,
+    loader: { '.wasm': 'binary' },
+    // Neither script runs as a module in the bundle; the only use left (wasm-bindgen's default
+    // module path, never taken: the bytes are passed in) gets the document's or worker's URL.
+    define: { 'import.meta.url': 'self.location.href' },
   });
-  if (/^\s*(import|export)\b/m.test(text)) fail(`${name}: import/export left that the bundler does not handle`);
-  if (/import\.meta/.test(text)) text = text.replace(/import\.meta\.url/g, 'self.location.href');
-  return `const ${name} = (() => {\n${text}\nreturn { ${names.map(([k, v]) => (k === v ? k : `${k}: ${v}`)).join(', ')} };\n})();\n`;
+  if (r.warnings.length) fail(`${entry}: esbuild warnings (see above)`);
+  return r.outputFiles[0].text;
 }
 
-const glue = scope('steermap', read(pkg, 'steermap_wasm.js'));
-const analysis = scope('analysis', read(src, 'analysis.mjs'));
-let worker = read(src, 'worker.mjs');
-const imports = [
-  [/^import init, \* as steermap from '\.\/steermap_wasm\.js';$/m, 'const init = steermap.default;'],
-  [/^import \{([^}]*)\} from '\.\/analysis\.mjs';$/m, (_, list) => `const {${list}} = analysis;`],
-  [/new URL\('\.\/steermap_wasm_bg\.wasm', import\.meta\.url\)/, 'STEERMAP_WASM'],
-];
-for (const [re, rep] of imports) {
-  if (!re.test(worker)) fail(`worker.mjs: ${re} not found`);
-  worker = worker.replace(re, rep);
-}
-if (/^\s*(import|export)\b|import\.meta/m.test(worker)) fail('worker.mjs: module syntax left');
-const wasm = readFileSync(path.join(pkg, 'steermap_wasm_bg.wasm')).toString('base64');
-const workerSrc = `'use strict';\nconst STEERMAP_WASM = Uint8Array.from(atob('${wasm}'), (c) => c.charCodeAt(0));\n${glue}${analysis}${worker}`;
-
-let app = read(src, 'app.mjs').replace(/^export /gm, '');
-if (/^\s*import\b/m.test(app)) fail('app.mjs: imports left');
-const html = read(src, 'index.html');
-const css = read(src, 'viewer.css');
+const workerSrc = await bundle('worker.mjs', [inlineWasm]);
+const app = await bundle('app.mjs');
+const css = readFileSync(path.join(dir, 'viewer.css'), 'utf8');
 for (const [what, text] of [['worker', workerSrc], ['app', app], ['css', css]]) {
   if (/<\/(script|style)/i.test(text)) fail(`${what} contains a closing tag`);
+  if (/^\s*(import|export)\b|import\.meta/m.test(text)) fail(`${what}: module syntax left`);
 }
-let page = html
+const html = readFileSync(path.join(dir, 'index.html'), 'utf8');
+const page = html
   .replace('<link rel="stylesheet" href="viewer.css">', () => `<style>\n${css}</style>`)
   .replace('<script type="module" src="app.mjs"></script>', () =>
     `<script type="text/x-steermap-worker" id="steermap-worker">\n${workerSrc}</script>\n` +
     `<script>globalThis.STEERMAP_WORKER_URL = URL.createObjectURL(new Blob([document.getElementById('steermap-worker').textContent], { type: 'text/javascript' }));</script>\n` +
-    `<script type="module">\n${app}</script>`);
+    `<script>\n${app}</script>`);
 if (page.includes('href="viewer.css"') || page.includes('src="app.mjs"')) fail('index.html: stylesheet or script tag not found');
 writeFileSync(out, page);
-console.log(`[bundle-viewer] ${out}: ${(page.length / 1e6).toFixed(2)} MB, self-contained`);
+console.log(`[bundle-viewer] ${out}: ${(page.length / 1e6).toFixed(2)} MB, self-contained (esbuild ${esbuild.version})`);

@@ -4,10 +4,11 @@
 // {progress} messages while loading. Steering is `Steerer.apply` only.
 import init, * as steermap from './steermap_wasm.js';
 import { gateInPlane, gateProbability, meanDisplacement, norm, pca2, project, subsample } from './analysis.mjs';
+import { wasmSource } from './wasm-source.mjs';
 
 const SAMPLE_CAP = 2000; // rows per role used for the PCA plot and the firing rates
 let ctx = null;
-const ready = init({ module_or_path: new URL('./steermap_wasm_bg.wasm', import.meta.url) }); // bundle.mjs: inlined bytes
+const ready = init({ module_or_path: wasmSource }); // a URL, or the inlined bytes in the single-file page
 const progress = (text) => postMessage({ progress: text });
 const errorOf = (e) => ({ code: e?.code ?? null, name: e?.name ?? 'Error', message: String(e?.message ?? e) });
 
@@ -60,7 +61,10 @@ async function load({ file, bytes, url }) {
   progress(`parsing and validating ${(bytes.length / 1e6).toFixed(1)} MB…`);
   let artifact;
   try { artifact = steermap.loadArtifact(bytes); } catch (e) {
-    return { size: bytes.length, error: errorOf(e), catalogue: steermap.errorCatalogue() };
+    // A safetensors header is a JSON object right after the 8-byte length (§2): a file whose
+    // ninth byte is not "{" is not one, whatever limit its first 8 bytes broke.
+    return { size: bytes.length, error: { ...errorOf(e), safetensorsLike: bytes.length > 8 && bytes[8] === 0x7b },
+      catalogue: steermap.errorCatalogue() };
   }
   bytes = null;
   progress('deep validation (§4.4)…');
@@ -100,18 +104,33 @@ function view({ step, gate }) {
   return out;
 }
 
-/** wasm apply of source sample `sample` of step `step` at α, with its projection. */
-function apply({ step, sample, alpha, gate }) {
+/**
+ * wasm apply at α of the point to steer: source sample `sample` of step `step`, or `vector` (a
+ * pasted activation, Float32Array of d values); with the projections for the plot.
+ */
+function apply({ step, sample, vector, alpha, gate }) {
   const s = ctx.tensors[step], d = ctx.d;
-  const x = s.source.subarray(sample * d, (sample + 1) * d);
+  let x;
+  if (vector) {
+    if (vector.length !== d) throw new Error(`the vector has ${vector.length} values, the artifact's hidden size is ${d}`);
+    x = Float32Array.from(vector);
+  } else {
+    x = s.source.subarray(sample * d, (sample + 1) * d);
+  }
   const { row, fires } = applySample(step, x, alpha);
-  const { pca } = ctx.views[step] ?? { pca: null };
-  const pv = pca ?? (view({ step, gate }), ctx.views[step].pca);
+  if (!ctx.views[step]) view({ step, gate });
+  const { pca } = ctx.views[step];
   return { row, fires, ...gateProbability(s.weight, s.bias, x, s.platt), moved: norm(row.map((v, j) => v - x[j])),
-    xy: project(pv, x), steeredXY: project(pv, row) };
+    xy: project(pca, x), steeredXY: project(pca, row) };
 }
 
-const ops = { load, view, apply };
+/** The stored source sample `sample` of step `step` (to fill the paste box). */
+function sample({ step, sample: i }) {
+  const s = ctx.tensors[step], d = ctx.d;
+  return s.source.slice(i * d, (i + 1) * d);
+}
+
+const ops = { load, view, apply, sample };
 onmessage = async ({ data }) => {
   try {
     postMessage({ seq: data.seq, ok: true, result: await ops[data.op](data) });
