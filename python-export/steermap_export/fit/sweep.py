@@ -328,7 +328,7 @@ def run_sweep(
 
     if executor not in ("local", "ray"):
         raise ExportError("invalid_argument", f"executor must be local or ray, got {executor!r}")
-    if jobs is not None and not (isinstance(jobs, int) and jobs >= 1):
+    if jobs is not None and not (isinstance(jobs, int) and not isinstance(jobs, bool) and jobs >= 1):
         raise ExportError("invalid_argument", f"jobs must be an integer >= 1, got {jobs!r}")
     cells = expand_grid(grid, base)
     out = Path(out_dir)
