@@ -22,14 +22,14 @@ const inlineWasm = {
   setup(build) {
     build.onResolve({ filter: /^\.\/wasm-source\.mjs$/ }, () => ({ path: 'wasm-source', namespace: 'inline-wasm' }));
     build.onLoad({ filter: /.*/, namespace: 'inline-wasm' }, () => ({
-      contents: "export { default as wasmSource } from './steermap_wasm_bg.wasm';", resolveDir: dir, loader: 'js',
+      contents: "export { default as wasmSource } from './steermap_wasm_bg.wasm';", resolveDir: path.resolve(dir), loader: 'js',
     }));
   },
 };
 
 async function bundle(entry, plugins = []) {
   const r = await esbuild.build({
-    entryPoints: [path.join(dir, entry)], bundle: true, write: false, format: 'iife', platform: 'browser',
+    entryPoints: [entry], absWorkingDir: path.resolve(dir), bundle: true, write: false, format: 'iife', platform: 'browser',
     target: ['es2022'], charset: 'utf8', legalComments: 'none', logLevel: 'warning', plugins,
     loader: { '.wasm': 'binary' },
     // Neither script runs as a module in the bundle; the only use left (wasm-bindgen's default
