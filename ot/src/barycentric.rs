@@ -57,7 +57,7 @@ pub fn barycentric_sparse(plan: &SparsePlan, targets: Mat<'_>) -> Result<Vec<f64
             .for_each(|(o, &t)| *o += v * t);
     }
     for (i, (row, &w)) in out.chunks_exact_mut(d.max(1)).zip(&mass).enumerate() {
-        if !(w > 0.0) {
+        if w.is_nan() || w <= 0.0 {
             return Err(empty_row(i));
         }
         row.iter_mut().for_each(|x| *x /= w);
@@ -80,7 +80,7 @@ pub fn barycentric_dense(plan: Mat<'_>, targets: Mat<'_>, threads: usize) -> Res
     }
     let len = dense_len(n, d)?;
     let mass: Vec<f64> = (0..n).map(|i| plan.row(i).iter().sum()).collect();
-    if let Some(i) = mass.iter().position(|&w| !(w > 0.0)) {
+    if let Some(i) = mass.iter().position(|&w| w.is_nan() || w <= 0.0) {
         return Err(empty_row(i));
     }
     let mut out = vec![0.0f64; len];

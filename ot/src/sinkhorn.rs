@@ -64,14 +64,14 @@ pub struct SinkhornSolution {
 const ROW_BLOCK: usize = 64;
 const COL_BLOCK: usize = 512;
 const LOG2E: f64 = std::f64::consts::LOG2_E;
-const LN2_HI: f64 = 6.931_471_803_691_238_2e-1;
-const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
+const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000); // ln 2, high 32 bits (exact k * LN2_HI)
+const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76); // ln 2 - LN2_HI
 const SHIFT: f64 = 6_755_399_441_055_744.0; // 1.5 * 2^52
 
 /// `exp(x)` to ~1 ulp for `x <= 709`, 0 below -700; branch-free so loops vectorise.
 #[inline(always)]
 fn exp(x: f64) -> f64 {
-    let xc = x.max(-700.0).min(709.0);
+    let xc = x.clamp(-700.0, 709.0);
     let t = xc * LOG2E + SHIFT;
     let k = t - SHIFT;
     let r = (xc - k * LN2_HI) - k * LN2_LO;
@@ -489,6 +489,7 @@ mod tests {
         }
         assert!(sinkhorn(&cost, 3, 3, None, None, 1.0, &o).is_err());
         let o2 = SinkhornOptions {
+            eps_scaling: 2,
             eps_scaling_factor: 0.5,
             ..o
         };

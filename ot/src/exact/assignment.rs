@@ -4,6 +4,7 @@
 //! `v` with reduced costs `c_ij - u_i - v_j >= 0` (up to rounding) and zero on the assignment.
 
 const NONE: usize = usize::MAX;
+const ARR_PASSES: usize = 2;
 
 /// Result: `col_of_row[i]` and the duals `u`, `v`.
 #[derive(Debug)]
@@ -11,6 +12,74 @@ pub(crate) struct Assignment {
     pub col_of_row: Vec<usize>,
     pub u: Vec<f64>,
     pub v: Vec<f64>,
+}
+
+/// Smallest finite-or-larger entry, ignoring finished columns (-inf); +inf when none is left.
+fn min_unfinished(dist: &[f64]) -> f64 {
+    let key = |x: f64| {
+        if x == f64::NEG_INFINITY {
+            f64::INFINITY
+        } else {
+            x
+        }
+    };
+    let mut acc = [f64::INFINITY; 4];
+    let chunks = dist.chunks_exact(4);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for k in 0..4 {
+            let x = key(c[k]);
+            acc[k] = if x < acc[k] { x } else { acc[k] };
+        }
+    }
+    let mut m = acc[0].min(acc[1]).min(acc[2].min(acc[3]));
+    for &x in rest {
+        m = m.min(key(x));
+    }
+    m
+}
+
+/// `dist[j] = min(dist[j], c_ij - v_j - h)`, recording row `i` as predecessor where it improves;
+/// returns the new minimum over unfinished columns (as [`min_unfinished`]), in the same pass.
+fn relax(dist: &mut [f64], pred: &mut [usize], crow: &[f64], v: &[f64], h: f64, i: usize) -> f64 {
+    let mut acc = [f64::INFINITY; 4];
+    let len = dist.len();
+    let body = len - len % 4;
+    let (dh, dt) = dist.split_at_mut(body);
+    let (ph, pt) = pred.split_at_mut(body);
+    let (ch, ct) = crow.split_at(body.min(crow.len()));
+    let (vh, vt) = v.split_at(body.min(v.len()));
+    for (((d4, p4), c4), v4) in dh
+        .chunks_exact_mut(4)
+        .zip(ph.chunks_exact_mut(4))
+        .zip(ch.chunks_exact(4))
+        .zip(vh.chunks_exact(4))
+    {
+        for k in 0..4 {
+            let red = c4[k] - v4[k] - h;
+            let better = red < d4[k];
+            d4[k] = if better { red } else { d4[k] };
+            p4[k] = if better { i } else { p4[k] };
+            let key = if d4[k] == f64::NEG_INFINITY {
+                f64::INFINITY
+            } else {
+                d4[k]
+            };
+            acc[k] = if key < acc[k] { key } else { acc[k] };
+        }
+    }
+    let mut m = acc[0].min(acc[1]).min(acc[2].min(acc[3]));
+    for (((dj, pj), &c), &vj) in dt.iter_mut().zip(pt.iter_mut()).zip(ct).zip(vt) {
+        let red = c - vj - h;
+        if red < *dj {
+            *dj = red;
+            *pj = i;
+        }
+        if *dj != f64::NEG_INFINITY {
+            m = m.min(*dj);
+        }
+    }
+    m
 }
 
 #[inline]
@@ -61,8 +130,8 @@ pub(crate) fn solve(cost: &[f64], n: usize) -> Assignment {
             }
         }
     }
-    // Augmenting row reduction, two passes.
-    for _ in 0..2 {
+    // Augmenting row reduction: each pass is cheap next to the augmentations it saves.
+    for _ in 0..ARR_PASSES {
         if free.is_empty() {
             break;
         }
@@ -112,72 +181,49 @@ pub(crate) fn solve(cost: &[f64], n: usize) -> Assignment {
         next_free.extend_from_slice(free.get(k..).unwrap_or(&[]));
         free = next_free;
     }
-    // Augmentation: Dijkstra from each free row over the dense reduced costs.
-    let mut d = vec![0.0f64; n];
+    // Augmentation: Dijkstra from each free row over the dense reduced costs, in natural column
+    // order (contiguous, vectorisable). `dist[j]` is the tentative distance of an unfinished
+    // column and -inf once it is finished (so no later relaxation can touch it); `done` lists
+    // the finished columns with their final distances.
+    let mut dist = vec![0.0f64; n];
     let mut pred = vec![0usize; n];
-    let mut cols: Vec<usize> = (0..n).collect();
+    let mut done: Vec<(usize, f64)> = Vec::with_capacity(n);
     for &f in &free {
         let row = &cost[f * n..(f + 1) * n];
-        for (j, (dj, (&c, &vj))) in d.iter_mut().zip(row.iter().zip(&v)).enumerate() {
+        for ((dj, pj), (&c, &vj)) in dist.iter_mut().zip(pred.iter_mut()).zip(row.iter().zip(&v)) {
             *dj = c - vj;
-            pred[j] = f;
-            cols[j] = j;
+            *pj = f;
         }
-        let (mut lo, mut hi) = (0usize, 0usize); // ready = cols[..lo], scan = cols[lo..hi], todo = cols[hi..]
-        let mut mind = 0.0f64;
+        done.clear();
         let end;
-        'search: loop {
-            if lo == hi {
-                // The next layer: every todo column at the minimum distance.
-                hi = lo;
-                mind = d[cols[hi]];
-                hi += 1;
-                for k in hi..n {
-                    let j = cols[k];
-                    let dj = d[j];
-                    if dj <= mind {
-                        if dj < mind {
-                            hi = lo;
-                            mind = dj;
-                        }
-                        cols.swap(k, hi);
-                        hi += 1;
-                    }
-                }
-                for &j in &cols[lo..hi] {
-                    if y[j] == NONE {
-                        end = j;
-                        break 'search;
-                    }
-                }
+        let mut mind;
+        let mut next_min = min_unfinished(&dist);
+        loop {
+            // The closest unfinished column (first one on ties).
+            mind = next_min;
+            let Some(j1) = dist.iter().position(|&x| x == mind) else {
+                end = NONE;
+                break;
+            };
+            dist[j1] = f64::NEG_INFINITY;
+            done.push((j1, mind));
+            if y[j1] == NONE {
+                end = j1;
+                break;
             }
-            let j1 = cols[lo];
-            lo += 1;
+            // Relax through the row assigned to j1.
             let i = y[j1];
             let crow = &cost[i * n..(i + 1) * n];
-            let u1 = crow[j1] - v[j1] - mind;
-            let mut k = hi;
-            while k < n {
-                let j = cols[k];
-                let red = crow[j] - v[j] - u1;
-                if red < d[j] {
-                    d[j] = red;
-                    pred[j] = i;
-                    if red == mind {
-                        if y[j] == NONE {
-                            end = j;
-                            break 'search;
-                        }
-                        cols.swap(k, hi);
-                        hi += 1;
-                    }
-                }
-                k += 1;
-            }
+            let h = crow[j1] - v[j1] - mind;
+            // The column just finished is excluded from the minimum by its -inf.
+            next_min = relax(&mut dist, &mut pred, crow, &v, h, i);
         }
-        // Dual update on the finalised columns, then flip the path.
-        for &j in &cols[..lo] {
-            v[j] += d[j] - mind;
+        if end == NONE {
+            break; // cannot happen on finite costs: every row reaches a free column
+        }
+        // Dual update on the finished columns, then flip the path.
+        for &(j, dj) in &done {
+            v[j] += dj - mind;
         }
         let mut j = end;
         loop {
