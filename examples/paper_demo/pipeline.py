@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from .conditions import (
+    DIMAS_SOLVER,
     DIRECTIONS,
     FEATURES,
     MAX_TAIL_SAMPLES,
@@ -125,6 +126,7 @@ def run_seed(
     res: dict,
     checkpoints=None,
     max_tail: int = MAX_TAIL_SAMPLES,
+    dimas_solver: str = DIMAS_SOLVER,
 ):
     """Everything for one policy seed; returns its per-episode records."""
     from steermap_export.lerobot.dataset_io import load_step_data
@@ -156,12 +158,17 @@ def run_seed(
     log(f"[seed {seed}] 3/5 fitting {len(rows)} rows x {len(FEATURES)} features x 2 directions")
     data = load_step_data(sdir / "rollouts", layer=LAYER)
     t = time.time()
-    arts = {(2, *k): v for k, v in fit_rows(data, sdir / "artifacts", seed, success_only, rows, 2, max_tail).items()}
+    arts = {
+        (2, *k): v
+        for k, v in fit_rows(data, sdir / "artifacts", seed, success_only, rows, 2, max_tail, dimas_solver).items()
+    }
     if 3 in settings:
         lift = task_rows(data, "pick up the red cube")
         arts |= {
             (3, *k): v
-            for k, v in fit_rows(lift, sdir / "artifacts", seed, success_only, ["dimas"], 3, max_tail).items()
+            for k, v in fit_rows(
+                lift, sdir / "artifacts", seed, success_only, ["dimas"], 3, max_tail, dimas_solver
+            ).items()
         }
     sres["fit_seconds"] = time.time() - t
 
@@ -254,6 +261,7 @@ def run(
     quick: bool = False,
     checkpoints=None,
     max_tail: int = MAX_TAIL_SAMPLES,
+    dimas_solver: str = DIMAS_SOLVER,
 ) -> dict:
     """Every stage for every seed; writes ``episodes.csv``, ``table.*``, ``results.json`` and ``report.md``."""
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -279,12 +287,15 @@ def run(
         "n_eval_per_task": n_eval,
         "rows": rows,
         "max_tail_samples": max_tail,
+        "dimas_solver": dimas_solver,
         "settings": {str(s): SETTINGS[s] for s in settings},
         "seeds": {},
     }
     recs = []
     for seed in seeds:
-        recs += run_seed(seed, out, cli, n_fit, n_eval, rows, settings, prompts, res, checkpoints, max_tail)
+        recs += run_seed(
+            seed, out, cli, n_fit, n_eval, rows, settings, prompts, res, checkpoints, max_tail, dimas_solver
+        )
         write_csv(out / "episodes.csv", recs)  # after every seed: a partial run keeps its data
     tab, base = table(recs), baseline_summary(recs)
     (out / "table.json").write_text(json.dumps({"baseline": base, "rows": tab}, indent=2))
@@ -313,6 +324,11 @@ def main(argv=None) -> int:
     p.add_argument("--settings", default=None, help="comma-separated settings (2, 3)")
     p.add_argument("--no-prompts", action="store_true")
     p.add_argument("--max-tail-samples", type=int, default=None, help="OT samples per tail (DiMaS rows)")
+    p.add_argument(
+        "--dimas-solver",
+        default=DIMAS_SOLVER,
+        help=f"override the primary DiMaS row's solver for this run (default {DIMAS_SOLVER}; the report says so)",
+    )
     p.add_argument("--checkpoints", default=None, help="folder of seed<N>/ checkpoints (default: the shipped ones)")
     a = p.parse_args(argv)
     cfg = dict(QUICK if a.quick else FULL)
@@ -337,6 +353,7 @@ def main(argv=None) -> int:
         quick=a.quick,
         checkpoints=Path(a.checkpoints) if a.checkpoints else None,
         max_tail=cfg["max_tail"],
+        dimas_solver=a.dimas_solver,
     )
     ok = all(
         all(v["ok"] for v in s["validate_native"].values())

@@ -109,7 +109,7 @@ def plot_changes(tab: list[dict], path: Path) -> Path | None:
     return path
 
 
-def _verdicts(tab: list[dict]) -> list[str]:
+def _verdicts(tab: list[dict], solver: str = DIMAS_SOLVER) -> list[str]:
     out = []
     for r in tab:
         if r["kind"] == "paper" and r["metric"] in ("speed", "z_sum"):
@@ -119,7 +119,7 @@ def _verdicts(tab: list[dict]) -> list[str]:
                 else "does not move it significantly as intended"
             )
             out.append(
-                f"- Setting {r['setting']}, {r['feature']} {r['direction']}: DiMaS ({DIMAS_SOLVER}) {ok} "
+                f"- Setting {r['setting']}, {r['feature']} {r['direction']}: DiMaS ({solver}) {ok} "
                 f"({r['delta_pct']:+.1f} %, Holm p {r['p_holm']:.3g}, SR {100 * r['success_rate']:.0f} %)."
             )
     nulls = [r for r in tab if r["kind"] == "null" and r["intended_and_significant"]]
@@ -153,11 +153,18 @@ def write_report(res: dict, out: Path) -> Path:
         "",
         "Settings: " + "; ".join(res["settings"].values()) + ".",
         "",
+        (
+            f"**The primary DiMaS row ran with `{res['dimas_solver']}` in this run, not the configured "
+            f"`{DIMAS_SOLVER}`** (overridden with `--dimas-solver`): the rows' labels below name the configured one."
+            if res.get("dimas_solver", DIMAS_SOLVER) != DIMAS_SOLVER
+            else ""
+        ),
+        "",
         "Rows: " + "; ".join(f"`{r.name}` = {r.label} (alpha {r.alpha:g})" for r in ROWS) + ".",
         "",
         "## What the numbers say",
         "",
-        *_verdicts(tab),
+        *_verdicts(tab, res.get("dimas_solver", DIMAS_SOLVER)),
         "",
         "## Table (recomputed by `python examples/paper_demo/stats.py episodes.csv`)",
         "",

@@ -160,7 +160,9 @@ def record_baseline(policy, pre, post, root: Path, n_per_task: int):
     return eps
 
 
-def dimas_config(feature: str, direction: str, solver: str, seed: int, success_only: bool) -> FitConfig:
+def dimas_config(
+    feature: str, direction: str, solver: str, seed: int, success_only: bool, max_tail: int = MAX_TAIL_SAMPLES
+) -> FitConfig:
     """The paper's DiMaS fit (tau 0.25, linear SVC gate C = 0.1) with ``solver`` on at most
     :data:`.conditions.MAX_TAIL_SAMPLES` samples per tail; the plan is stored (``validate --deep``)."""
     return FitConfig(
@@ -171,7 +173,7 @@ def dimas_config(feature: str, direction: str, solver: str, seed: int, success_o
         alpha=DIMAS_ALPHA,
         solver=SolverConfig(solver),
         storage=StorageConfig(plan=True),
-        tails=TailConfig(max_samples=MAX_TAIL_SAMPLES),
+        tails=TailConfig(max_samples=max_tail),
         split=SplitConfig(success_only=success_only),
     )
 
@@ -213,7 +215,16 @@ def task_rows(data, task: str):
     )
 
 
-def fit_rows(data, art_dir: Path, seed: int = 0, success_only: bool = True, rows=None, setting: int = 2) -> dict:
+def fit_rows(
+    data,
+    art_dir: Path,
+    seed: int = 0,
+    success_only: bool = True,
+    rows=None,
+    setting: int = 2,
+    max_tail: int = MAX_TAIL_SAMPLES,
+    dimas_solver: str = DIMAS_SOLVER,
+) -> dict:
     """Every row of :data:`.conditions.ROWS` (or ``rows``), both features and directions:
     {(feature, row, direction): path}. Controls are built from the fitted artifacts."""
     from steermap_export.fit.baselines import random_direction_control, shuffle_feature_labels, target_mean_control
@@ -229,16 +240,20 @@ def fit_rows(data, art_dir: Path, seed: int = 0, success_only: bool = True, rows
                 t = time.time()
                 if row == "dimas" or (row == "target-mean" and "dimas" not in fitted):
                     fitted["dimas"] = art = fit_artifact(
-                        data, dimas_config(feature, direction, DIMAS_SOLVER, seed, success_only)
+                        data, dimas_config(feature, direction, dimas_solver, seed, success_only, max_tail)
                     )
                 if row == "dimas":
                     pass
                 elif row == "dimas-exact":
-                    art = fit_artifact(data, dimas_config(feature, direction, EXACT_SOLVER, seed, success_only))
+                    art = fit_artifact(
+                        data, dimas_config(feature, direction, EXACT_SOLVER, seed, success_only, max_tail)
+                    )
                 elif row == "target-mean":
                     art = target_mean_control(fitted["dimas"])
                 elif row == "dimas-shuffled":
-                    art = fit_artifact(shuffled, dimas_config(feature, direction, DIMAS_SOLVER, seed, success_only))
+                    art = fit_artifact(
+                        shuffled, dimas_config(feature, direction, dimas_solver, seed, success_only, max_tail)
+                    )
                 elif row in ("mean-difference", "random-direction"):
                     if "mean-difference" not in fitted:
                         fitted["mean-difference"] = fit_artifact(

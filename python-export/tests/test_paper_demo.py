@@ -137,7 +137,8 @@ def test_report_and_plot(run):
 def test_holm_matches_a_worked_example():
     # p = (0.01, 0.04, 0.03, 0.005), m = 4: sorted 0.005*4, 0.01*3, 0.03*2, 0.04*1 -> monotone
     assert stats.holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
-    assert stats.holm([0.5, 0.9]) == pytest.approx([1.0, 0.9])
+    assert stats.holm([0.5, 0.9]) == pytest.approx([1.0, 1.0])  # monotone: never below a smaller p's
+    assert stats.holm([0.001, 0.02, 0.5]) == pytest.approx([0.003, 0.04, 0.5])
 
 
 def test_stats_pairs_by_seed_task_and_init_state():
