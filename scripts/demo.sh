@@ -15,7 +15,8 @@
 # Other flags go to examples/paper_demo/run.py (--help).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
+# the demo needs no browser: skip Chromium unless the caller asks for it
+STEERMAP_SKIP_BROWSER="${STEERMAP_SKIP_BROWSER:-1}" bash scripts/setup.sh
 out="out/paper-demo"
 if [ $# -gt 0 ] && [ "${1#--}" = "$1" ]; then out="$1"; shift; fi
 mode="--quick"
