@@ -1,6 +1,7 @@
 //! Low-rank Sinkhorn on tiny problems: marginals, determinism (also across thread counts),
 //! factored barycentric images equal to the dense computation, and typed errors on bad input.
 //! Agreement with POT itself is tested from Python (bindings/python/tests/test_ot_lowrank.py).
+#![allow(clippy::unwrap_used, clippy::panic, clippy::expect_used)]
 
 use steermap_ot::OtError;
 use steermap_ot::lowrank::{
