@@ -1,16 +1,19 @@
-"""Transport-solver benchmark: fit time per step and barycentric-image agreement.
+"""Transport-solver benchmark: native (steermap.ot) and POT side by side, per step.
 
-    nice -n 19 python python-export/benchmarks/solvers.py --n 1000 --out bench-out
-    nice -n 19 python python-export/benchmarks/solvers.py --n 3500 --out bench-out
+    nice -n 10 python python-export/benchmarks/solvers.py --n 1000 --n 3500 --out bench-out
     python python-export/benchmarks/solvers.py --table --out bench-out   # markdown table
 
-For each n, synthetic structured data (steermap_export.synth, d = 720 by
-default) provides a high and a low tail of exactly n samples each; every solver
-maps high -> low (the authors' orientation, one flow-matching step) and its
-barycentric images are compared with pot-lowrank's (the paper's solver):
-mean over source rows of ||img - img_lowrank|| / ||img_lowrank||. Results (and
-images) are saved per (n, solver) under --out, so a long run can be resumed or
-tabulated while another is still going.
+For each n, synthetic structured data (steermap_export.data.synthetic, d = 720
+by default) provides a high and a low tail of exactly n samples each; every
+solver maps high -> low (the authors' orientation, one flow-matching step)
+through ``steermap_export.fit.transport.solve`` with its exporter defaults, so
+the time per step includes the cost matrix. Pairs run back to back in the same
+process (native first, then its POT twin), so their ratio is measured under the
+same machine load: compare times only within one run. Barycentric images are
+compared with the POT twin's and with the exact (native emd) images: mean over
+source rows of ||img - img_ref|| / ||img_ref||. Results (and images) are saved
+per (n, solver) under --out, so a long run can be resumed or tabulated while
+another is still going.
 """
 
 from __future__ import annotations
@@ -23,12 +26,14 @@ from pathlib import Path
 
 import numpy as np
 
-from steermap_export.features import speed
-from steermap_export.splits import compute_tails
-from steermap_export.synth import make_synthetic
-from steermap_export.transport import solve
+from steermap_export.data.features import speed
+from steermap_export.data.synthetic import make_synthetic
+from steermap_export.fit.tails import compute_tails
+from steermap_export.fit.transport import solve
 
-SOLVER_ORDER = ("emd", "sinkhorn", "pot-lowrank")
+#: native solver -> its POT twin
+PAIRS = {"emd": "pot-emd", "sinkhorn": "pot-sinkhorn", "lowrank": "pot-lowrank"}
+SOLVER_ORDER = ("emd", "pot-emd", "sinkhorn", "pot-sinkhorn", "lowrank", "pot-lowrank")
 
 
 def tails_data(n: int, d: int, seed: int):
@@ -58,12 +63,20 @@ def run(n: int, d: int, solvers, out: Path, seed: int, params: dict):
         res = solve(name, Xh, Xl, params.get(name))
         dt = time.perf_counter() - t0
         img = res.plan.barycentric(Xl)
-        np.save(out / f"n{n}-{name}-images.npy", img.astype(np.float32))
+        np.save(out / f"n{n}-{name}-images.npy", img)
         info = {k: v for k, v in res.info.items() if k != "params"}
-        rec = {"n": n, "d": d, "solver": name, "seconds": dt, "params": res.info["params"], "info": info}
+        rec = {
+            "n": n,
+            "d": d,
+            "solver": name,
+            "seconds": dt,
+            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "params": res.info["params"],
+            "info": info,
+        }
         res_file.write_text(json.dumps(rec, default=float, indent=1) + "\n")
         print(
-            f"[done] n={n} solver={name} {dt:.1f}s converged={info.get('converged')} "
+            f"[done] n={n} solver={name} {dt:.2f}s converged={info.get('converged')} "
             f"marginal_error={info.get('marginal_error'):.2e}",
             flush=True,
         )
@@ -79,9 +92,11 @@ def table(out: Path) -> str:
         r = json.loads(f.read_text())
         recs[(r["n"], r["solver"])] = r
     lines = [
-        "| n = m | d | solver | fit time / step (s) | converged | marginal error (L1) | img diff vs pot-lowrank | img diff vs emd |",
-        "|---|---|---|---|---|---|---|---|",
+        "| n = m | d | solver | fit time / step (s) | speed-up vs POT twin | converged | marginal error (L1) "
+        "| img diff vs POT twin | img diff vs emd |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
+    twin_of = {**PAIRS, **{v: k for k, v in PAIRS.items()}}
     for n in sorted({k[0] for k in recs}):
         imgs = {}
         for s in SOLVER_ORDER:
@@ -91,17 +106,21 @@ def table(out: Path) -> str:
         for s in SOLVER_ORDER:
             r = recs.get((n, s))
             if r is None:
-                lines.append(f"| {n} | - | {s} | not run / still running | | | | |")
                 continue
-            lr = f"{rel_diff(imgs[s], imgs['pot-lowrank']):.4f}" if "pot-lowrank" in imgs else "n/a"
-            em = f"{rel_diff(imgs[s], imgs['emd']):.4f}" if "emd" in imgs else "n/a"
+            twin = twin_of[s]
+            native = s in PAIRS
+            speed_up = ""
+            if native and (n, twin) in recs:
+                speed_up = f"{recs[(n, twin)]['seconds'] / r['seconds']:.1f}x"
+            tw = f"{rel_diff(imgs[s], imgs[twin]):.2e}" if (native and twin in imgs and s in imgs) else ""
+            em = f"{rel_diff(imgs[s], imgs['emd']):.4f}" if ("emd" in imgs and s != "emd") else ""
             info = r["info"]
             extra = ""
-            if s == "sinkhorn":
+            if "sinkhorn" in s:
                 extra = f" ({info.get('iterations')} it)"
             lines.append(
-                f"| {n} | {r['d']} | {s} | {r['seconds']:.1f}{extra} | {info.get('converged')} | "
-                f"{info.get('marginal_error'):.2e} | {lr} | {em} |"
+                f"| {n} | {r['d']} | {s} | {r['seconds']:.2f}{extra} | {speed_up} | {info.get('converged')} | "
+                f"{info.get('marginal_error'):.2e} | {tw} | {em} |"
             )
     return "\n".join(lines)
 
@@ -110,7 +129,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, action="append", help="samples per tail (repeatable)")
     ap.add_argument("--d", type=int, default=720)
-    ap.add_argument("--solvers", default=",".join(SOLVER_ORDER))
+    ap.add_argument("--solvers", default="emd,pot-emd,sinkhorn,pot-sinkhorn")
     ap.add_argument("--out", type=Path, default=Path("bench-out"))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--params", default="{}", help="JSON {solver: {param: value}} overrides")

@@ -353,7 +353,14 @@ def _solve_native_lowrank(Xr, Xc, p):
     native = _native_ot()
     if not hasattr(native, "lowrank_sinkhorn"):
         raise ExportError("solver_failed", "this steermap build has no native lowrank_sinkhorn; use pot-lowrank")
-    Q, R, g, log = _native_call(native.lowrank_sinkhorn, np.asarray(Xr, np.float64), np.asarray(Xc, np.float64), **p)
+    Q, R, g, log = _native_call(
+        native.lowrank_sinkhorn,
+        np.asarray(Xr, np.float64),
+        np.asarray(Xc, np.float64),
+        log=True,
+        warn=False,
+        **p,
+    )
     plan = Plan(
         "low-rank",
         (len(Xr), len(Xc)),
@@ -361,14 +368,15 @@ def _solve_native_lowrank(Xr, Xc, p):
         r=np.asarray(R, np.float64),
         g=np.asarray(g, np.float64),
     )
-    log = dict(log or {})
+    inner = [int(k) for k in log.get("inner_iterations", [])]
     info = {
-        "iterations": log.get("iterations"),
+        "iterations": len(inner) if inner else None,  # outer mirror-descent steps (POT: 100)
+        "inner_iterations": int(sum(inner)),  # Dykstra iterations over all steps
+        "inner_not_converged": int(sum(k >= int(p["numItermax"]) for k in inner)),
         "converged": bool(log.get("converged", False)),
         "value": float(log["value"]) if "value" in log else None,
         "rank": int(plan.q.shape[1]),
     }
-    info.update({k: v for k, v in log.items() if k in ("inner_not_converged", "inner_iterations")})
     return plan, info
 
 
