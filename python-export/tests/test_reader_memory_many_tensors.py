@@ -3,12 +3,13 @@ allow for the header; generated as ``tests/cross/test_reader_memory_native.py`` 
 the reference in bounded time and memory.
 
 Peak RSS growth (``VmHWM``, reset after the imports, in a child process as
-``test_reader_memory.py`` does) and wall time of ``read_file``. Measured on the development
-machine (2 shared cores, loaded): before 8.7 s and +334 MiB; after 3.2 s and +251 MiB (file
-16.2 MiB). Most of what remains is the parsed JSON object tree itself (``json.loads`` of this
-header alone is +166 MiB: ~600 bytes of Python objects per entry), so the issue's goal of 4 × file
-+ a constant needs a reader that does not build that tree; the bound here (16 × file + 48 MiB)
-holds what is reached and catches a return of the whole-tree walks and per-tensor memoryviews.
+``tests/cross/test_reader_memory_native.py`` does for the native and wasm readers) and wall time
+of ``read_file``, against the same bound as those: 4 × file + 16 MiB. Measured on the development
+machine (2 shared cores, loaded; file 16.2 MiB): first +334 MiB and 8.7 s; then +251 MiB and
+3.2 s (the whole-tree walks gone); now +56 MiB and 5–6 s under load: the header is parsed one
+member at a time (``strict_json_members``), entries are kept as rows of flat arrays
+(``TensorTable``), the depth pre-check runs in 64 KiB chunks, and unknown tensors are not
+materialised.
 """
 
 from __future__ import annotations
@@ -48,7 +49,8 @@ _CHILD = textwrap.dedent(
 )
 
 
-def _many_tensors(path) -> int:
+def _many_tensors(path) -> tuple[int, int]:
+    """Write the file; (its size, the number of tensor entries in its header)."""
     a = synth.dimas_artifact(rng_for("reader-memory"), d=4, ns=[5], tokens=[0])
     hdr, buf = split(encode(a))
     limit = 16 * MIB
@@ -66,27 +68,40 @@ def _many_tensors(path) -> int:
     assert len(text) <= limit
     data = struct.pack("<Q", len(text)) + text + buf + bytes([1]) * i
     path.write_bytes(data)
-    return len(data)
+    return len(data), len(hdr) - 1
 
 
 @pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="needs /proc/self/status (Linux)")
 def test_many_tiny_tensors_bounded_time_and_memory(tmp_path):
     path = tmp_path / "many.steer.safetensors"
-    size = _many_tensors(path)
+    size, entries = _many_tensors(path)
+    assert entries > 240_000
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     r = subprocess.run([sys.executable, "-c", _CHILD, str(path)], capture_output=True, text=True, timeout=300, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
     out = json.loads(r.stdout.strip().splitlines()[-1])
-    assert out["n"] > 240_000
-    assert out["peak_growth"] <= 16 * size + 48 * MIB, (out, size)
+    assert out["n"] == 4  # the artifact's own tensors; the unknown ones are ignored (§3.5)
+    assert out["peak_growth"] <= 4 * size + 16 * MIB, (out, size)
     assert out["seconds"] < 60, out
 
 
-def test_many_tiny_tensors_same_answer(tmp_path):
-    """The fast paths (text-based depth and surrogate checks) give the walks' answers."""
+@pytest.mark.parametrize("chunk", [1, 2, 3, 5, 1 << 16])
+def test_many_tiny_tensors_same_answer(tmp_path, monkeypatch, chunk):
+    """The fast paths (text-based depth and surrogate checks) give the walks' answers, whatever
+    the chunk boundaries (escaped quotes and backslash runs cut across chunks)."""
+    from steermap_export.reference import container
     from steermap_export.reference.container import _check_depth, _max_nesting, strict_json_loads
 
-    for text in ['{"a":[[{"b":"[[["}]]}', "[" * 70 + "]" * 70, '{"x\\\\\\"[[":' + "[" * 65 + "]" * 65 + "}", "1"]:
+    monkeypatch.setattr(container, "_NESTING_CHUNK", chunk)
+    texts = [
+        '{"a":[[{"b":"[[["}]]}',
+        "[" * 70 + "]" * 70,
+        '{"x\\\\\\"[[":' + "[" * 65 + "]" * 65 + "}",
+        "1",
+        '["\\\\",' + "[" * 64 + '"\\"["' + "]" * 64 + "]",  # 65 deep, an escaped quote inside
+        '["\\\\\\\\\\"[[[[",' + "[" * 63 + '"]]]\\\\"' + "]" * 63 + "]",  # 64 deep
+    ]
+    for text in texts:
         v = json.loads(text)
         deep = False
         try:

@@ -196,11 +196,15 @@ def test_deep_tolerance_edges():
             assert code(validate_deep, a) == "image_mismatch"
 
 
-def test_unknown_tensors_are_kept_and_ignored():
+def test_unknown_tensors_are_ignored_and_not_materialised():
+    # §3.5: an unknown tensor (here NaN, which a known one may not hold) is ignored; the decoded
+    # artifact is what §4.1 lists (§9.2), as in the Rust core, so ~250 k unknown tensors in a
+    # 16 MiB header cost no array each (§7).
     a = small()
     a.tensors["x.nan"] = np.array([np.nan], np.float32)
     back = decode(encode(a))
-    assert np.isnan(back.tensors["x.nan"][0])
+    assert "x.nan" not in back.tensors
+    assert sorted(back.tensors) == sorted(k for k in a.tensors if k != "x.nan")
 
 
 # ------------------------------------------------------------- hypothesis round trip

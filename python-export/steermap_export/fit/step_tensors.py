@@ -9,12 +9,10 @@ import numpy as np
 
 from ..reference import builder, to_half
 from ..reference.halfprec import BF16Array
+from .transport import PLAN_KINDS as PLAN_KIND
 from .transport import Plan
 
 __all__ = ["PLAN_KIND", "dimas_step_tensors", "plan_tensors", "placeholder_plan"]
-
-#: solver -> the stored plan's layout (``map.plan`` of the manifest)
-PLAN_KIND = {"pot-lowrank": "low-rank", "emd": "sparse", "sinkhorn": "dense"}
 
 
 def plan_tensors(m: int, plan: Plan) -> dict:

@@ -14,7 +14,7 @@ from .errors import ErrorCode, SteermapError
 from .halfprec import BF16Array
 from .limits import Limits
 from .manifest import METADATA_KEY, canonical_manifest_json, manifest_text, parse_manifest, validate_manifest
-from .tensors import TensorSource, check_tensors
+from .tensors import TensorSource, check_tensors, required_tensors
 
 
 def _to_raw(name: str, value) -> tuple[str, tuple[int, ...], np.ndarray]:
@@ -47,7 +47,6 @@ def decode(data: bytes | bytearray | memoryview, limits: Limits = Limits()) -> A
     container = parse_container(data, limits)
     manifest = parse_manifest(manifest_text(container.metadata), limits)
     validate_manifest(manifest, limits)
-    infos = container.tensors
     cache: dict[str, np.ndarray] = {}
 
     def values(name: str) -> np.ndarray:
@@ -55,18 +54,16 @@ def decode(data: bytes | bytearray | memoryview, limits: Limits = Limits()) -> A
             cache[name] = container.array(name)
         return cache[name]
 
-    src = TensorSource({k: i.dtype for k, i in infos.items()}, {k: i.shape for k, i in infos.items()}, values)
-    check_tensors(manifest, src, limits)
+    check_tensors(manifest, TensorSource(container.dtypes, container.shapes, values), limits)
+    # The artifact is what §4.1 lists for this manifest (§9.2); unknown tensors are ignored
+    # (§3.5) and not materialised (a header may hold ~250 k of them, §7).
     tensors = {}
-    for name in sorted(infos):
-        try:
-            arr = values(name)
-        except ValueError:
-            # Only an unknown tensor can get here: a zero-element tensor whose shape numpy
-            # cannot represent (a dimension >= 2^63, or more than 64 dimensions). Unknown
-            # tensors are ignored (§3.5), so it is left out of the artifact.
-            continue
-        tensors[name] = BF16Array(arr) if infos[name].dtype == "BF16" else arr
+    for req in sorted(
+        (r for m in range(manifest["target"]["num_steps"]) for r in required_tensors(manifest, m)),
+        key=lambda r: r.name,
+    ):
+        arr = values(req.name)
+        tensors[req.name] = BF16Array(arr) if container.tensors.dtype(req.name) == "BF16" else arr
     return Artifact(manifest, tensors)
 
 

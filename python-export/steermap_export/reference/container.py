@@ -6,10 +6,14 @@ Nothing sized by the header is allocated before all §2.2 checks have passed (§
 
 from __future__ import annotations
 
+import array
+import bisect
 import json
 import math
 import re
+import reprlib
 import struct
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -83,6 +87,113 @@ class TensorInfo:
     end: int
 
 
+_DTYPE_NAMES = tuple(DTYPE_SIZES)
+_DTYPE_CODES = {name: i for i, name in enumerate(_DTYPE_NAMES)}
+
+
+class TensorTable(Mapping):
+    """The header's tensor entries, name -> :class:`TensorInfo`, held compactly.
+
+    A 16 MiB header holds ~250 k tiny entries; one Python object per field of each would cost
+    ~1 kB per entry (§7: memory linear in the file with a small constant). Here an entry is its
+    name (one string in a list) plus one row of flat arrays; lookups go through the names
+    sorted once (no dict of ~250 k entries); :class:`TensorInfo` is built on access.
+    """
+
+    def __init__(self) -> None:
+        self._names: list[str] = []
+        self._dtype = bytearray()
+        self._begin = array.array("Q")  # 8 bytes per value while growing; numpy views by _freeze()
+        self._end = array.array("Q")
+        self._rank = array.array("q")
+        self._dims = array.array("Q")
+        self._sorted: list[str] = []
+        self._order = np.zeros(0, dtype=np.int64)
+        self._dim_start = np.zeros(1, dtype=np.int64)
+
+    def _add(self, name: str, dtype: str, shape: list[int], begin: int, end: int) -> None:
+        self._names.append(name)
+        self._dtype.append(_DTYPE_CODES[dtype])
+        self._begin.append(begin)
+        self._end.append(end)
+        self._rank.append(len(shape))
+        self._dims.extend(shape)
+
+    def _freeze(self) -> str | None:
+        """Pack the arrays and index the names; returns a name that occurs twice, if any."""
+        self._order = np.argsort(np.array(self._names, dtype=object), kind="stable")
+        self._sorted = [self._names[i] for i in self._order]
+        duplicate = next((a for a, b in zip(self._sorted, self._sorted[1:]) if a == b), None)
+        self._begin = np.frombuffer(self._begin, dtype=np.uint64)
+        self._end = np.frombuffer(self._end, dtype=np.uint64)
+        self._dim_start = np.concatenate(([0], np.cumsum(np.frombuffer(self._rank, dtype=np.int64))))
+        self._rank = None
+        self._dims = np.frombuffer(self._dims, dtype=np.uint64)
+        return duplicate
+
+    def _find(self, name: object) -> int:
+        """Entry number of ``name``, or -1."""
+        if not isinstance(name, str):
+            return -1
+        pos = bisect.bisect_left(self._sorted, name)
+        if pos < len(self._sorted) and self._sorted[pos] == name:
+            return int(self._order[pos])
+        return -1
+
+    def _entry(self, name: str) -> int:
+        i = self._find(name)
+        if i < 0:
+            raise KeyError(name)
+        return i
+
+    def __getitem__(self, name: str) -> TensorInfo:
+        i = self._entry(name)
+        return TensorInfo(name, _DTYPE_NAMES[self._dtype[i]], self._shape(i), int(self._begin[i]), int(self._end[i]))
+
+    def __contains__(self, name: object) -> bool:
+        return self._find(name) >= 0
+
+    def __iter__(self):
+        return iter(self._names)
+
+    def __len__(self) -> int:
+        return len(self._names)
+
+    def _shape(self, i: int) -> tuple[int, ...]:
+        return tuple(int(x) for x in self._dims[int(self._dim_start[i]) : int(self._dim_start[i + 1])])
+
+    def dtype(self, name: str) -> str:
+        return _DTYPE_NAMES[self._dtype[self._entry(name)]]
+
+    def shape(self, name: str) -> tuple[int, ...]:
+        return self._shape(self._entry(name))
+
+    def by_offset(self):
+        """``TensorInfo`` of every entry, ordered by (begin, end) (§2.2.6)."""
+        for i in np.lexsort((self._end, self._begin)):
+            i = int(i)
+            name = self._names[i]
+            yield TensorInfo(name, _DTYPE_NAMES[self._dtype[i]], self._shape(i), int(self._begin[i]), int(self._end[i]))
+
+
+class _View(Mapping):
+    """A read-only ``name -> field`` view of a :class:`TensorTable` (dtype or shape)."""
+
+    def __init__(self, table: TensorTable, field) -> None:
+        self._table, self._field = table, field
+
+    def __getitem__(self, name: str):
+        if name not in self._table:
+            raise KeyError(name)
+        return self._field(name)
+
+    def __iter__(self):
+        return iter(self._table)
+
+    def __len__(self) -> int:
+        return len(self._table)
+
+
 @dataclass(frozen=True)
 class Container:
     """A structurally valid safetensors file."""
@@ -90,7 +201,16 @@ class Container:
     data: bytes | bytearray | memoryview
     header_len: int
     metadata: dict[str, str] | None
-    tensors: dict[str, TensorInfo]
+    tensors: TensorTable
+
+    @property
+    def dtypes(self) -> Mapping:
+        """``name -> dtype`` for every entry, without building one dict per field."""
+        return _View(self.tensors, self.tensors.dtype)
+
+    @property
+    def shapes(self) -> Mapping:
+        return _View(self.tensors, self.tensors.shape)
 
     @property
     def buffer_start(self) -> int:
@@ -167,6 +287,15 @@ def _no_duplicates(pairs: list) -> dict:
     return out
 
 
+_STRICT = json.JSONDecoder(
+    parse_constant=_reject_constant,
+    parse_float=_parse_float,
+    parse_int=_parse_int,
+    object_pairs_hook=_no_duplicates,
+)
+_WS = re.compile(r"[ \t\n\r]*")
+
+
 def strict_json_loads(text: str):
     """Strict JSON (§2.4): RFC 8259 only, no number beyond binary64, no lone surrogate, depth <= 64,
     no duplicate keys.
@@ -176,13 +305,7 @@ def strict_json_loads(text: str):
     during parsing). ``-0`` parses as -0.0 (a :class:`NegativeZero`). Raises ``ValueError`` (incl.
     ``json.JSONDecodeError``) on any violation.
     """
-    value = json.loads(
-        text,
-        parse_constant=_reject_constant,
-        parse_float=_parse_float,
-        parse_int=_parse_int,
-        object_pairs_hook=_no_duplicates,
-    )
+    value = _STRICT.decode(text)
     # Both walks visit every value, which for a header of ~250 k tensors costs seconds and a
     # stack as large as the tree; the text decides cheaply when they cannot fail (same answer).
     if _MAY_HOLD_SURROGATE.search(text):
@@ -192,36 +315,102 @@ def strict_json_loads(text: str):
     return value
 
 
+def strict_json_members(text: str):
+    """The members ``(name, value)`` of the JSON object ``text``, in order, each value parsed and
+    checked by the rules of :func:`strict_json_loads` on its own.
+
+    The same decision as ``strict_json_loads(text).items()`` (duplicate names at the top level
+    are the caller's to detect: it sees every name), but the object is never held as one tree:
+    a 16 MiB header of ~250 k tensor entries would cost ~1 kB per entry as dicts (§7).
+    """
+    surrogates = _MAY_HOLD_SURROGATE.search(text) is not None
+    deep = _max_nesting(text) > MAX_JSON_DEPTH
+    scan = _STRICT.scan_once
+    i = _WS.match(text, 0).end()
+    if text[i : i + 1] != "{":
+        raise _Reject("not a JSON object")
+    i = _WS.match(text, i + 1).end()
+    if text[i : i + 1] == "}":
+        i += 1
+    else:
+        while True:
+            if text[i : i + 1] != '"':
+                raise _Reject(f"expected a member name at character {i}")
+            name, i = json.decoder.scanstring(text, i + 1, True)
+            i = _WS.match(text, i).end()
+            if text[i : i + 1] != ":":
+                raise _Reject(f"expected ':' at character {i}")
+            i = _WS.match(text, i + 1).end()
+            try:
+                value, i = scan(text, i)
+            except StopIteration as e:
+                raise _Reject(f"expected a value at character {e.value}") from None
+            if surrogates:
+                _check_strings([name, value])
+            if deep:
+                _check_depth(value, 2)
+            yield name, value
+            i = _WS.match(text, i).end()
+            c = text[i : i + 1]
+            if c == ",":
+                i = _WS.match(text, i + 1).end()
+            elif c == "}":
+                i += 1
+                break
+            else:
+                raise _Reject(f"expected ',' or '}}' at character {i}")
+    if _WS.match(text, i).end() != len(text):
+        raise _Reject("trailing characters after the JSON value")
+
+
 #: a ``\uD800``-``\uDFFF`` escape; valid UTF-8 text cannot hold a surrogate any other way. A match
 #: preceded by an escaped backslash (``\\uD800``, no surrogate) only costs the full walk.
 _MAY_HOLD_SURROGATE = re.compile(r"\\u[dD][89abcdefABCDEF]")
-_JSON_STRING = re.compile(r'"(?:[^"\\]|\\.)*"')
 
 
 def _max_nesting(text: str) -> int:
     """The deepest nesting of objects/arrays in valid JSON ``text`` (brackets inside strings
-    excluded): the depth ``_check_depth`` measures, from the text, in linear time."""
+    excluded): the depth ``_check_depth`` measures, from the text, in linear time, chunk by
+    chunk (a small constant of memory beside the text, §7).
+
+    A quote opens or closes a string unless an odd number of backslashes precede it (outside
+    strings JSON has no backslash); the backslash run and the inside-a-string parity carry over
+    from one chunk to the next. UTF-8 continuation bytes never equal these ASCII bytes.
+    """
     if text.count("{") + text.count("[") <= MAX_JSON_DEPTH:
         return 0  # cannot nest deeper than the limit (the caller only compares with it)
-    if "\\" in text:
-        b = np.frombuffer(_JSON_STRING.sub("", text).encode("ascii", "ignore"), np.uint8)
-    else:  # no escapes: a quote always opens or closes a string
-        b = np.frombuffer(text.encode("utf-8"), np.uint8)
-        inside = np.bitwise_xor.accumulate((b == 0x22).view(np.uint8))
-        b = b[inside == 0]
-    b = b[(b == 0x5B) | (b == 0x5D) | (b == 0x7B) | (b == 0x7D)]
-    if b.size == 0:
-        return 0
-    steps = np.where((b == 0x5B) | (b == 0x7B), 1, -1).astype(np.int32)
-    return int(np.cumsum(steps).max())
+    deepest = level = 0
+    inside = 0  # 1 while inside a string at the chunk boundary
+    run = 0  # backslashes immediately before the chunk
+    for start in range(0, len(text), _NESTING_CHUNK):
+        b = np.frombuffer(text[start : start + _NESTING_CHUNK].encode("utf-8"), np.uint8)
+        pos = np.arange(b.size, dtype=np.int64)
+        last_plain = np.maximum.accumulate(np.where(b == 0x5C, -1 - run, pos))
+        before = np.concatenate(([-1 - run], last_plain[:-1]))
+        quote = (b == 0x22) & (((pos - 1 - before) & 1) == 0)
+        parity = np.bitwise_xor.accumulate(quote.view(np.uint8)) ^ inside
+        inside = int(parity[-1])
+        run = int(b.size - 1 - last_plain[-1])
+        b = b[parity == 0]
+        b = b[(b == 0x5B) | (b == 0x5D) | (b == 0x7B) | (b == 0x7D)]
+        if b.size == 0:
+            continue
+        depth = np.cumsum(np.where((b == 0x5B) | (b == 0x7B), 1, -1).astype(np.int32)) + level
+        deepest = max(deepest, int(depth.max()))
+        level = int(depth[-1])
+    return deepest
+
+
+_NESTING_CHUNK = 1 << 16
 
 
 MAX_JSON_DEPTH = 64  # §2.2.4 / §3.1: objects and arrays nested deeper are rejected
 
 
-def _check_depth(value) -> None:
-    """Reject JSON nested more than MAX_JSON_DEPTH levels (the outermost value is level 1)."""
-    stack = [(value, 1)]
+def _check_depth(value, level: int = 1) -> None:
+    """Reject JSON nested more than MAX_JSON_DEPTH levels (the outermost value is level 1;
+    ``value`` sits at ``level``)."""
+    stack = [(value, level)]
     while stack:
         v, depth = stack.pop()
         if isinstance(v, (dict, list)):
@@ -257,6 +446,34 @@ def _header_error(msg: str) -> SteermapError:
     return SteermapError(ErrorCode.INVALID_HEADER, msg)
 
 
+def _short(value) -> str:
+    """``repr`` cut to 60 characters (a message never carries a whole hostile value)."""
+    text = reprlib.repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _entry_fields(name: str, entry) -> tuple[str, list[int], int, int]:
+    """§2.2.5 for one tensor entry: (dtype, shape, begin, end); members other than these three
+    are ignored (§2.2.5)."""
+    if not isinstance(entry, dict):
+        raise _header_error(f"tensor {name!r}: entry is not an object")
+    dtype = entry.get("dtype")
+    if not isinstance(dtype, str) or dtype not in DTYPE_SIZES:
+        raise _header_error(f"tensor {name!r}: missing or unknown dtype {dtype!r}")
+    shape = entry.get("shape")
+    if not isinstance(shape, list):
+        raise _header_error(f"tensor {name!r}: shape is not an array")
+    for i, dim in enumerate(shape):
+        if not _is_u64(dim):
+            raise _header_error(
+                f"tensor {name!r}: shape[{i}] must be a non-negative integer literal, got {_short(dim)}"
+            )
+    offs = entry.get("data_offsets")
+    if not isinstance(offs, list) or len(offs) != 2 or not all(_is_u64(o) for o in offs) or offs[0] > offs[1]:
+        raise _header_error(f"tensor {name!r}: data_offsets is not [begin, end] with begin <= end, got {_short(offs)}")
+    return dtype, shape, offs[0], offs[1]
+
+
 def parse_container(data: bytes | bytearray | memoryview, limits: Limits = Limits()) -> Container:
     """Run the §2.2 checks in order and return the parsed container."""
     length = len(data)
@@ -273,50 +490,40 @@ def parse_container(data: bytes | bytearray | memoryview, limits: Limits = Limit
     # §2.2.3
     if 8 + n > length:
         raise SteermapError(ErrorCode.TRUNCATED, f"header length {n} runs past the end of a {length}-byte file")
-    # §2.2.4
-    raw = bytes(data[8 : 8 + n])
+    # §2.2.4 (UTF-8, '{', strict JSON) and §2.2.5 (entries), one member at a time
+    raw = memoryview(data)[8 : 8 + n]
     try:
-        text = raw.decode("utf-8", errors="strict")
+        text = str(raw, "utf-8", "strict")
     except UnicodeDecodeError as e:
         raise _header_error(f"header is not valid UTF-8 ({e.reason} at byte {e.start})") from None
-    if not raw.startswith(b"{"):
+    finally:
+        raw.release()
+    if not text.startswith("{"):
         raise _header_error("header does not start with '{'")
+    metadata = None
+    seen_metadata = False
+    infos = TensorTable()
     try:
-        header = strict_json_loads(text)
+        for name, entry in strict_json_members(text):
+            if name == "__metadata__":
+                if seen_metadata:
+                    raise _Reject("duplicate key '__metadata__'")
+                seen_metadata = True
+                if not isinstance(entry, dict) or not all(isinstance(v, str) for v in entry.values()):
+                    raise _header_error("__metadata__ is not an object of strings")
+                metadata = entry
+                continue
+            infos._add(name, *_entry_fields(name, entry))
     except (ValueError, RecursionError) as e:
         raise _header_error(f"header is not JSON: {e}") from None
-    if not isinstance(header, dict):
-        raise _header_error("header is not a JSON object")
-    # §2.2.5
-    metadata = None
-    if "__metadata__" in header:
-        md = header["__metadata__"]
-        if not isinstance(md, dict) or not all(isinstance(v, str) for v in md.values()):
-            raise _header_error("__metadata__ is not an object of strings")
-        metadata = md
-    infos: dict[str, TensorInfo] = {}
-    # Each entry is dropped from the parsed header once converted, so the tree and the
-    # TensorInfo table are not both held in full (a header of ~250 k tiny tensors).
-    for name in list(header):
-        if name == "__metadata__":
-            continue
-        entry = header.pop(name)
-        if not isinstance(entry, dict):
-            raise _header_error(f"tensor {name!r}: entry is not an object")
-        dtype = entry.get("dtype")
-        if not isinstance(dtype, str) or dtype not in DTYPE_SIZES:
-            raise _header_error(f"tensor {name!r}: missing or unknown dtype {dtype!r}")
-        shape = entry.get("shape")
-        if not isinstance(shape, list) or not all(_is_u64(s) for s in shape):
-            raise _header_error(f"tensor {name!r}: shape is not an array of non-negative integers")
-        offs = entry.get("data_offsets")
-        if not isinstance(offs, list) or len(offs) != 2 or not all(_is_u64(o) for o in offs) or offs[0] > offs[1]:
-            raise _header_error(f"tensor {name!r}: data_offsets is not [begin, end] with begin <= end")
-        infos[name] = TensorInfo(name, dtype, tuple(shape), offs[0], offs[1])
+    del text
+    duplicate = infos._freeze()
+    if duplicate is not None:
+        raise _header_error(f"header is not JSON: duplicate key {duplicate[:40]!r}")
     # §2.2.6 (ties in begin are taken shortest first, i.e. ordered by (begin, end))
     buffer_len = length - 8 - n
     expected = 0
-    for info in sorted(infos.values(), key=lambda t: (t.begin, t.end)):
+    for info in infos.by_offset():
         if info.begin != expected:
             kind = "gap" if info.begin > expected else "overlap"
             raise SteermapError(
