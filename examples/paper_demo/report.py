@@ -55,7 +55,7 @@ DIFFERENCES = (
     ),
     (
         "statistics",
-        "per-condition tests, uncorrected",
+        "paired t-test per condition; no multiple-testing correction is described",
         "paired t-test over (seed, task, init state) pairs, Holm over every test of the table",
     ),
     (
@@ -63,6 +63,13 @@ DIFFERENCES = (
         "4 generalisation settings",
         "Setting 2 (held-out init states, both tasks) and Setting 3 "
         "(fit on lift, evaluate on place); Settings 1 and 4 not run",
+    ),
+    (
+        "prompts",
+        "instruction suffixes for faster/slower/higher/lower",
+        "the four suffixes are run, but the tiny word-level tokenizer knows only the training "
+        "instructions' words: every suffix tokenizes to `<unk> <unk> .`, so the four prompt rows are one "
+        "perturbation (two unknown tokens), not instructions the policy can follow",
     ),
     ("policy seeds", "one released checkpoint per model", "see the run's policy seeds and their training"),
 )
@@ -196,3 +203,20 @@ def write_report(res: dict, out: Path) -> Path:
     path = out / "report.md"
     path.write_text("\n".join(x for x in lines if x is not None))
     return path
+
+
+def main(argv=None) -> int:
+    """``python -m paper_demo.report OUT``: rewrite OUT/report.md and OUT/changes.png from OUT/results.json."""
+    import argparse
+    import json
+
+    p = argparse.ArgumentParser(description=main.__doc__)
+    p.add_argument("out")
+    a = p.parse_args(argv)
+    out = Path(a.out)
+    print(write_report(json.loads((out / "results.json").read_text()), out))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -41,6 +41,9 @@ def run(tmp_path_factory):
         settings=(2, 3),
         quick=True,
         max_tail=conditions.QUICK_MAX_TAIL_SAMPLES,
+        # POT's low-rank solver at the paper's parameters costs minutes per fit on a CPU: the
+        # pipeline's plumbing is tested with exact OT as the primary row's solver
+        dimas_solver=conditions.EXACT_SOLVER,
     )
     return out, res
 
@@ -79,7 +82,7 @@ def test_every_row_fits_and_validates_natively_and_in_wasm(run):
         control = man["provenance"].get("control", {}).get("kind")
         row = p.name.split("-", 2)[-1] if p.name.startswith("speed-") else p.name[len("z-displacement-") :]
         if row.startswith("dimas-") and not row.startswith(("dimas-exact", "dimas-shuffled")):  # the primary row
-            assert man["provenance"]["solver"]["name"] == conditions.DIMAS_SOLVER
+            assert man["provenance"]["solver"]["name"] == res["dimas_solver"] == conditions.EXACT_SOLVER
         if row.startswith("dimas-exact"):
             assert man["provenance"]["solver"]["name"] == conditions.EXACT_SOLVER
         if row.startswith("target-mean"):
