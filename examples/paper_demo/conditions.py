@@ -19,8 +19,12 @@ from dataclasses import dataclass
 DIMAS_SOLVER = "pot-lowrank"
 #: the exact-OT DiMaS row's solver
 EXACT_SOLVER = "emd"
-#: at most this many samples per tail go into the OT (the paper's tails here are ~1 500 frames)
+#: at most this many samples per tail go into the OT (the full run's tails are ~800 frames)
 MAX_TAIL_SAMPLES = 600
+#: the quick run's cap: POT's low-rank Sinkhorn at the paper's parameters (rank = min(n, m),
+#: reg 1e-4, up to 5000 iterations) took 174 s for one 10-step fit at 60 samples per tail on
+#: the loaded 2-core machine (docs/paper-demo.md, "Cost")
+QUICK_MAX_TAIL_SAMPLES = 60
 DIMAS_ALPHA = 0.5  # the paper's default
 BASELINE_ALPHA = 1.0  # the paper's appendix: the baselines' full shift, no interpolation
 FEATURES = ("speed", "z-displacement")
