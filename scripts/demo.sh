@@ -8,7 +8,7 @@
 # loop (every call checked against the Python reference), add the prompt baselines, and write
 # OUT/report.md, OUT/table.md and OUT/episodes.csv.
 #
-#   scripts/demo.sh [OUT_DIR]          quick: one policy seed, 5 held-out episodes per task
+#   scripts/demo.sh [OUT_DIR]          quick: one policy seed, 3 held-out episodes per task
 #                                      (a smoke run of the whole protocol, not evidence)
 #   scripts/demo.sh [OUT_DIR] --full   the committed run (examples/paper_demo/results/):
 #                                      3 seeds, 50 paired episodes per condition, Settings 2 and 3
