@@ -50,7 +50,7 @@ from .stages import (
     validate_native,
     validate_wasm,
 )
-from .stats import baseline_summary, markdown, table, write_csv
+from .stats import baseline_summary, markdown, read_csv, table, write_csv
 
 FULL = {
     "seeds": (0, 1, 2),
@@ -297,7 +297,9 @@ def run(
             seed, out, cli, n_fit, n_eval, rows, settings, prompts, res, checkpoints, max_tail, dimas_solver
         )
         write_csv(out / "episodes.csv", recs)  # after every seed: a partial run keeps its data
-    tab, base = table(recs), baseline_summary(recs)
+    # the table is computed from the CSV as written, so stats.py reproduces it exactly
+    back = read_csv(out / "episodes.csv")
+    tab, base = table(back), baseline_summary(back)
     (out / "table.json").write_text(json.dumps({"baseline": base, "rows": tab}, indent=2))
     (out / "table.md").write_text(markdown(tab, base))
     res["baseline"] = base

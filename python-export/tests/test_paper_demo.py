@@ -112,7 +112,9 @@ def test_csv_has_every_episode_and_stats_recomputes_the_table(run):
     with open(out / "episodes.csv") as f:
         assert tuple(next(csv.reader(f))) == stats.COLUMNS
     tab = stats.table(rows)
-    assert json.loads((out / "table.json").read_text())["rows"] == json.loads(json.dumps(tab))
+    # the committed table is the CSV's: the same JSON text, the same markdown
+    assert json.dumps(json.loads((out / "table.json").read_text())["rows"]) == json.dumps(tab)
+    assert (out / "table.md").read_text() == stats.markdown(tab, stats.baseline_summary(rows))
     # Holm over every test: 1 speed metric, 2 z metrics per row
     per_dir = (len(conditions.ROWS) + 1) * (1 + 2)
     assert len(tab) == 2 * per_dir + 2 * (1 + 2)
