@@ -330,23 +330,33 @@ fn frobenius(m: &[f64]) -> f64 {
     m.iter().map(|v| v * v).sum::<f64>().sqrt()
 }
 
-/// One side's `t = W^T-product`: `dst (rank x width) = factor^T M` with both row-major n x *.
-/// In column-major terms: `dst^T... `; see the call sites.
+/// `dst (column-major rank x width) = factor^T M`, i.e. POT's `M.T @ factor` transposed, with
+/// `factor` row-major (n x rank) and `m_cols` the cost factor M stored column-major (n x width),
+/// so that both operands are read contiguously.
 fn factor_t_times(
     dst: &mut [f64],
     factor: &[f64],
     rank: usize,
-    m: &[f64],
+    m_cols: &[f64],
     width: usize,
     threads: usize,
 ) {
     let n = factor.len() / rank;
-    // Column-major (rank x n) view of the row-major factor, and (width x n) of M.
     let f = MatRef::from_column_major_slice(factor, rank, n);
-    let mt = MatRef::from_column_major_slice(m, width, n);
-    // dst (rank x width, column-major) = F M^T = (factor^T M) as stored column-major,
-    // i.e. row-major (width x rank) = M^T factor, POT's `M.T @ factor`.
-    matmul_par(dst, f, mt.transpose(), threads);
+    let mc = MatRef::from_column_major_slice(m_cols, n, width);
+    matmul_par(dst, f, mc, threads);
+}
+
+/// The row-major (n x width) matrix `m` stored column-major.
+fn column_major(m: &[f64], width: usize) -> Vec<f64> {
+    let n = m.len() / width;
+    let mut out = vec![0.0; m.len()];
+    for (i, row) in m.chunks_exact(width).enumerate() {
+        for (l, v) in row.iter().enumerate() {
+            out[i + l * n] = *v;
+        }
+    }
+    out
 }
 
 /// `dst (row-major n x rank) = M W` where `w` is column-major (rank x width), i.e.
@@ -503,6 +513,7 @@ pub fn lowrank_sinkhorn(
     let threads = thread_count(params.threads);
 
     let (m1, m2) = cost_factors(xs, xt, d, params.rescale_cost);
+    let (m1_cols, m2_cols) = (column_major(&m1, width), column_major(&m2, width));
     let (mut q, mut r, mut g) = match &params.init {
         Init::Random { seed } => random_init(&a, &b, rank, *seed),
         Init::Deterministic => deterministic_init(&a, &b, rank),
@@ -532,8 +543,8 @@ pub fn lowrank_sinkhorn(
     let mut dykstra_error = f64::NAN;
 
     for step in 0..OUTER_ITERATIONS {
-        factor_t_times(&mut cr, &r, rank, &m2, width, threads);
-        factor_t_times(&mut cq, &q, rank, &m1, width, threads);
+        factor_t_times(&mut cr, &r, rank, &m2_cols, width, threads);
+        factor_t_times(&mut cq, &q, rank, &m1_cols, width, threads);
         m_times(&mut grad_q, &cr, rank, &m1, width, threads);
         m_times(&mut grad_r, &cq, rank, &m2, width, threads);
         // omega = diag(Q^T M1 M2^T R) = sum_l CQ[l, k] CR[l, k].
@@ -579,8 +590,8 @@ pub fn lowrank_sinkhorn(
     }
 
     // POT's value_linear = sum((M1^T Q) * (M2^T (R diag(1/g_last_input)))).
-    factor_t_times(&mut cq, &q, rank, &m1, width, threads);
-    factor_t_times(&mut cr, &r, rank, &m2, width, threads);
+    factor_t_times(&mut cq, &q, rank, &m1_cols, width, threads);
+    factor_t_times(&mut cr, &r, rank, &m2_cols, width, threads);
     let value_linear: f64 = (0..width)
         .map(|l| {
             (0..rank)
