@@ -111,10 +111,3 @@ export function gateInPlane(pca, weight, bias, gate, platt) {
   }
   return { g1, g2, s0, sStar, firesAbove, inPlane: wn > 0 ? Math.hypot(g1, g2) / wn : 0 };
 }
-
-/** Gate score s = w·h + b and, with Platt calibration, p = 1/(1 + exp(A·s + B)) (§6.2), for display. */
-export function gateProbability(weight, bias, h, platt) {
-  const s = dot(weight, h) + bias;
-  if (!platt) return { score: s, probability: null };
-  return { score: s, probability: 1 / (1 + Math.exp(platt[0] * s + platt[1])) };
-}

@@ -1,9 +1,10 @@
 // The viewer's Web Worker: one per artifact. It owns the wasm Artifact and Steerer, so parsing,
 // validation, the per-step statistics and the PCA of a large (paper-sized, ~200 MB) artifact
 // never block the page. Messages: {seq, op, ...} in, {seq, ok, result | error} out, plus
-// {progress} messages while loading. Steering is `Steerer.apply` only.
+// {progress} messages while loading. Steering is `Steerer.apply` only; gate scores are
+// `Steerer.gateScores` (the core's own arithmetic).
 import init, * as steermap from './steermap_wasm.js';
-import { gateInPlane, gateProbability, meanDisplacement, norm, pca2, project, subsample } from './analysis.mjs';
+import { gateInPlane, meanDisplacement, norm, pca2, project, subsample } from './analysis.mjs';
 import { wasmSource } from './wasm-source.mjs';
 
 const SAMPLE_CAP = 2000; // rows per role used for the PCA plot and the firing rates
@@ -19,7 +20,14 @@ function applySample(step, sample, alpha) {
   const block = new Float32Array(nTokens * d);
   for (const p of tokens) block.set(sample, p * d);
   const { hidden, steered } = steerer.apply(step, block, nTokens, alpha);
-  return { row: hidden.slice(tokens[0] * d, (tokens[0] + 1) * d), fires: steered.length > 0 };
+  return { row: hidden.slice(tokens[0] * d, (tokens[0] + 1) * d), fires: steered.length > 0, block, nTokens };
+}
+
+/** The gate's score and probability of `block` as the wasm core computes them (every gated input
+ * holds the same sample, so the first one speaks for all). */
+function gateOf(step, block, nTokens) {
+  const [g] = ctx.steerer.gateScores(step, block, nTokens);
+  return { score: g.score, probability: g.probability };
 }
 
 function firingRate(step, m) {
@@ -117,10 +125,10 @@ function apply({ step, sample, vector, alpha, gate }) {
   } else {
     x = s.source.subarray(sample * d, (sample + 1) * d);
   }
-  const { row, fires } = applySample(step, x, alpha);
+  const { row, fires, block, nTokens } = applySample(step, x, alpha);
   if (!ctx.views[step]) view({ step, gate });
   const { pca } = ctx.views[step];
-  return { row, fires, ...gateProbability(s.weight, s.bias, x, s.platt), moved: norm(row.map((v, j) => v - x[j])),
+  return { row, fires, ...gateOf(step, block, nTokens), moved: norm(row.map((v, j) => v - x[j])),
     xy: project(pca, x), steeredXY: project(pca, row) };
 }
 

@@ -12,6 +12,7 @@ use std::collections::{BTreeMap, HashMap};
 use serde_json::Value;
 
 use crate::error::Error;
+use crate::json::describe;
 use crate::limits::Limits;
 use crate::tensor::{Dtype, Tensor};
 
@@ -242,15 +243,18 @@ fn parse_entry(name: &str, entry: &Value) -> Result<RawEntry, Error> {
         }
     };
     let shape = match obj.get("shape") {
-        Some(Value::Array(dims)) => dims
-            .iter()
-            .map(Value::as_u64)
-            .collect::<Option<Vec<u64>>>()
-            .ok_or_else(|| {
-                Error::invalid_header(format!(
-                    "tensor {name:?}: shape is not an array of non-negative integers"
-                ))
-            })?,
+        Some(Value::Array(dims)) => {
+            let mut shape = Vec::with_capacity(dims.len());
+            for (i, dim) in dims.iter().enumerate() {
+                shape.push(dim.as_u64().ok_or_else(|| {
+                    Error::invalid_header(format!(
+                        "tensor {name:?}: shape[{i}] must be a non-negative integer literal, got {}",
+                        describe(dim)
+                    ))
+                })?);
+            }
+            shape
+        }
         Some(_) => {
             return Err(Error::invalid_header(format!(
                 "tensor {name:?}: shape is not an array"
@@ -272,8 +276,10 @@ fn parse_entry(name: &str, entry: &Value) -> Result<RawEntry, Error> {
                     )));
                 }
                 _ => {
+                    let bad = if b.as_u64().is_none() { b } else { e };
                     return Err(Error::invalid_header(format!(
-                        "tensor {name:?}: data_offsets are not non-negative integers"
+                        "tensor {name:?}: data_offsets must be non-negative integer literals, got {}",
+                        describe(bad)
                     )));
                 }
             },

@@ -323,6 +323,32 @@ impl Parser<'_> {
     }
 }
 
+/// "a number (1.5)": the JSON kind and a short rendering of `v`, for error messages.
+pub(crate) fn describe(v: &Value) -> String {
+    let s = match v {
+        Value::Null => "null",
+        Value::Bool(_) => "a bool",
+        // serde_json prints −0.0 as "-0.0" whatever the file spelled; say what it is (§2.4).
+        Value::Number(n) if n.as_f64().is_some_and(|x| x == 0.0 && x.is_sign_negative()) => {
+            return "negative zero (-0, a number, not an integer literal: §2.4)".to_string();
+        }
+        Value::Number(_) => "a number",
+        Value::String(_) => "a string",
+        Value::Array(_) => "an array",
+        Value::Object(_) => "an object",
+    };
+    let mut text = v.to_string();
+    if text.len() > 60 {
+        let mut cut = 57;
+        while !text.is_char_boundary(cut) {
+            cut -= 1;
+        }
+        text.truncate(cut);
+        text.push_str("...");
+    }
+    format!("{s} ({text})")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -350,6 +376,10 @@ mod tests {
                 .is_some_and(|x| x == 0.0 && x.is_sign_negative())
         );
         assert!(parse("-0.0").unwrap().as_u64().is_none());
+        // Messages say what the file holds, not serde_json's "-0.0" (issue 10 item 2).
+        let shown = describe(&parse("-0").unwrap());
+        assert!(shown.starts_with("negative zero (-0"), "{shown}");
+        assert_eq!(describe(&parse("1.5").unwrap()), "a number (1.5)");
         assert_eq!(
             parse("18446744073709551615").unwrap().as_u64(),
             Some(u64::MAX)

@@ -38,6 +38,6 @@ pub use container::write_safetensors;
 pub use error::{Error, ErrorCode};
 pub use limits::Limits;
 pub use manifest::Manifest;
-pub use runtime::{Prepared, Scratch, Steerer};
+pub use runtime::{GateScore, Prepared, Scratch, Steerer};
 pub use step::{LinearGate, Platt, Step, StepMap, StoredPlan, TargetSamples};
 pub use tensor::{Dtype, Matrix, Tensor, TensorData, f32s_from_le};

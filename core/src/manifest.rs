@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
 use crate::error::Error;
+use crate::json::describe;
 use crate::limits::Limits;
 
 /// The `format` value every manifest carries.
@@ -220,7 +221,8 @@ impl Manifest {
             Some(Value::String(s)) => s.clone(),
             Some(other) => {
                 return Err(Error::invalid_manifest(format!(
-                    "format_version must be a string MAJOR.MINOR, got {other}"
+                    "format_version must be a string MAJOR.MINOR, got {}",
+                    describe(other)
                 )));
             }
             None => return Err(Error::invalid_manifest("format_version is missing")),
@@ -244,7 +246,8 @@ impl Manifest {
                         Value::String(s) => out.push(s.clone()),
                         other => {
                             return Err(Error::invalid_manifest(format!(
-                                "requires[{i}] must be a string, got {other}"
+                                "requires[{i}] must be a string, got {}",
+                                describe(other)
                             )));
                         }
                     }
@@ -253,7 +256,8 @@ impl Manifest {
             }
             Some(other) => {
                 return Err(Error::invalid_manifest(format!(
-                    "requires must be an array of strings, got {other}"
+                    "requires must be an array of strings, got {}",
+                    describe(other)
                 )));
             }
             None => return Err(Error::invalid_manifest("requires is missing")),
@@ -277,13 +281,15 @@ impl Manifest {
                 Some(v) => Some(v),
                 None => {
                     return Err(Error::invalid_manifest(format!(
-                        "target.layer must be an integer (in the signed 64-bit range) or null, got {n}"
+                        "target.layer must be an integer (in the signed 64-bit range) or null, got {}",
+                        describe(&Value::Number(n.clone()))
                     )));
                 }
             },
             Some(other) => {
                 return Err(Error::invalid_manifest(format!(
-                    "target.layer must be an integer or null, got {other}"
+                    "target.layer must be an integer or null, got {}",
+                    describe(other)
                 )));
             }
         };
@@ -297,7 +303,8 @@ impl Manifest {
                         Some(v) => out.push(v),
                         None => {
                             return Err(Error::invalid_manifest(format!(
-                                "target.tokens[{i}] must be an unsigned integer, got {item}"
+                                "target.tokens[{i}] must be an unsigned integer, got {}",
+                                describe(item)
                             )));
                         }
                     }
@@ -306,7 +313,8 @@ impl Manifest {
             }
             Some(other) => {
                 return Err(Error::invalid_manifest(format!(
-                    "target.tokens must be an array of unsigned integers, got {other}"
+                    "target.tokens must be an array of unsigned integers, got {}",
+                    describe(other)
                 )));
             }
             None => return Err(Error::invalid_manifest("target.tokens is missing")),
@@ -382,7 +390,8 @@ impl Manifest {
                 Some(Value::Bool(b)) => *b,
                 Some(other) => {
                     return Err(Error::invalid_manifest(format!(
-                        "map.target_samples must be a bool, got {other}"
+                        "map.target_samples must be a bool, got {}",
+                        describe(other)
                     )));
                 }
                 None => return Err(Error::invalid_manifest("map.target_samples is missing")),
@@ -399,7 +408,8 @@ impl Manifest {
             Some(Value::Object(o)) => o.clone(),
             Some(other) => {
                 return Err(Error::invalid_manifest(format!(
-                    "provenance must be an object, got {other}"
+                    "provenance must be an object, got {}",
+                    describe(other)
                 )));
             }
             None => return Err(Error::invalid_manifest("provenance is missing")),
@@ -703,7 +713,7 @@ fn object<'a>(root: &'a Map<String, Value>, key: &str) -> Result<&'a Map<String,
         Some(Value::Object(o)) => Ok(o),
         Some(other) => Err(Error::invalid_manifest(format!(
             "{key} must be an object, got {}",
-            kind(other)
+            describe(other)
         ))),
         None => Err(Error::invalid_manifest(format!("{key} is missing"))),
     }
@@ -719,7 +729,7 @@ fn string(obj: &Map<String, Value>, parent: &str, key: &str) -> Result<String, E
         Some(other) => Err(Error::invalid_manifest(format!(
             "{} must be a string, got {}",
             path(parent, key),
-            kind(other)
+            describe(other)
         ))),
         None => Err(Error::invalid_manifest(format!(
             "{} is missing",
@@ -732,8 +742,9 @@ fn uint(obj: &Map<String, Value>, parent: &str, key: &str) -> Result<u64, Error>
     match obj.get(key) {
         Some(v) => v.as_u64().ok_or_else(|| {
             Error::invalid_manifest(format!(
-                "{} must be an unsigned integer (no fraction or exponent), got {v}",
-                path(parent, key)
+                "{} must be an unsigned integer (no fraction or exponent), got {}",
+                path(parent, key),
+                describe(v)
             ))
         }),
         None => Err(Error::invalid_manifest(format!(
@@ -751,7 +762,7 @@ fn number(obj: &Map<String, Value>, parent: &str, key: &str) -> Result<f64, Erro
         Some(other) => Err(Error::invalid_manifest(format!(
             "{} must be a number, got {}",
             path(parent, key),
-            kind(other)
+            describe(other)
         ))),
         None => Err(Error::invalid_manifest(format!(
             "{} is missing",
@@ -775,31 +786,10 @@ fn enumeration<'s, T>(
         }),
         Some(other) => Err(Error::invalid_manifest(format!(
             "{what} must be a string, got {}",
-            kind(other)
+            describe(other)
         ))),
         None => Err(Error::invalid_manifest(format!("{what} is missing"))),
     }
-}
-
-fn kind(v: &Value) -> String {
-    let s = match v {
-        Value::Null => "null",
-        Value::Bool(_) => "a bool",
-        Value::Number(_) => "a number",
-        Value::String(_) => "a string",
-        Value::Array(_) => "an array",
-        Value::Object(_) => "an object",
-    };
-    let mut text = v.to_string();
-    if text.len() > 60 {
-        let mut cut = 57;
-        while !text.is_char_boundary(cut) {
-            cut -= 1;
-        }
-        text.truncate(cut);
-        text.push_str("...");
-    }
-    format!("{s} ({text})")
 }
 
 #[cfg(test)]

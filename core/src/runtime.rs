@@ -94,6 +94,19 @@ impl Scratch {
     }
 }
 
+/// One gated input of [`Prepared::gate_scores`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GateScore {
+    /// The token position, or `None` for the token mean (`token-mean` aggregation).
+    pub token: Option<usize>,
+    /// s = w·h + b (§6.2), in f64.
+    pub score: f64,
+    /// The Platt probability 1 / (1 + exp(A·s + B)) under `platt` calibration, else `None`.
+    pub probability: Option<f64>,
+    /// Whether this input fires (before §6.3 aggregation across tokens).
+    pub fires: bool,
+}
+
 #[derive(Debug, Clone)]
 struct StepState {
     gate_w: Vec<f32>,
@@ -361,6 +374,63 @@ impl Prepared {
         Ok(st)
     }
 
+    /// The §6.2 gate at step `step` for a block, without steering: one [`GateScore`] per gated
+    /// input — each selected token in order, or one for the token mean under `token-mean`
+    /// aggregation (`token` = `None`). The same checks as [`Prepared::apply`] (at α = 0) and the
+    /// same arithmetic as its gate, so `fires` is exactly what `apply` decides per input.
+    /// For inspection (viewers, debugging); it allocates the result.
+    pub fn gate_scores(
+        &self,
+        step: usize,
+        hidden: &[f32],
+        n_tokens: usize,
+    ) -> Result<Vec<GateScore>, Error> {
+        let st = self.check(step, hidden, n_tokens, 0.0)?;
+        let d = self.cfg.d;
+        let score = |input: Either<'_>| {
+            let s = match input {
+                Either::F32(h) => dot(&st.gate_w, h),
+                Either::F64(h) => dot64(&st.gate_w, h),
+            } + st.gate_b;
+            let probability = match self.cfg.calibration {
+                Calibration::None => None,
+                Calibration::Platt => Some(1.0 / (1.0 + (st.platt.0 * s + st.platt.1).exp())),
+            };
+            (s, probability, self.cfg.fires(st, input))
+        };
+        if self.cfg.aggregation == Aggregation::TokenMean {
+            let mut mean = vec![0.0f64; d];
+            for &p in &self.cfg.tokens {
+                mean.iter_mut()
+                    .zip(row(hidden, d, p))
+                    .for_each(|(m, &v)| *m += f64::from(v));
+            }
+            let inv = 1.0 / self.cfg.tokens.len() as f64;
+            mean.iter_mut().for_each(|m| *m *= inv);
+            let (score, probability, fires) = score(Either::F64(&mean));
+            return Ok(vec![GateScore {
+                token: None,
+                score,
+                probability,
+                fires,
+            }]);
+        }
+        Ok(self
+            .cfg
+            .tokens
+            .iter()
+            .map(|&p| {
+                let (score, probability, fires) = score(Either::F32(row(hidden, d, p)));
+                GateScore {
+                    token: Some(p),
+                    score,
+                    probability,
+                    fires,
+                }
+            })
+            .collect())
+    }
+
     /// Applies step `step` to `n_calls` blocks at once (`blocks`: `n_calls × n_tokens × d` f32,
     /// call-major, each block as in [`Prepared::apply`]). The result equals calling
     /// [`Prepared::apply`] on each block in turn; for DiMaS the nearest-neighbour searches of
@@ -495,6 +565,16 @@ impl Steerer {
     /// See [`Prepared::set_nn_strategy`].
     pub fn set_nn_strategy(&mut self, strategy: Strategy) {
         self.prepared.set_nn_strategy(strategy);
+    }
+
+    /// See [`Prepared::gate_scores`].
+    pub fn gate_scores(
+        &self,
+        step: usize,
+        hidden: &[f32],
+        n_tokens: usize,
+    ) -> Result<Vec<GateScore>, Error> {
+        self.prepared.gate_scores(step, hidden, n_tokens)
     }
 
     /// See [`Prepared::apply`].

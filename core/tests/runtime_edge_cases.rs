@@ -257,3 +257,64 @@ fn gate_not_firing_skips_search_and_leaves_block() {
     assert_eq!(h, block);
     assert_eq!(s.last_search_stats(0).unwrap().exact_evaluations, 0);
 }
+
+#[test]
+fn gate_scores_match_the_gate_of_apply() {
+    let d = 2;
+    let build = |agg: Aggregation, platt: bool| {
+        let mut b = ArtifactBuilder::new(Method::MeanDifference, d, 1, &[0, 1, 2, 3]);
+        b.manifest_mut().gate.aggregation = agg;
+        if platt {
+            b.manifest_mut().gate.calibration = Calibration::Platt;
+            b.manifest_mut().gate.threshold = 0.8;
+            b.platt(0, -1.0, 0.25);
+        }
+        b.gate(0, vec![1.0, 0.5], -0.25).shift(0, vec![0.0, 1.0]);
+        Steerer::new(&b.build().unwrap())
+    };
+    let block = vec![1.0f32, 0.0, -1.0, 0.0, -2.0, 4.0, 0.5, 0.0, 9.0, 0.0];
+    for agg in [Aggregation::PerToken, Aggregation::Majority] {
+        let s = build(agg, false);
+        let g = s.gate_scores(0, &block, 5).unwrap();
+        assert_eq!(
+            g.iter().map(|x| x.token).collect::<Vec<_>>(),
+            [0, 1, 2, 3].map(Some)
+        );
+        let scores: Vec<f64> = g.iter().map(|x| x.score).collect();
+        assert_eq!(scores, vec![0.75, -1.25, -0.25, 0.25]);
+        assert!(
+            g.iter()
+                .all(|x| x.probability.is_none() && x.fires == (x.score > 0.0))
+        );
+    }
+    // Platt: p = 1 / (1 + exp(−s + 0.25)); fires when p > 0.8 ⇔ s > 0.25 + ln 4.
+    let mut s = build(Aggregation::PerToken, true);
+    let g = s.gate_scores(0, &block, 5).unwrap();
+    for x in &g {
+        let p = 1.0 / (1.0 + (-x.score + 0.25).exp());
+        assert!((x.probability.unwrap() - p).abs() < 1e-15);
+        assert_eq!(x.fires, p > 0.8);
+    }
+    let fired: Vec<usize> = g
+        .iter()
+        .filter(|x| x.fires)
+        .filter_map(|x| x.token)
+        .collect();
+    let mut h = block.clone();
+    assert_eq!(s.apply(0, &mut h, 5, 1.0).unwrap(), &fired[..]);
+    // token-mean: one score of the mean over T, token None.
+    let s = build(Aggregation::TokenMean, false);
+    let g = s.gate_scores(0, &block, 5).unwrap();
+    assert_eq!(g.len(), 1);
+    assert_eq!(g[0].token, None);
+    assert!((g[0].score - (-0.125)).abs() < 1e-15);
+    // the same §6.1 checks as apply
+    assert_eq!(
+        s.gate_scores(1, &block, 5).unwrap_err().code(),
+        ErrorCode::StepOutOfRange
+    );
+    assert_eq!(
+        s.gate_scores(0, &block, 4).unwrap_err().code(),
+        ErrorCode::HiddenSizeMismatch
+    );
+}

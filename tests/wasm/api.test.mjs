@@ -92,6 +92,44 @@ test('apply returns new arrays, leaves the input alone, defaults alpha', () => {
   a.free();
 });
 
+test('gateScores: the gate apply uses, per selected token, with apply\'s checks', () => {
+  const a = api.loadArtifact(bytes);
+  const st = a.prepare();
+  const { aggregation, calibration } = a.manifest().gate;
+  const { all } = nearSourceInputs(bytes, { blocks: 6, nTokens: 3, seed: 9 });
+  let firedSome = false, quietSome = false;
+  for (let b = 0; b < 6; b++) {
+    const input = all.slice(b * 48, (b + 1) * 48);
+    const g = st.gateScores(b % 2, input, 3);
+    const steered = Array.from(st.apply(b % 2, input, 3, 0.5).steered);
+    if (aggregation === 'token-mean') {
+      assert.equal(g.length, 1);
+      assert.equal(g[0].token, null);
+      assert.deepEqual(steered, g[0].fires ? Array.from(st.tokens) : []);
+    } else {
+      assert.deepEqual(g.map((x) => x.token), Array.from(st.tokens));
+      const fired = g.filter((x) => x.fires).map((x) => x.token);
+      const want = aggregation === 'per-token' ? fired : 2 * fired.length > g.length ? Array.from(st.tokens) : [];
+      assert.deepEqual(steered, want);
+    }
+    for (const x of g) {
+      assert.equal(typeof x.score, 'number');
+      if (calibration === 'none') {
+        assert.equal(x.probability, null);
+        assert.equal(x.fires, x.score > 0);
+      } else {
+        assert.ok(x.probability > 0 && x.probability < 1);
+      }
+      if (x.fires) firedSome = true; else quietSome = true;
+    }
+  }
+  assert.ok(firedSome && quietSome, 'the inputs exercise both gate outcomes');
+  assertSteermapError(() => st.gateScores(7, all.slice(0, 48), 3), 'step_out_of_range');
+  assertSteermapError(() => st.gateScores(0, all.slice(0, 47), 3), 'hidden_size_mismatch');
+  st.free();
+  a.free();
+});
+
 test('argument conversion keeps invalid values invalid (spec §6.1 codes)', () => {
   const a = api.loadArtifact(bytes);
   const st = a.prepare();
@@ -141,6 +179,8 @@ test('TypeScript declarations (wasm-bindgen typescript output)', () => {
       'export interface SteermapError extends Error',
       'code: SteermapErrorCode;',
       'export interface ApplyResult',
+      'gateScores(step: number, hidden: Float32Array | number[], nTokens: number): GateScore[];',
+      'export interface GateScore',
       'export function buildInfo(): BuildInfo;',
     ]) {
       assert.ok(dts.includes(decl), `${target} d.ts lacks ${JSON.stringify(decl)}`);

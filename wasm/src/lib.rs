@@ -50,6 +50,18 @@ export interface ApplyResult {
   steered: Uint32Array;
 }
 
+/** One gated input of `Steerer.gateScores`. */
+export interface GateScore {
+  /** The token position, or null for the token mean (`token-mean` aggregation). */
+  token: number | null;
+  /** s = w·h + b (§6.2), computed in f64. */
+  score: number;
+  /** The Platt probability 1 / (1 + exp(A·s + B)) under `platt` calibration, else null. */
+  probability: number | null;
+  /** Whether this input fires (before the §6.3 aggregation across tokens). */
+  fires: boolean;
+}
+
 /** `buildInfo()`: how this module was built. */
 export interface BuildInfo {
   /** steermap-wasm crate version. */
@@ -418,6 +430,41 @@ impl Steerer {
             .map_err(|e| js_error(&e))?;
         array.copy_from(&values);
         Ok(to_u32(steered))
+    }
+
+    /// The §6.2 gate of step `step` on a block, without steering: one `GateScore` per selected
+    /// token (or one for the token mean), computed by the core exactly as `apply` gates. The
+    /// same argument checks and errors as `apply`.
+    #[wasm_bindgen(js_name = gateScores, unchecked_return_type = "GateScore[]")]
+    pub fn gate_scores(
+        &self,
+        step: f64,
+        #[wasm_bindgen(unchecked_param_type = "Float32Array | number[]")] hidden: JsValue,
+        #[wasm_bindgen(js_name = nTokens)] n_tokens: f64,
+    ) -> Result<JsValue, JsValue> {
+        let hidden = hidden_arg(&hidden)?;
+        let scores = self
+            .inner
+            .gate_scores(index_arg(step), &hidden, index_arg(n_tokens))
+            .map_err(|e| js_error(&e))?;
+        let out = js_sys::Array::new();
+        for g in scores {
+            let o = Object::new();
+            let token = g
+                .token
+                .map_or(JsValue::NULL, |t| JsValue::from_f64(t as f64));
+            Reflect::set(&o, &JsValue::from_str("token"), &token)?;
+            Reflect::set(&o, &JsValue::from_str("score"), &JsValue::from_f64(g.score))?;
+            let p = g.probability.map_or(JsValue::NULL, JsValue::from_f64);
+            Reflect::set(&o, &JsValue::from_str("probability"), &p)?;
+            Reflect::set(
+                &o,
+                &JsValue::from_str("fires"),
+                &JsValue::from_bool(g.fires),
+            )?;
+            out.push(&o);
+        }
+        Ok(out.into())
     }
 }
 
