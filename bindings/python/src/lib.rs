@@ -26,6 +26,9 @@ use pyo3::types::{PyBool, PyBytes, PyInt, PyList};
 
 use steermap::{Artifact, Error, ErrorCode, Prepared, Scratch};
 
+mod ot;
+mod ot_lowrank;
+
 // ------------------------------------------------------------------ errors
 
 static ERROR_TYPE: PyOnceLock<Py<PyAny>> = PyOnceLock::new();
@@ -872,6 +875,8 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(load, m)?)?;
     m.add_function(wrap_pyfunction!(read_file, m)?)?;
     m.add_function(wrap_pyfunction!(error_codes, m)?)?;
+    ot::register(m)?;
+    ot_lowrank::register(m)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }
