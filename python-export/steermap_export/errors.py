@@ -48,3 +48,7 @@ class ExportError(ValueError):
 
     def __repr__(self) -> str:
         return f"ExportError({self.code!r}, {self.message!r})"
+
+    def __reduce__(self):
+        # pickled across worker processes (parallel steps, sweeps): rebuild from code + message
+        return (type(self), (self.code, self.message))
