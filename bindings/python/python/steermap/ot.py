@@ -32,6 +32,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from . import _native
+from ._ot_lowrank import lowrank_barycentric, lowrank_sinkhorn  # POT's interface, native solver
 
 __all__ = [
     "EmdResult",
@@ -39,6 +40,8 @@ __all__ = [
     "barycentric_images",
     "emd",
     "emd_with_cost",
+    "lowrank_barycentric",
+    "lowrank_sinkhorn",
     "sinkhorn",
     "sinkhorn_with_cost",
     "sqeuclidean_cost",
