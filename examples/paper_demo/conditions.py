@@ -15,8 +15,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-#: the primary DiMaS row's solver (the paper's low-rank Sinkhorn; "lowrank" = native, when landed)
-DIMAS_SOLVER = "pot-lowrank"
+#: the primary DiMaS row's solver: the paper's low-rank Sinkhorn at its parameters, run natively
+#: ("lowrank" reproduces POT's lowrank_sinkhorn, images within 1e-14; "pot-lowrank" runs POT)
+DIMAS_SOLVER = "lowrank"
 #: the exact-OT DiMaS row's solver
 EXACT_SOLVER = "emd"
 #: at most this many samples per tail go into the OT (the full run's tails are ~800 frames)

@@ -1,7 +1,7 @@
 """``steermap-export``: fit, convert and synthesise steering artifacts; record and evaluate rollouts.
 
     steermap-export fit --input data.npz --output speed-down.steer.safetensors \\
-        --feature speed --direction decrease --method dimas --solver.name pot-lowrank --gate.C 0.1
+        --feature speed --direction decrease --method dimas --solver.name lowrank --gate.C 0.1
     steermap-export convert-legacy FM_steering_vecs_OT_speed.pt --direction decrease \\
         --target.policy_id lerobot/smolvla_libero --target.policy_type smolvla --output speed-down.steer.safetensors
     steermap-export synth --output synth.npz

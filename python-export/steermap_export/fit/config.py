@@ -113,7 +113,7 @@ class GateConfig:
 class SolverConfig:
     """The optimal-transport solver (DiMaS only; fit/transport.py)."""
 
-    name: str = _opt("pot-lowrank", "pot-lowrank | lowrank | emd | pot-emd | sinkhorn | pot-sinkhorn")
+    name: str = _opt("lowrank", "lowrank (native, the paper's) | pot-lowrank | emd | pot-emd | sinkhorn | pot-sinkhorn")
     params: Mapping | None = _opt(None, "JSON object merged over the solver defaults, e.g. '{\"numItermax\": 1000}'")
 
 
