@@ -70,9 +70,8 @@ def _numpy_random_init(a: np.ndarray, b: np.ndarray, rank: int, seed):
 def _kmeans_init(X_s, X_t, a, b, rank: int, reg_init: float, seed):
     """POT's ``init="kmeans"``: k-means centres, then an entropic coupling to them."""
     try:
-        import sklearn.cluster
-
         import ot
+        import sklearn.cluster
     except ImportError as e:  # pragma: no cover - both are installed where it is tested
         raise SteermapError("invalid_argument", f"init='kmeans' needs scikit-learn and POT: {e}") from e
     g = np.ones(rank) / rank
