@@ -97,7 +97,7 @@ def test_examples_use_only_public_names(path):
 
 def test_examples_exist_and_are_not_in_the_package():
     assert (EXAMPLES / "paper_demo" / "run.py").is_file() and (EXAMPLES / "synthetic" / "run.py").is_file()
-    assert (EXAMPLES / "paper_demo" / "checkpoint" / "model.safetensors").is_file()
+    assert (EXAMPLES / "paper_demo" / "checkpoints" / "seed0" / "model.safetensors").is_file()
     assert not (PKG / "paper_demo").exists() and not (PKG / "demo.py").exists()
     pyproject = (REPO_ROOT / "python-export" / "pyproject.toml").read_text()
     assert "package-data" not in pyproject and "checkpoint" not in pyproject
@@ -106,7 +106,8 @@ def test_examples_exist_and_are_not_in_the_package():
 @pytest.mark.parametrize("path", PKG_FILES, ids=lambda p: str(p.relative_to(PKG)))
 def test_the_package_never_looks_for_the_checkout(path):
     text = path.read_text()
-    for needle in ("parents[", "target/release", '"release"', "tests/wasm", '"tests"'):
+    # a build folder spelled as a path or as path parts ("release" alone is also a sim phase)
+    for needle in ("parents[", "target/release", '/ "release"', '"release" /', "tests/wasm", '"tests"'):
         assert needle not in text, f"{path.relative_to(PKG)} mentions {needle!r}"
 
 
