@@ -14,8 +14,9 @@
 //!   negative-zero number literal** (`-0`, `-0.0`, `-0e0`, …) anywhere. Excluded because the
 //!   readers legitimately differ there: format 1.0 said duplicate keys "keep the last
 //!   occurrence" (serde's derived structs inside the safetensors crate reject duplicate fields;
-//!   format 1.1 rejects every duplicate), and 1.1 reads `-0` as the integer 0 in `shape` /
-//!   `data_offsets` while serde_json gives −0.0, which the crate's `usize` fields reject. On D,
+//!   format 1.1 rejects every duplicate), and 1.0 was silent on `-0` in `shape` /
+//!   `data_offsets` (1.1 rejects it as the crate's `usize` fields do; kept out of D so the
+//!   invariants do not rest on that decision). On D,
 //!   1.0 and 1.1 say the same thing. Where serde_json rejects the header, D holds and steermap
 //!   must reject too (every such input breaks a §2.4 rule: serde_json is RFC 8259 strict,
 //!   rejects lone surrogates and numbers beyond binary64, and its recursion limit 128 is above
