@@ -54,22 +54,15 @@ COLUMNS = (
 )
 
 
+#: the columns read back as floats (the rest are ints, a bool or strings)
+FLOAT_COLUMNS = COLUMNS[COLUMNS.index("frames") :] + ("alpha",)
+
+
 def read_csv(path) -> list[dict]:
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
-    num = {
-        "alpha",
-        "frames",
-        "speed",
-        "z_sum",
-        "z_per_frame",
-        "gate_fire_rate",
-        "mean_dh",
-        "mean_h",
-        "steered_fraction",
-    }
     for r in rows:
-        for k in num:
+        for k in FLOAT_COLUMNS:
             r[k] = float(r[k]) if r.get(k) not in (None, "") else float("nan")
         r["success"] = r["success"] in ("1", "True", "true")
         r["policy_seed"], r["setting"], r["init_state"] = int(r["policy_seed"]), int(r["setting"]), int(r["init_state"])
