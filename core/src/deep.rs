@@ -55,31 +55,8 @@ fn check_step(
     };
     let target64: Vec<f64> = target.values().iter().map(|&v| f64::from(v)).collect();
     let t_mat = MatRef::from_row_major_slice(&target64, k, d);
-    let bad = || Error::shape_mismatch(format!("step {m}: plan shape inconsistent"));
     match plan {
-        StoredPlan::Dense(p) => {
-            let mut bary = vec![0.0f64; BLOCK.min(n) * d];
-            for start in (0..n).step_by(BLOCK) {
-                let rows = BLOCK.min(n - start);
-                let pb: Vec<f64> = p
-                    .values()
-                    .get(start * k..(start + rows) * k)
-                    .ok_or_else(bad)?
-                    .iter()
-                    .map(|&v| f64::from(v))
-                    .collect();
-                let out = bary.get_mut(..rows * d).ok_or_else(bad)?;
-                faer::linalg::matmul::matmul(
-                    MatMut::from_row_major_slice_mut(out, rows, d),
-                    Accum::Replace,
-                    MatRef::from_row_major_slice(&pb, rows, k),
-                    t_mat,
-                    1.0,
-                    Par::Seq,
-                );
-                cmp.block(start, rows, &bary)?;
-            }
-        }
+        StoredPlan::Dense(p) => cmp.blocked_product(p.values(), k, t_mat)?,
         StoredPlan::LowRank { q, r, g } => {
             // P = Q diag(1/g) Rᵀ: precompute W = diag(1/g) Rᵀ T (r × d).
             let rank = g.len();
@@ -97,27 +74,7 @@ fn check_step(
                 let inv = 1.0 / f64::from(gl);
                 row.iter_mut().for_each(|v| *v *= inv);
             }
-            let mut bary = vec![0.0f64; BLOCK.min(n) * d];
-            for start in (0..n).step_by(BLOCK) {
-                let rows = BLOCK.min(n - start);
-                let qb: Vec<f64> = q
-                    .values()
-                    .get(start * rank..(start + rows) * rank)
-                    .ok_or_else(bad)?
-                    .iter()
-                    .map(|&v| f64::from(v))
-                    .collect();
-                let out = bary.get_mut(..rows * d).ok_or_else(bad)?;
-                faer::linalg::matmul::matmul(
-                    MatMut::from_row_major_slice_mut(out, rows, d),
-                    Accum::Replace,
-                    MatRef::from_row_major_slice(&qb, rows, rank),
-                    MatRef::from_row_major_slice(&w, rank, d),
-                    1.0,
-                    Par::Seq,
-                );
-                cmp.block(start, rows, &bary)?;
-            }
+            cmp.blocked_product(q.values(), rank, MatRef::from_row_major_slice(&w, rank, d))?;
         }
         StoredPlan::Sparse { rows, cols, values } => {
             let mut full = vec![0.0f64; n * d];
@@ -152,6 +109,40 @@ struct Compare<'a> {
 }
 
 impl Compare<'_> {
+    /// Compares `left · right` with the images, `BLOCK` rows of `left` (row-major, `inner`
+    /// columns, widened to f64) at a time, so memory stays bounded for any n.
+    fn blocked_product(
+        &self,
+        left: &[f32],
+        inner: usize,
+        right: MatRef<'_, f64>,
+    ) -> Result<(), Error> {
+        let (n, d) = (self.mass.len(), self.d);
+        let inconsistent =
+            || Error::shape_mismatch(format!("step {}: plan shape inconsistent", self.m));
+        let mut product = vec![0.0f64; BLOCK.min(n) * d];
+        for start in (0..n).step_by(BLOCK) {
+            let rows = BLOCK.min(n - start);
+            let block: Vec<f64> = left
+                .get(start * inner..(start + rows) * inner)
+                .ok_or_else(inconsistent)?
+                .iter()
+                .map(|&v| f64::from(v))
+                .collect();
+            let out = product.get_mut(..rows * d).ok_or_else(inconsistent)?;
+            faer::linalg::matmul::matmul(
+                MatMut::from_row_major_slice_mut(out, rows, d),
+                Accum::Replace,
+                MatRef::from_row_major_slice(&block, rows, inner),
+                right,
+                1.0,
+                Par::Seq,
+            );
+            self.block(start, rows, &product)?;
+        }
+        Ok(())
+    }
+
     // The negated comparison is deliberate: NaN must fail.
     #[allow(clippy::neg_cmp_op_on_partial_ord)]
     fn block(&self, start: usize, rows: usize, weighted: &[f64]) -> Result<(), Error> {
