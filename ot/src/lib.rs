@@ -9,8 +9,10 @@ pub mod barycentric;
 pub mod cost;
 mod error;
 pub mod exact;
+mod fastmath;
 pub mod lowrank;
 mod par;
+pub mod prof;
 pub mod sinkhorn;
 
 pub use barycentric::{barycentric_dense, barycentric_sparse};

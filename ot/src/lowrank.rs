@@ -542,11 +542,22 @@ pub fn lowrank_sinkhorn(
     let mut converged = true;
     let mut dykstra_error = f64::NAN;
 
-    for step in 0..OUTER_ITERATIONS {
+    // Profiling builds may cut the run short (STEERMAP_OT_PROFILE_OUTER) to time a few steps.
+    #[cfg(feature = "profile")]
+    let outer = std::env::var("STEERMAP_OT_PROFILE_OUTER")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(OUTER_ITERATIONS);
+    #[cfg(not(feature = "profile"))]
+    let outer = OUTER_ITERATIONS;
+    for step in 0..outer {
+        let span = crate::prof::span("lowrank: 4 gemms");
         factor_t_times(&mut cr, &r, rank, &m2_cols, width, threads);
         factor_t_times(&mut cq, &q, rank, &m1_cols, width, threads);
         m_times(&mut grad_q, &cr, rank, &m1, width, threads);
         m_times(&mut grad_r, &cq, rank, &m2, width, threads);
+        drop(span);
+        let span = crate::prof::span("lowrank: gradient+kernel");
         // omega = diag(Q^T M1 M2^T R) = sum_l CQ[l, k] CR[l, k].
         let omega: Vec<f64> = (0..rank)
             .map(|k| {
@@ -582,6 +593,8 @@ pub fn lowrank_sinkhorn(
         for ((e, o), gk) in eps3.iter_mut().zip(&omega).zip(&g) {
             *e = ((gamma * o) / (gk * gk) - shift * gk.ln()).exp();
         }
+        drop(span);
+        let _span = crate::prof::span("lowrank: dykstra");
         let outcome = lr_dykstra(&mut q, &mut r, &eps3, &a, &b, params, threads, &mut g)
             .map_err(|e| failed(format!("outer step {step}: {e}")))?;
         inner_iterations.push(outcome.iterations);

@@ -40,3 +40,32 @@ where
         }
     });
 }
+
+/// Calls `work(item)` for every item, handed out to `threads` threads through a shared queue.
+/// Each item is processed by exactly one call, so results written through the items do not
+/// depend on the thread count.
+pub fn for_each_item<T: Send, F>(items: Vec<T>, threads: usize, work: F)
+where
+    F: Fn(T) + Sync,
+{
+    if threads <= 1 || items.len() <= 1 {
+        items.into_iter().for_each(work);
+        return;
+    }
+    let count = items.len();
+    let queue = std::sync::Mutex::new(items.into_iter());
+    std::thread::scope(|scope| {
+        for _ in 0..threads.min(count) {
+            scope.spawn(|| {
+                loop {
+                    let next = match queue.lock() {
+                        Ok(mut it) => it.next(),
+                        Err(_) => None,
+                    };
+                    let Some(item) = next else { break };
+                    work(item);
+                }
+            });
+        }
+    });
+}

@@ -1,13 +1,18 @@
-//! Entropic OT by log-domain Sinkhorn with ε-scaling, stopping on the marginal error.
+//! Entropic OT by Sinkhorn with ε-scaling, stopping on the marginal error.
 //!
 //! Potentials `f`, `g` (cost units) give the plan `P_ij = exp((f_i + g_j - C_ij) / ε)`. One
 //! iteration updates `g` (columns exact) then `f` (rows exact), as POT's `sinkhorn_log`. The
-//! log-sum-exps are shifted by the current potentials (a single pass per update: the terms are
-//! `P_ij <= 1` near the solution); a pass that under- or overflows is redone with an exact max
-//! shift. Each column/row sum is taken in one fixed order by one thread, so the result does not
-//! depend on the thread count. The column sums of the `g` update are the column marginals of the
-//! current plan, so the stopping test `||P^T 1 - b||_1 < stop_thr` (rows are exact after the `f`
-//! update) costs nothing extra.
+//! iterations run in the stabilised kernel form (POT's `sinkhorn_stabilized`): with
+//! `K_ij = exp((f_i + g_j - C_ij) / ε)` for the current potentials, the plan is
+//! `diag(u) K diag(v)` and an iteration is `v = b / K^T u`, `u = a / K v` — two matrix-vector
+//! products, no exp; the same iterates as the log-domain update in exact arithmetic. When `u` or
+//! `v` leave `[e^-50, e^50]` they are absorbed (`f += ε ln u`, ...) and K is rebuilt, so entries
+//! that underflowed in K (< e^-745) stay negligible; a product that under- or overflows is redone
+//! by an exact-max-shift log-sum-exp on the potentials (`rescued_passes`). Each column/row sum is
+//! taken in one fixed order by one thread, so the result does not depend on the thread count. The
+//! column sums of the `g` update times `v` are the column marginals of the current plan, so the
+//! stopping test `||P^T 1 - b||_1 < stop_thr` (rows are exact after the `f` update) costs nothing
+//! extra.
 
 use crate::error::{OtError, Result};
 use crate::exact::{check_cost, marginals};
@@ -59,70 +64,37 @@ pub struct SinkhornSolution {
     pub converged: bool,
     /// Passes that needed the exact max shift.
     pub rescued_passes: usize,
+    /// Times the scalings were folded into the potentials and the kernel rebuilt.
+    pub absorptions: usize,
 }
 
 const ROW_BLOCK: usize = 64;
 const COL_BLOCK: usize = 512;
-const LOG2E: f64 = std::f64::consts::LOG2_E;
-const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000); // ln 2, high 32 bits (exact k * LN2_HI)
-const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76); // ln 2 - LN2_HI
-const SHIFT: f64 = 6_755_399_441_055_744.0; // 1.5 * 2^52
+use crate::fastmath::{arch, exp};
 
-/// `exp(x)` to ~1 ulp for `x <= 709`, 0 below -700; branch-free so loops vectorise.
+/// Dot product in eight interleaved partial sums (vectorisable; a fixed order, so the same on
+/// every machine with the same instruction set).
 #[inline(always)]
-fn exp(x: f64) -> f64 {
-    let xc = x.clamp(-700.0, 709.0);
-    let t = xc * LOG2E + SHIFT;
-    let k = t - SHIFT;
-    let r = (xc - k * LN2_HI) - k * LN2_LO;
-    // No mul_add: without FMA in the target it is a slow libm call.
-    // Taylor to degree 12 on |r| <= ln2 / 2 (truncation < 3e-16).
-    let mut p: f64 = 1.0 / 479_001_600.0;
-    p = p * r + 1.0 / 39_916_800.0;
-    p = p * r + 1.0 / 3_628_800.0;
-    p = p * r + 1.0 / 362_880.0;
-    p = p * r + 1.0 / 40_320.0;
-    p = p * r + 1.0 / 5_040.0;
-    p = p * r + 1.0 / 720.0;
-    p = p * r + 1.0 / 120.0;
-    p = p * r + 1.0 / 24.0;
-    p = p * r + 1.0 / 6.0;
-    p = p * r + 0.5;
-    p = p * r + 1.0;
-    p = p * r + 1.0;
-    let kbits = t.to_bits().wrapping_sub(SHIFT.to_bits()) << 52;
-    let y = f64::from_bits(p.to_bits().wrapping_add(kbits));
-    if x < -700.0 { 0.0 } else { y }
-}
-
-fn arch() -> pulp::Arch {
-    static ARCH: std::sync::OnceLock<pulp::Arch> = std::sync::OnceLock::new();
-    *ARCH.get_or_init(pulp::Arch::new)
-}
-
-/// `sum_j exp((fi + g_j - c_j) * inv)` in eight interleaved partial sums (vectorisable; a fixed
-/// order, so the same on every machine with the same instruction set).
-#[inline(always)]
-fn row_sum(row: &[f64], g: &[f64], fi: f64, inv: f64) -> f64 {
+fn dot8(x: &[f64], y: &[f64]) -> f64 {
     let mut acc = [0.0f64; 8];
-    let (rc, gc) = (row.chunks_exact(8), g.chunks_exact(8));
-    let (rr, gr) = (rc.remainder(), gc.remainder());
-    for (c8, g8) in rc.zip(gc) {
+    let (xc, yc) = (x.chunks_exact(8), y.chunks_exact(8));
+    let (xr, yr) = (xc.remainder(), yc.remainder());
+    for (x8, y8) in xc.zip(yc) {
         for k in 0..8 {
-            acc[k] += exp((fi + g8[k] - c8[k]) * inv);
+            acc[k] += x8[k] * y8[k];
         }
     }
     let mut tail = 0.0;
-    for (&c, &gj) in rr.iter().zip(gr) {
-        tail += exp((fi + gj - c) * inv);
+    for (&a, &b) in xr.iter().zip(yr) {
+        tail += a * b;
     }
     ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
 }
 
 #[inline(always)]
-fn col_accumulate(sums: &mut [f64], row: &[f64], g: &[f64], fi: f64, inv: f64) {
-    for ((s, &c), &gj) in sums.iter_mut().zip(row).zip(g) {
-        *s += exp((fi + gj - c) * inv);
+fn exp_row(out: &mut [f64], crow: &[f64], g: &[f64], fi: f64, inv: f64) {
+    for ((o, &c), &gj) in out.iter_mut().zip(crow).zip(g) {
+        *o = exp((fi + gj - c) * inv);
     }
 }
 
@@ -130,53 +102,123 @@ fn sum_ok(s: f64) -> bool {
     s.is_finite() && s > 1e-290
 }
 
-/// For every row i: `sum_j exp((f_i + g_j - C_ij) / eps)` (shift = current potentials).
-fn row_sums(
+/// The kernel `K_ij = exp((f_i + g_j - C_ij) / eps)` of the current potentials (0 where either
+/// potential is -inf: the exp of -inf is 0), row blocks over threads.
+fn build_kernel(
+    kernel: &mut [f64],
     cost: &[f64],
     m: usize,
     f: &[f64],
     g: &[f64],
     inv: f64,
     threads: usize,
-    out: &mut [f64],
 ) {
-    par::for_each_chunk(out, ROW_BLOCK, threads, |blk, chunk| {
-        for (r, s) in chunk.iter_mut().enumerate() {
+    let _span = crate::prof::span("sinkhorn: kernel build");
+    par::for_each_chunk(kernel, ROW_BLOCK * m, threads, |blk, chunk| {
+        for (r, krow) in chunk.chunks_exact_mut(m).enumerate() {
             let i = blk * ROW_BLOCK + r;
             let fi = f.get(i).copied().unwrap_or(f64::NEG_INFINITY);
             if fi == f64::NEG_INFINITY {
-                *s = 0.0;
+                krow.iter_mut().for_each(|x| *x = 0.0);
                 continue;
             }
-            let row = cost.get(i * m..(i + 1) * m).unwrap_or(&[]);
-            *s = arch().dispatch(|| row_sum(row, g, fi, inv));
+            let crow = cost.get(i * m..(i + 1) * m).unwrap_or(&[]);
+            arch().dispatch(|| exp_row(krow, crow, g, fi, inv));
         }
     });
 }
 
-/// For every column j: `sum_i exp((f_i + g_j - C_ij) / eps)`, rows in order.
-fn col_sums(
-    cost: &[f64],
+/// One pass over K for a whole iteration: `rs_i = sum_j K_ij v_j`, `u_i = a_i / rs_i`, and the
+/// column sums `cs_j = sum_i u_i K_ij` of the next `g` update. Row blocks over threads; each
+/// block's column sums go to its own slot of `partial` and are added in block order, so the
+/// result does not depend on the thread count.
+#[allow(clippy::too_many_arguments)]
+fn fused_pass(
+    kernel: &[f64],
     m: usize,
-    f: &[f64],
-    g: &[f64],
-    inv: f64,
+    v: &[f64],
+    a: &[f64],
     threads: usize,
-    out: &mut [f64],
+    rs: &mut [f64],
+    u: &mut [f64],
+    cs: &mut [f64],
+    partial: &mut Vec<f64>,
 ) {
+    let _span = crate::prof::span("sinkhorn: fused pass");
+    let n = rs.len();
+    let blocks = n.div_ceil(ROW_BLOCK);
+    partial.clear();
+    partial.resize(blocks * m, 0.0);
+    let items: Vec<_> = rs
+        .chunks_mut(ROW_BLOCK)
+        .zip(u.chunks_mut(ROW_BLOCK))
+        .zip(partial.chunks_mut(m))
+        .enumerate()
+        .collect();
+    par::for_each_item(items, threads, |(blk, ((rb, ub), acc))| {
+        let i0 = blk * ROW_BLOCK;
+        let rows = kernel.get(i0 * m..(i0 + rb.len()) * m).unwrap_or(&[]);
+        let ab = a.get(i0..i0 + rb.len()).unwrap_or(&[]);
+        arch().dispatch(|| {
+            for (((s, ui), &ai), krow) in rb
+                .iter_mut()
+                .zip(ub.iter_mut())
+                .zip(ab)
+                .zip(rows.chunks_exact(m))
+            {
+                *s = dot8(krow, v);
+                *ui = if ai > 0.0 { ai / *s } else { 1.0 };
+                let w = if ai > 0.0 && sum_ok(*s) { *ui } else { 0.0 };
+                for (c, &k) in acc.iter_mut().zip(krow) {
+                    *c += w * k;
+                }
+            }
+        });
+    });
+    cs.iter_mut().for_each(|c| *c = 0.0);
+    for acc in partial.chunks_exact(m) {
+        for (c, &x) in cs.iter_mut().zip(acc) {
+            *c += x;
+        }
+    }
+}
+
+/// `out_j = sum_i u_i K_ij` (column sums of `diag(u) K`), rows in order, column blocks over
+/// threads.
+fn kernel_t_times(kernel: &[f64], m: usize, u: &[f64], threads: usize, out: &mut [f64]) {
+    let _span = crate::prof::span("sinkhorn: K^T u");
     par::for_each_chunk(out, COL_BLOCK, threads, |blk, chunk| {
         let j0 = blk * COL_BLOCK;
         let w = chunk.len();
-        chunk.iter_mut().for_each(|s| *s = 0.0);
-        let gb = g.get(j0..j0 + w).unwrap_or(&[]);
-        for (i, &fi) in f.iter().enumerate() {
-            if fi == f64::NEG_INFINITY {
-                continue;
+        arch().dispatch(|| {
+            chunk.iter_mut().for_each(|s| *s = 0.0);
+            for (krow, &ui) in kernel.chunks_exact(m).zip(u) {
+                let part = krow.get(j0..j0 + w).unwrap_or(&[]);
+                for (s, &k) in chunk.iter_mut().zip(part) {
+                    *s += ui * k;
+                }
             }
-            let row = cost.get(i * m + j0..i * m + j0 + w).unwrap_or(&[]);
-            arch().dispatch(|| col_accumulate(chunk, row, gb, fi, inv));
-        }
+        });
     });
+}
+
+/// Scalings beyond `e^±ABSORB_LOG` are folded into the potentials and the kernel rebuilt, so a
+/// kernel entry that underflowed (< e^-745) stays below e^-645 in the plan.
+const ABSORB_LOG: f64 = 50.0;
+
+fn needs_absorb(scale: &[f64]) -> bool {
+    let (lo, hi) = ((-ABSORB_LOG).exp(), ABSORB_LOG.exp());
+    scale.iter().any(|&x| !(lo..=hi).contains(&x))
+}
+
+/// `pot += eps ln(scale)`, `scale = 1` (skipping -inf potentials).
+fn absorb(pot: &mut [f64], scale: &mut [f64], eps: f64) {
+    for (p, s) in pot.iter_mut().zip(scale.iter_mut()) {
+        if *p != f64::NEG_INFINITY {
+            *p += eps * s.ln();
+        }
+        *s = 1.0;
+    }
 }
 
 /// Exact-max-shift log-sum-exp along rows (`by_rows`) or columns, as `log(sum)` relative to the
@@ -240,23 +282,28 @@ pub fn sinkhorn(
     }
     let mg = marginals(a, b, n, m)?;
     let threads = par::thread_count(options.threads);
+    let len = crate::cost::dense_len(n, m)?;
     let ln_a: Vec<f64> = mg.a.iter().map(|x| x.ln()).collect();
     let ln_b: Vec<f64> = mg.b.iter().map(|x| x.ln()).collect();
-    let mut f: Vec<f64> = ln_a
-        .iter()
-        .map(|&l| if l == f64::NEG_INFINITY { l } else { 0.0 })
-        .collect();
-    let mut g: Vec<f64> = ln_b
-        .iter()
-        .map(|&l| if l == f64::NEG_INFINITY { l } else { 0.0 })
-        .collect();
+    let start = |l: &f64| if *l == f64::NEG_INFINITY { *l } else { 0.0 };
+    let mut f: Vec<f64> = ln_a.iter().map(start).collect();
+    let mut g: Vec<f64> = ln_b.iter().map(start).collect();
+    // Kernel form: the plan is diag(u) K diag(v) with K built from (f, g); every iteration is
+    // two matrix-vector products over K (no exp), and u, v are folded back into f, g (and K
+    // rebuilt) when they leave [e^-50, e^50].
+    let mut kernel = vec![0.0f64; len];
+    let (mut u, mut v) = (vec![1.0f64; n], vec![1.0f64; m]);
     let mut rs = vec![0.0f64; n];
     let mut cs = vec![0.0f64; m];
+    let mut partial = Vec::new();
     let (mut iterations, mut final_iterations, mut rescued) = (0usize, 0usize, 0usize);
+    let mut absorptions = 0usize;
     let mut converged = false;
     let levels = options.eps_scaling;
+    let mut eps = reg;
     for level in (0..=levels).rev() {
-        let eps = reg * options.eps_scaling_factor.powi(level as i32);
+        let prev_eps = eps;
+        eps = reg * options.eps_scaling_factor.powi(level as i32);
         let inv = 1.0 / eps;
         let last = level == 0;
         // Coarse levels only warm-start the potentials.
@@ -265,15 +312,24 @@ pub fn sinkhorn(
         } else {
             options.stop_thr.max(1e-4)
         };
+        absorb(&mut f, &mut u, prev_eps);
+        absorb(&mut g, &mut v, prev_eps);
+        build_kernel(&mut kernel, cost, m, &f, &g, inv, threads);
         let mut level_iter = 0usize;
+        // Column sums of diag(u) K: times v they are the plan's column marginals.
+        kernel_t_times(&kernel, m, &u, threads, &mut cs);
         loop {
-            col_sums(cost, m, &f, &g, inv, threads, &mut cs);
-            let mut fast = cs
+            let fast = cs
                 .iter()
                 .zip(&ln_b)
                 .all(|(&s, &l)| l == f64::NEG_INFINITY || sum_ok(s));
             if level_iter > 0 && fast {
-                let err: f64 = cs.iter().zip(&mg.b).map(|(s, b)| (s - b).abs()).sum();
+                let err: f64 = cs
+                    .iter()
+                    .zip(&v)
+                    .zip(&mg.b)
+                    .map(|((s, vj), b)| (s * vj - b).abs())
+                    .sum();
                 if err < thr {
                     converged = last;
                     break;
@@ -287,40 +343,63 @@ pub fn sinkhorn(
             if last {
                 final_iterations += 1;
             }
-            if !fast {
+            if fast {
+                for ((vj, &b), &s) in v.iter_mut().zip(&mg.b).zip(&cs) {
+                    *vj = if b > 0.0 { b / s } else { 1.0 };
+                }
+            } else {
+                // Sums out of range: the exact-max-shift log-sum-exp on the potentials.
                 rescued += 1;
+                absorb(&mut f, &mut u, eps);
+                absorb(&mut g, &mut v, eps);
                 let ls = robust_log_sums(cost, n, m, &f, &g, inv, false);
                 for ((gj, &lb), l) in g.iter_mut().zip(&ln_b).zip(ls) {
                     if lb != f64::NEG_INFINITY {
                         *gj += eps * (lb - l);
                     }
                 }
-            } else {
-                for ((gj, &lb), &s) in g.iter_mut().zip(&ln_b).zip(&cs) {
-                    if lb != f64::NEG_INFINITY {
-                        *gj += eps * (lb - s.ln());
-                    }
-                }
+                build_kernel(&mut kernel, cost, m, &f, &g, inv, threads);
             }
-            row_sums(cost, m, &f, &g, inv, threads, &mut rs);
-            fast = rs
+            if needs_absorb(&v) {
+                absorptions += 1;
+                absorb(&mut f, &mut u, eps);
+                absorb(&mut g, &mut v, eps);
+                build_kernel(&mut kernel, cost, m, &f, &g, inv, threads);
+            }
+            // u = a / K v, and K^T u for the next iteration, in one pass.
+            fused_pass(
+                &kernel,
+                m,
+                &v,
+                &mg.a,
+                threads,
+                &mut rs,
+                &mut u,
+                &mut cs,
+                &mut partial,
+            );
+            let fast = rs
                 .iter()
                 .zip(&ln_a)
                 .all(|(&s, &l)| l == f64::NEG_INFINITY || sum_ok(s));
             if !fast {
                 rescued += 1;
+                u.iter_mut().for_each(|x| *x = 1.0);
+                absorb(&mut g, &mut v, eps);
                 let ls = robust_log_sums(cost, n, m, &f, &g, inv, true);
                 for ((fi, &la), l) in f.iter_mut().zip(&ln_a).zip(ls) {
                     if la != f64::NEG_INFINITY {
                         *fi += eps * (la - l);
                     }
                 }
-            } else {
-                for ((fi, &la), &s) in f.iter_mut().zip(&ln_a).zip(&rs) {
-                    if la != f64::NEG_INFINITY {
-                        *fi += eps * (la - s.ln());
-                    }
-                }
+                build_kernel(&mut kernel, cost, m, &f, &g, inv, threads);
+                kernel_t_times(&kernel, m, &u, threads, &mut cs);
+            } else if needs_absorb(&u) {
+                absorptions += 1;
+                absorb(&mut f, &mut u, eps);
+                absorb(&mut g, &mut v, eps);
+                build_kernel(&mut kernel, cost, m, &f, &g, inv, threads);
+                kernel_t_times(&kernel, m, &u, threads, &mut cs);
             }
         }
         if iterations >= options.max_iter && !converged {
@@ -329,29 +408,27 @@ pub fn sinkhorn(
     }
     if f.iter()
         .chain(&g)
+        .chain(&u)
+        .chain(&v)
         .any(|x| x.is_nan() || *x == f64::INFINITY)
     {
         return Err(OtError::SolverFailed(
             "sinkhorn potentials became non-finite".into(),
         ));
     }
-    let len = crate::cost::dense_len(n, m)?;
-    let mut plan = vec![0.0f64; len];
-    let inv = 1.0 / reg;
+    // The plan diag(u) K diag(v), in place of K; the scalings go into the returned potentials.
+    let _span = crate::prof::span("sinkhorn: plan + check");
+    let mut plan = kernel;
     par::for_each_chunk(&mut plan, ROW_BLOCK * m, threads, |blk, chunk| {
         for (r, row) in chunk.chunks_exact_mut(m).enumerate() {
-            let i = blk * ROW_BLOCK + r;
-            let fi = f.get(i).copied().unwrap_or(f64::NEG_INFINITY);
-            let crow = cost.get(i * m..(i + 1) * m).unwrap_or(&[]);
-            for ((p, &c), &gj) in row.iter_mut().zip(crow).zip(&g) {
-                *p = if fi == f64::NEG_INFINITY || gj == f64::NEG_INFINITY {
-                    0.0
-                } else {
-                    ((fi + gj - c) * inv).exp()
-                };
+            let ui = u.get(blk * ROW_BLOCK + r).copied().unwrap_or(0.0);
+            for (p, &vj) in row.iter_mut().zip(&v) {
+                *p *= ui * vj;
             }
         }
     });
+    absorb(&mut f, &mut u, eps);
+    absorb(&mut g, &mut v, eps);
     let mut col = vec![0.0f64; m];
     let mut err = 0.0;
     for (row, &ai) in plan.chunks_exact(m).zip(&mg.a) {
@@ -377,26 +454,13 @@ pub fn sinkhorn(
         marginal_error: err,
         converged,
         rescued_passes: rescued,
+        absorptions,
     })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn fast_exp_is_accurate() {
-        let mut worst = 0.0f64;
-        let mut x = -700.0;
-        while x < 700.0 {
-            let rel = (exp(x) - x.exp()).abs() / x.exp();
-            worst = worst.max(rel);
-            x += 0.0137;
-        }
-        assert!(worst < 4e-16, "worst relative error {worst}");
-        assert_eq!(exp(-800.0), 0.0);
-        assert_eq!(exp(0.0), 1.0);
-    }
 
     fn lcg(len: usize, seed: u64) -> Vec<f64> {
         let mut s = seed;

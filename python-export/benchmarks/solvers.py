@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -58,10 +59,14 @@ def run(n: int, d: int, solvers, out: Path, seed: int, params: dict):
         if res_file.exists():
             print(f"[skip] {res_file} exists", flush=True)
             continue
-        print(f"[run] n={n} d={d} solver={name} ...", flush=True)
+        load0 = os.getloadavg()[0]
+        print(f"[run] n={n} d={d} solver={name} (load {load0:.2f}) ...", flush=True)
         t0 = time.perf_counter()
+        c0 = time.process_time()
         res = solve(name, Xh, Xl, params.get(name))
         dt = time.perf_counter() - t0
+        cpu = time.process_time() - c0
+        load1 = os.getloadavg()[0]
         img = res.plan.barycentric(Xl)
         np.save(out / f"n{n}-{name}-images.npy", img)
         info = {k: v for k, v in res.info.items() if k != "params"}
@@ -70,13 +75,15 @@ def run(n: int, d: int, solvers, out: Path, seed: int, params: dict):
             "d": d,
             "solver": name,
             "seconds": dt,
+            "cpu_seconds": cpu,
+            "load": [load0, load1],
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
             "params": res.info["params"],
             "info": info,
         }
         res_file.write_text(json.dumps(rec, default=float, indent=1) + "\n")
         print(
-            f"[done] n={n} solver={name} {dt:.2f}s converged={info.get('converged')} "
+            f"[done] n={n} solver={name} {dt:.2f}s (cpu {cpu:.2f}s, load {load0:.2f}-{load1:.2f}) converged={info.get('converged')} "
             f"marginal_error={info.get('marginal_error'):.2e}",
             flush=True,
         )
@@ -92,9 +99,9 @@ def table(out: Path) -> str:
         r = json.loads(f.read_text())
         recs[(r["n"], r["solver"])] = r
     lines = [
-        "| n = m | d | solver | fit time / step (s) | speed-up vs POT twin | converged | marginal error (L1) "
-        "| img diff vs POT twin | img diff vs emd |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| n = m | d | solver | fit time / step (s) | CPU (s) | load (1 min) | speed-up vs POT twin | converged "
+        "| marginal error (L1) | img diff vs POT twin | img diff vs emd |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     twin_of = {**PAIRS, **{v: k for k, v in PAIRS.items()}}
     for n in sorted({k[0] for k in recs}):
@@ -118,8 +125,11 @@ def table(out: Path) -> str:
             extra = ""
             if "sinkhorn" in s:
                 extra = f" ({info.get('iterations')} it)"
+            cpu = f"{r['cpu_seconds']:.2f}" if "cpu_seconds" in r else ""
+            load = "–".join(f"{x:.1f}" for x in r.get("load", []))
             lines.append(
-                f"| {n} | {r['d']} | {s} | {r['seconds']:.2f}{extra} | {speed_up} | {info.get('converged')} | "
+                f"| {n} | {r['d']} | {s} | {r['seconds']:.2f}{extra} | {cpu} | {load} | {speed_up} | "
+                f"{info.get('converged')} | "
                 f"{info.get('marginal_error'):.2e} | {tw} | {em} |"
             )
     return "\n".join(lines)

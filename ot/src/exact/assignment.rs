@@ -14,72 +14,119 @@ pub(crate) struct Assignment {
     pub v: Vec<f64>,
 }
 
-/// Smallest finite-or-larger entry, ignoring finished columns (-inf); +inf when none is left.
-fn min_unfinished(dist: &[f64]) -> f64 {
-    let key = |x: f64| {
-        if x == f64::NEG_INFINITY {
-            f64::INFINITY
-        } else {
-            x
+const LANES: usize = 8;
+
+/// Combines per-lane (minimum, first index) pairs: the smallest value, the first index on ties.
+#[inline(always)]
+fn combine(best: [f64; LANES], arg: [usize; LANES]) -> (f64, usize) {
+    let (mut m, mut a) = (f64::INFINITY, NONE);
+    for k in 0..LANES {
+        if best[k] < m || (best[k] == m && arg[k] < a) {
+            m = best[k];
+            a = arg[k];
         }
-    };
-    let mut acc = [f64::INFINITY; 4];
-    let chunks = dist.chunks_exact(4);
+    }
+    (m, a)
+}
+
+/// Smallest unfinished entry (finished columns hold -inf) and its first index; (+inf, NONE)
+/// when every column is finished.
+#[inline(always)]
+fn min_unfinished(dist: &[f64]) -> (f64, usize) {
+    let mut best = [f64::INFINITY; LANES];
+    let mut arg = [NONE; LANES];
+    let chunks = dist.chunks_exact(LANES);
     let rest = chunks.remainder();
-    for c in chunks {
-        for k in 0..4 {
-            let x = key(c[k]);
-            acc[k] = if x < acc[k] { x } else { acc[k] };
+    for (c, d8) in chunks.enumerate() {
+        for k in 0..LANES {
+            let x = if d8[k] == f64::NEG_INFINITY {
+                f64::INFINITY
+            } else {
+                d8[k]
+            };
+            let better = x < best[k];
+            best[k] = if better { x } else { best[k] };
+            arg[k] = if better { c * LANES + k } else { arg[k] };
         }
     }
-    let mut m = acc[0].min(acc[1]).min(acc[2].min(acc[3]));
-    for &x in rest {
-        m = m.min(key(x));
+    let (mut m, mut a) = combine(best, arg);
+    let base = dist.len() - rest.len();
+    for (k, &x) in rest.iter().enumerate() {
+        if x != f64::NEG_INFINITY && x < m {
+            m = x;
+            a = base + k;
+        }
     }
-    m
+    (m, a)
 }
 
 /// `dist[j] = min(dist[j], c_ij - v_j - h)`, recording row `i` as predecessor where it improves;
-/// returns the new minimum over unfinished columns (as [`min_unfinished`]), in the same pass.
-fn relax(dist: &mut [f64], pred: &mut [usize], crow: &[f64], v: &[f64], h: f64, i: usize) -> f64 {
-    let mut acc = [f64::INFINITY; 4];
-    let len = dist.len();
-    let body = len - len % 4;
+/// returns the new minimum over unfinished columns and its first index (as
+/// [`min_unfinished`]), in the same pass. Eight lanes, so that it vectorises.
+#[inline(always)]
+fn relax(
+    dist: &mut [f64],
+    pred: &mut [usize],
+    crow: &[f64],
+    v: &[f64],
+    h: f64,
+    i: usize,
+) -> (f64, usize) {
+    let mut best = [f64::INFINITY; LANES];
+    let mut arg = [NONE; LANES];
+    let len = dist.len().min(pred.len()).min(crow.len()).min(v.len());
+    let body = len - len % LANES;
     let (dh, dt) = dist.split_at_mut(body);
     let (ph, pt) = pred.split_at_mut(body);
-    let (ch, ct) = crow.split_at(body.min(crow.len()));
-    let (vh, vt) = v.split_at(body.min(v.len()));
-    for (((d4, p4), c4), v4) in dh
-        .chunks_exact_mut(4)
-        .zip(ph.chunks_exact_mut(4))
-        .zip(ch.chunks_exact(4))
-        .zip(vh.chunks_exact(4))
+    let (ch, ct) = crow.split_at(body);
+    let (vh, vt) = v.split_at(body);
+    for (c, (((d8, p8), c8), v8)) in dh
+        .chunks_exact_mut(LANES)
+        .zip(ph.chunks_exact_mut(LANES))
+        .zip(ch.chunks_exact(LANES))
+        .zip(vh.chunks_exact(LANES))
+        .enumerate()
     {
-        for k in 0..4 {
-            let red = c4[k] - v4[k] - h;
-            let better = red < d4[k];
-            d4[k] = if better { red } else { d4[k] };
-            p4[k] = if better { i } else { p4[k] };
-            let key = if d4[k] == f64::NEG_INFINITY {
+        for k in 0..LANES {
+            let red = c8[k] - v8[k] - h;
+            let better = red < d8[k];
+            d8[k] = if better { red } else { d8[k] };
+            p8[k] = if better { i } else { p8[k] };
+            let key = if d8[k] == f64::NEG_INFINITY {
                 f64::INFINITY
             } else {
-                d4[k]
+                d8[k]
             };
-            acc[k] = if key < acc[k] { key } else { acc[k] };
+            let lower = key < best[k];
+            best[k] = if lower { key } else { best[k] };
+            arg[k] = if lower { c * LANES + k } else { arg[k] };
         }
     }
-    let mut m = acc[0].min(acc[1]).min(acc[2].min(acc[3]));
-    for (((dj, pj), &c), &vj) in dt.iter_mut().zip(pt.iter_mut()).zip(ct).zip(vt) {
+    let (mut m, mut a) = combine(best, arg);
+    for (k, (((dj, pj), &c), &vj)) in dt.iter_mut().zip(pt.iter_mut()).zip(ct).zip(vt).enumerate() {
         let red = c - vj - h;
         if red < *dj {
             *dj = red;
             *pj = i;
         }
-        if *dj != f64::NEG_INFINITY {
-            m = m.min(*dj);
+        if *dj != f64::NEG_INFINITY && *dj < m {
+            m = *dj;
+            a = body + k;
         }
     }
-    m
+    (m, a)
+}
+
+/// `v_j = min_i c_ij` and the first row reaching it, rows read in order (vectorisable).
+#[inline(always)]
+fn column_minima(cost: &[f64], n: usize, v: &mut [f64], argmin: &mut [usize]) {
+    for (i, row) in cost.chunks_exact(n).enumerate() {
+        for ((vj, aj), &c) in v.iter_mut().zip(argmin.iter_mut()).zip(row) {
+            let better = c < *vj;
+            *vj = if better { c } else { *vj };
+            *aj = if better { i } else { *aj };
+        }
+    }
 }
 
 #[inline]
@@ -89,19 +136,14 @@ fn at(cost: &[f64], n: usize, i: usize, j: usize) -> f64 {
 
 /// Solves the `n x n` assignment on the row-major `cost`.
 pub(crate) fn solve(cost: &[f64], n: usize) -> Assignment {
+    let span = crate::prof::span("jv: init");
     let mut x = vec![NONE; n]; // column of each row
     let mut y = vec![NONE; n]; // row of each column
     let mut v = vec![f64::INFINITY; n];
     let mut argmin = vec![0usize; n];
+    let arch = pulp::Arch::new();
     // Column reduction, read row by row (the matrix is row-major).
-    for (i, row) in cost.chunks_exact(n).enumerate() {
-        for ((vj, aj), &c) in v.iter_mut().zip(argmin.iter_mut()).zip(row) {
-            if c < *vj {
-                *vj = c;
-                *aj = i;
-            }
-        }
-    }
+    arch.dispatch(|| column_minima(cost, n, &mut v, &mut argmin));
     let mut matches = vec![0u32; n];
     for j in (0..n).rev() {
         let i = argmin[j];
@@ -185,6 +227,8 @@ pub(crate) fn solve(cost: &[f64], n: usize) -> Assignment {
     // order (contiguous, vectorisable). `dist[j]` is the tentative distance of an unfinished
     // column and -inf once it is finished (so no later relaxation can touch it); `done` lists
     // the finished columns with their final distances.
+    drop(span);
+    let _span = crate::prof::span("jv: augment");
     let mut dist = vec![0.0f64; n];
     let mut pred = vec![0usize; n];
     let mut done: Vec<(usize, f64)> = Vec::with_capacity(n);
@@ -197,14 +241,15 @@ pub(crate) fn solve(cost: &[f64], n: usize) -> Assignment {
         done.clear();
         let end;
         let mut mind;
-        let mut next_min = min_unfinished(&dist);
+        let mut next = arch.dispatch(|| min_unfinished(&dist));
         loop {
             // The closest unfinished column (first one on ties).
-            mind = next_min;
-            let Some(j1) = dist.iter().position(|&x| x == mind) else {
+            let j1;
+            (mind, j1) = next;
+            if j1 == NONE {
                 end = NONE;
                 break;
-            };
+            }
             dist[j1] = f64::NEG_INFINITY;
             done.push((j1, mind));
             if y[j1] == NONE {
@@ -216,7 +261,7 @@ pub(crate) fn solve(cost: &[f64], n: usize) -> Assignment {
             let crow = &cost[i * n..(i + 1) * n];
             let h = crow[j1] - v[j1] - mind;
             // The column just finished is excluded from the minimum by its -inf.
-            next_min = relax(&mut dist, &mut pred, crow, &v, h, i);
+            next = arch.dispatch(|| relax(&mut dist, &mut pred, crow, &v, h, i));
         }
         if end == NONE {
             break; // cannot happen on finite costs: every row reaches a free column

@@ -6,6 +6,8 @@
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 
+use crate::fastmath::{arch, exp, ln_exact, ln_normal, ln_ok};
+
 /// Points (rows of an n x r factor) per block of the elementwise and Dykstra passes.
 pub(crate) const POINT_BLOCK: usize = 64;
 /// Output columns per block of a parallel matrix product.
@@ -236,22 +238,40 @@ pub(crate) fn gradient_pass(
         .zip(maxima.iter_mut())
         .collect();
     for_each_par(items, threads, |((gb, fb), mx)| {
-        let mut m = 0.0f64;
-        for (grow, frow) in gb.chunks_exact_mut(rank).zip(fb.chunks_exact_mut(rank)) {
-            for ((gr, fr), ig) in grow.iter_mut().zip(frow.iter_mut()).zip(inv_g) {
-                let a = *gr * ig;
-                let lf = fr.ln();
-                let x = (a + reg * lf).abs();
-                m = if x > m || x.is_nan() { x } else { m };
-                *gr = a;
-                *fr = lf;
-            }
-        }
-        *mx = m;
+        // Fast ln when every entry of the block is a positive normal number, libm otherwise.
+        let fast = fb.iter().all(|&x| ln_ok(x));
+        *mx = if fast {
+            arch().dispatch(|| gradient_block(gb, fb, inv_g, reg, ln_normal))
+        } else {
+            gradient_block(gb, fb, inv_g, reg, ln_exact)
+        };
     });
     maxima
         .into_iter()
         .fold(0.0, |m, x| if x > m || x.is_nan() { x } else { m })
+}
+
+#[inline(always)]
+fn gradient_block(
+    gb: &mut [f64],
+    fb: &mut [f64],
+    inv_g: &[f64],
+    reg: f64,
+    ln: impl Fn(f64) -> f64,
+) -> f64 {
+    let rank = inv_g.len();
+    let mut m = 0.0f64;
+    for (grow, frow) in gb.chunks_exact_mut(rank).zip(fb.chunks_exact_mut(rank)) {
+        for ((gr, fr), ig) in grow.iter_mut().zip(frow.iter_mut()).zip(inv_g) {
+            let a = *gr * ig;
+            let lf = ln(*fr);
+            let x = (a + reg * lf).abs();
+            m = if x > m || x.is_nan() { x } else { m };
+            *gr = a;
+            *fr = lf;
+        }
+    }
+    m
 }
 
 /// Kernel pass of one side: `factor <- exp(-gamma grad - (gamma reg - 1) factor)`, with `factor`
@@ -261,8 +281,21 @@ pub(crate) fn kernel_pass(grad: &[f64], factor: &mut [f64], gamma: f64, reg: f64
     let block = POINT_BLOCK * 1024;
     let items: Vec<_> = grad.chunks(block).zip(factor.chunks_mut(block)).collect();
     for_each_par(items, threads, |(gb, fb)| {
-        for (g, f) in gb.iter().zip(fb.iter_mut()) {
-            *f = (-gamma * g - shift * *f).exp();
+        // The fast exp is exact to ~1 ulp on [-700, 700]; a block with arguments outside (an
+        // overflow, or subnormal results) takes libm's, as POT's numpy would compute them.
+        let big = gb.iter().zip(fb.iter()).any(|(g, f)| {
+            (-gamma * g - shift * f).abs() > 700.0 || (-gamma * g - shift * f).is_nan()
+        });
+        if big {
+            for (g, f) in gb.iter().zip(fb.iter_mut()) {
+                *f = (-gamma * g - shift * *f).exp();
+            }
+        } else {
+            arch().dispatch(|| {
+                for (g, f) in gb.iter().zip(fb.iter_mut()) {
+                    *f = exp(-gamma * g - shift * *f);
+                }
+            });
         }
     });
 }
