@@ -113,6 +113,10 @@ pub enum Command {
         /// α (default: the manifest's `alpha`).
         #[arg(long)]
         alpha: Option<f32>,
+        /// Also time `Prepared::apply_batch` with this many calls (blocks) per batch, `iters`
+        /// batches (1..=4096).
+        #[arg(long, value_parser = clap::value_parser!(u32).range(1..=4096))]
+        calls: Option<u32>,
     },
     /// Serve the browser viewer on 127.0.0.1 with these artifacts preloaded (build it first:
     /// `bash scripts/build-viewer.sh`). Prints the URL; runs until interrupted.

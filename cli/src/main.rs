@@ -35,7 +35,8 @@ fn main() -> ExitCode {
             tokens,
             iters,
             alpha,
-        } => commands::bench::run(&file, step, tokens, iters, alpha),
+            calls,
+        } => commands::bench::run(&file, step, tokens, iters, alpha, calls.map(|c| c as usize)),
         Command::View {
             files,
             port,

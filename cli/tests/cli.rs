@@ -314,6 +314,66 @@ fn bench_runs() {
 }
 
 #[test]
+fn bench_calls_times_apply_batch() {
+    let dir = tmpdir();
+    let a1 = write_a1(&dir);
+    let a1 = a1.to_str().unwrap();
+    let o = run(&[
+        "bench", a1, "--iters", "20", "--tokens", "3", "--calls", "4",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s = stdout(&o);
+    let lines: Vec<&str> = s.lines().collect();
+    assert!(
+        lines
+            .iter()
+            .any(|l| l.starts_with("apply per step over 20 calls: mean")),
+        "{s}"
+    );
+    let batch = lines
+        .iter()
+        .find(|l| l.starts_with("apply_batch of 4 calls per step over 20 batches: mean"))
+        .unwrap_or_else(|| panic!("no apply_batch line: {s}"));
+    assert!(
+        batch.contains("us per call") && batch.contains("p99"),
+        "{batch}"
+    );
+    // every batch has 4 calls of |T| selected tokens; the count is printed exactly
+    let total = batch
+        .rsplit('(')
+        .next()
+        .and_then(|t| t.split(' ').next())
+        .and_then(|t| t.split('/').nth(1))
+        .unwrap_or_default();
+    let t_len: usize = s
+        .lines()
+        .next()
+        .and_then(|l| l.split("|T| = ").nth(1))
+        .and_then(|t| t.split(',').next())
+        .and_then(|t| t.parse().ok())
+        .unwrap();
+    assert_eq!(total, (20 * 4 * t_len).to_string(), "{batch}");
+    // without --calls: no batch line
+    let o = run(&["bench", a1, "--iters", "5", "--tokens", "3"]);
+    assert!(o.status.success() && !stdout(&o).contains("apply_batch"));
+    // out of range: usage errors (exit 2)
+    for bad in ["0", "4097", "-1", "x"] {
+        let o = run(&["bench", a1, "--iters", "5", "--calls", bad]);
+        assert_eq!(o.status.code(), Some(2), "--calls {bad}: {}", stderr(&o));
+    }
+    // a batch beyond 2^28 values is refused before it is allocated
+    let o = run(&[
+        "bench", a1, "--iters", "1", "--tokens", "40000", "--calls", "4096",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("error[limit_exceeded]"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+#[test]
 fn conformance_dir() {
     let vectors = Path::new(env!("CARGO_MANIFEST_DIR")).join("../spec/vectors");
     if vectors.join("manifest.json").exists() {

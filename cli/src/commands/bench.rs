@@ -1,4 +1,5 @@
-//! `steermap bench`: times `apply` on an artifact.
+//! `steermap bench`: times `apply` on an artifact, and with `--calls N` also
+//! `Prepared::apply_batch` over batches of N calls.
 
 use std::path::Path;
 use std::process::ExitCode;
@@ -9,13 +10,30 @@ use steermap::{Error, Steerer, StepMap};
 
 use crate::io::load_artifact;
 
-/// `bench FILE [--step M] [--tokens N] [--iters K]`.
+/// Most f32 values of one batch (`--calls × n_tokens × d`): 1 GiB.
+const MAX_BATCH_VALUES: usize = 1 << 28;
+
+/// (mean, median, p99, min) of `times` (sorted in place).
+fn summary(times: &mut [f64]) -> (f64, f64, f64, f64) {
+    times.sort_by(f64::total_cmp);
+    let mean = times.iter().sum::<f64>() / times.len().max(1) as f64;
+    let pct = |p: f64| {
+        times
+            .get(((times.len() as f64 - 1.0) * p).round() as usize)
+            .copied()
+            .unwrap_or(0.0)
+    };
+    (mean, pct(0.5), pct(0.99), pct(0.0))
+}
+
+/// `bench FILE [--step M] [--tokens N] [--iters K] [--alpha A] [--calls C]`.
 pub fn run(
     file: &Path,
     step: Option<usize>,
     tokens: usize,
     iters: usize,
     alpha: Option<f32>,
+    calls: Option<usize>,
 ) -> Result<ExitCode, Error> {
     let artifact = load_artifact(file)?;
     let t = Instant::now();
@@ -82,14 +100,7 @@ pub fn run(
         times.push(t.elapsed().as_secs_f64() * 1e6);
         fired += usize::from(steered > 0);
     }
-    times.sort_by(f64::total_cmp);
-    let mean = times.iter().sum::<f64>() / times.len().max(1) as f64;
-    let pct = |p: f64| {
-        times
-            .get(((times.len() as f64 - 1.0) * p).round() as usize)
-            .copied()
-            .unwrap_or(0.0)
-    };
+    let (mean, median, p99, min) = summary(&mut times);
     println!(
         "{}: method {}, d = {d}, M = {}, |T| = {}, n_tokens = {n_tokens}, alpha = {alpha}",
         file.display(),
@@ -99,10 +110,82 @@ pub fn run(
     );
     println!("prepare (Steerer::new): {:.1} ms", prep_s * 1e3);
     println!(
-        "apply per step over {iters} calls: mean {mean:.2} us, median {:.2} us, p99 {:.2} us, min {:.2} us (gate fired on {fired}/{iters})",
-        pct(0.5),
-        pct(0.99),
-        pct(0.0)
+        "apply per step over {iters} calls: mean {mean:.2} us, median {median:.2} us, p99 {p99:.2} us, min {min:.2} us (gate fired on {fired}/{iters})"
     );
+    if let Some(calls) = calls {
+        batch(
+            &steerer, &steps, &blocks, BLOCKS, n_tokens, calls, iters, alpha,
+        )?;
+    }
     Ok(ExitCode::SUCCESS)
+}
+
+/// Times `iters` batches of `calls` blocks with `Prepared::apply_batch` (batch `it` at step
+/// `steps[it % len]`, its blocks taken in turn from that step's pool) and prints the result.
+#[allow(clippy::too_many_arguments)]
+fn batch(
+    steerer: &Steerer,
+    steps: &[usize],
+    blocks: &[Vec<Vec<f32>>],
+    pool: usize,
+    n_tokens: usize,
+    calls: usize,
+    iters: usize,
+    alpha: f32,
+) -> Result<(), Error> {
+    let per = n_tokens.saturating_mul(steerer.hidden_size());
+    let len = per
+        .checked_mul(calls)
+        .filter(|&l| l <= MAX_BATCH_VALUES)
+        .ok_or_else(|| {
+            Error::limit_exceeded(format!(
+                "--calls {calls} × n_tokens {n_tokens} × d {} is more than {MAX_BATCH_VALUES} values per batch",
+                steerer.hidden_size()
+            ))
+        })?;
+    let prepared = steerer.prepared();
+    let mut scratch = prepared.scratch_for_batch(calls);
+    let mut buf = vec![0.0f32; len];
+    let fill = |buf: &mut [f32], si: usize, first: usize| {
+        if let Some(per_step) = blocks.get(si) {
+            for (c, dst) in buf.chunks_exact_mut(per.max(1)).enumerate() {
+                if let Some(b) = per_step.get((first + c) % pool.max(1)) {
+                    dst.copy_from_slice(b);
+                }
+            }
+        }
+    };
+    // warm-up: one batch per step
+    for (si, &m) in steps.iter().enumerate() {
+        fill(&mut buf, si, 0);
+        prepared.apply_batch(&mut scratch, m, &mut buf, calls, n_tokens, alpha)?;
+    }
+    let mut times = Vec::with_capacity(iters);
+    let mut rows = 0usize;
+    for it in 0..iters {
+        let si = it % steps.len().max(1);
+        let m = steps.get(si).copied().unwrap_or(0);
+        fill(&mut buf, si, (it / steps.len().max(1)) * calls);
+        let t = Instant::now();
+        let steered = prepared
+            .apply_batch(&mut scratch, m, &mut buf, calls, n_tokens, alpha)?
+            .len();
+        times.push(t.elapsed().as_secs_f64() * 1e6);
+        rows += steered;
+    }
+    let total: f64 = times.iter().sum();
+    let (mean, median, p99, min) = summary(&mut times);
+    let per_call = |us: f64| us / calls as f64;
+    let per_row = if rows > 0 {
+        format!("{:.2} us", total / rows as f64)
+    } else {
+        "-".into()
+    };
+    println!(
+        "apply_batch of {calls} calls per step over {iters} batches: mean {mean:.2} us ({:.2} us per call), median {median:.2} us ({:.2} us per call), p99 {p99:.2} us, min {min:.2} us; {per_row} per steered token ({rows}/{} token rows steered)",
+        per_call(mean),
+        per_call(median),
+        iters * calls * steerer.tokens().len()
+    );
+    Ok(())
 }

@@ -1,0 +1,112 @@
+#!/usr/bin/env node
+// The wasm rows of the apply benchmark matrix (issue 12), each beside the native row of the same
+// artifact and queries, timed in the same run (native first, then wasm, case by case):
+//   node tests/wasm/bench-matrix.mjs [--quick] [--budget SECONDS] [--json]
+// Cases (core/examples/matrix_data.rs writes them, the same data as core/benches/matrix.rs):
+// distribution {near, structured, isotropic} (n = 3500, d = 720) × storage {F32, F16, BF16}
+// (--quick: F32 only), plus `demo` (the recorded demo-policy activations, F32, when
+// core/benches/fixtures/demo-activations.safetensors exists). Shapes, one step, gate always firing:
+//   1 tok   one apply with |T| = 1;
+//   10 tok  one apply with |T| = 10 (majority): µs per call and per token;
+//   8×10    native: Prepared::apply_batch of 8 calls × 10 tokens; wasm: the wasm API has no
+//           batch apply, so 8 applyInPlace calls of 10 tokens (µs per token of the 80).
+// wasm times applyInPlace (the block copied into the Float32Array first, as the native side
+// copies it into its buffer). Medians of single calls over about --budget s (default 1) each.
+// Needs the wasm package (scripts/build-wasm.sh; STEERMAP_WASM_PKG picks another) and the
+// native example (cargo build --release -p steermap --examples, in $CARGO_TARGET_DIR or target/).
+import { mkdtempSync, readFileSync, rmSync } from 'node:fs';
+import os from 'node:os';
+import path from 'node:path';
+
+import { loadNodeModule, runNative } from './helpers.mjs';
+
+const args = process.argv.slice(2);
+const quick = args.includes('--quick');
+const asJson = args.includes('--json');
+const bi = args.indexOf('--budget');
+const budget = bi >= 0 ? Number(args[bi + 1]) : 1;
+if (!(budget > 0)) throw new Error('--budget needs a positive number of seconds');
+
+const load = () => os.loadavg()[0].toFixed(2);
+
+/** Median µs of fn(i) over about budgetS seconds (at least 5 calls, after 3 warm-ups). */
+function medianUs(budgetS, fn) {
+  for (let i = 0; i < 3; i++) fn(i);
+  const t = [];
+  const start = process.hrtime.bigint();
+  const limit = BigInt(Math.round(budgetS * 1e9));
+  for (let i = 0; t.length < 5 || (process.hrtime.bigint() - start < limit && t.length < 20000); i++) {
+    const s = process.hrtime.bigint();
+    fn(i);
+    t.push(Number(process.hrtime.bigint() - s) / 1e3);
+  }
+  t.sort((a, b) => a - b);
+  return t[t.length >> 1];
+}
+
+/** Block b of k query rows, rows b·k, b·k + 1, … (mod q), into out (as matrix_data's `fill`). */
+function fill(out, queries, d, b, k) {
+  const q = queries.length / d;
+  for (let j = 0; j < out.length / d; j++) {
+    const r = (b * k + j) % q;
+    out.set(queries.subarray(r * d, (r + 1) * d), j * d);
+  }
+}
+
+const api = loadNodeModule();
+const dir = mkdtempSync(path.join(os.tmpdir(), 'steermap-bench-matrix-'));
+const rows = [];
+try {
+  runNative('matrix_data', ['write', dir, ...(quick ? ['--quick'] : [])]);
+  const cases = JSON.parse(readFileSync(path.join(dir, 'cases.json'), 'utf8'));
+  for (const [ci, c] of cases.entries()) {
+    const native = JSON.parse(runNative('matrix_data', ['time', dir, String(ci), '--budget', String(budget)]));
+    const bytes = readFileSync(path.join(dir, c.queries));
+    const queries = new Float32Array(bytes.buffer, bytes.byteOffset, bytes.byteLength / 4);
+    const prep = (f) => api.loadArtifact(new Uint8Array(readFileSync(path.join(dir, f))));
+    const [a1, a10] = [prep(c.t1), prep(c.t10)];
+    const [s1, s10] = [a1.prepare(), a10.prepare()];
+    const { d, calls, tokens, alpha } = c;
+    const loadStart = load();
+    const b1 = new Float32Array(d);
+    const b10 = new Float32Array(tokens * d);
+    // the gate always fires: every selected token must be steered
+    fill(b10, queries, d, 0, tokens);
+    const fired = s10.applyInPlace(0, b10, tokens, alpha).length;
+    if (fired !== tokens) throw new Error(`${c.dist}/${c.storage}: ${fired} of ${tokens} tokens steered`);
+    const t1 = medianUs(budget, (i) => { fill(b1, queries, d, i, 1); s1.applyInPlace(0, b1, 1, alpha); });
+    const t10 = medianUs(budget, (i) => { fill(b10, queries, d, i, tokens); s10.applyInPlace(0, b10, tokens, alpha); });
+    const tb = medianUs(budget, (i) => {
+      for (let k = 0; k < calls; k++) {
+        fill(b10, queries, d, i * calls + k, tokens); // the rows of call k of batch block i
+        s10.applyInPlace(0, b10, tokens, alpha);
+      }
+    });
+    rows.push({
+      dist: c.dist, storage: c.storage, n: c.n, d,
+      native: { t1_us: native.t1_us, t10_us: native.t10_us, batch_us: native.batch_us },
+      wasm: { t1_us: t1, t10_us: t10, batch_us: tb },
+      load_native: native.load_start, load_wasm: loadStart, load_end: load(),
+    });
+    for (const x of [s1, s10, a1, a10]) x.free();
+    if (!asJson) printRow(rows[rows.length - 1], rows.length === 1, calls, tokens);
+  }
+} finally {
+  rmSync(dir, { recursive: true, force: true });
+}
+if (asJson) console.log(JSON.stringify({ node: process.version, budget_s: budget, rows }));
+
+function printRow(r, header, calls, tokens) {
+  if (header) {
+    console.log(`wasm (Node ${process.version}, applyInPlace) vs native (release), one step, µs; ratio = wasm/native`);
+    console.log('| distribution | storage | n × d | 1 tok native / wasm (ratio) | 10 tok µs/call native / wasm | 10 tok µs/token native / wasm (ratio) | 8×10 µs/token native batch / wasm 8 calls (ratio) | load native / wasm |');
+    console.log('|---|---|---|---:|---:|---:|---:|---:|');
+  }
+  const f = (x) => x.toFixed(1);
+  const n = r.native, w = r.wasm, nb = calls * tokens;
+  console.log(
+    `| ${r.dist} | ${r.storage} | ${r.n} × ${r.d} | ${f(n.t1_us)} / ${f(w.t1_us)} (${(w.t1_us / n.t1_us).toFixed(2)}×) ` +
+    `| ${f(n.t10_us)} / ${f(w.t10_us)} | ${f(n.t10_us / tokens)} / ${f(w.t10_us / tokens)} (${(w.t10_us / n.t10_us).toFixed(2)}×) ` +
+    `| ${f(n.batch_us / nb)} / ${f(w.batch_us / nb)} (${(w.batch_us / n.batch_us).toFixed(2)}×) | ${r.load_native} / ${r.load_wasm} |`,
+  );
+}
