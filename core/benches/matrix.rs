@@ -2,15 +2,19 @@
 //! limits (memory bandwidth, f32 SGEMM peak) measured in the same run.
 //!
 //! * distribution: `near` (a source row + 1 % noise), `structured` (fresh samples of the
-//!   low-rank model the source rows come from), `isotropic` (N(0, 1) rows and queries);
+//!   low-rank model the source rows come from), `isotropic` (N(0, 1) rows and queries),
+//!   `real` (recorded activations of the demo policy: `fixtures/demo-activations.safetensors`,
+//!   tensors `source` [n, d] and held-out `queries` [q, d], F32; skipped when absent);
 //! * shape: `1tok` (|T| = 1, one `apply`), `10tok` (|T| = 10, majority, one `apply`: the
-//!   steered tokens share one blocked search), `8x10` (`apply_batch` of 8 such calls);
-//!   for 10tok/8x10 the old per-token path (one `NnIndex::search` per token) is timed too;
+//!   steered tokens share one search), `8x10` (`apply_batch` of 8 such calls); every cell is
+//!   timed with the default strategy (`Auto`: PCA bound, then the integer prefilter) and, in
+//!   parentheses, the previous default (`AutoF32`: PCA bound, then the f32 GEMV / blocked GEMM
+//!   filter) in the same run;
 //! * storage: F32, F16, BF16 `source`/`image` (decoded to f32 at load, so the runtime and its
 //!   bounds are the same; half precision only adds ties).
 //!
-//! n = 3500, d = 720, one step, gate always firing. Times are medians of repeated calls (the
-//! machine is shared: the load average is printed). Run:
+//! n = 3500, d = 720 (the fixture's own n, d for `real`), one step, gate always firing. Times
+//! are medians of repeated calls (the machine is shared: the load average is printed). Run:
 //! `cargo bench -p steermap --bench matrix` (`STEERMAP_MATRIX_QUICK=1`: F32 only).
 #![allow(clippy::unwrap_used, clippy::panic, clippy::expect_used)]
 
@@ -19,9 +23,9 @@ use std::time::Instant;
 
 use faer::{Accum, MatMut, MatRef, Par};
 use steermap::manifest::{Aggregation, Method};
-use steermap::nn::NnIndex;
+use steermap::nn::Strategy;
 use steermap::synth::{LowRank, Rng};
-use steermap::{ArtifactBuilder, Dtype, Prepared, StepMap};
+use steermap::{ArtifactBuilder, Dtype, Prepared};
 
 const N: usize = 3500;
 const D: usize = 720;
@@ -54,12 +58,50 @@ fn load() -> String {
         .unwrap_or_else(|| "?".into())
 }
 
-/// Source rows and a query generator for a distribution.
-fn data(dist: &str) -> (Vec<f32>, Vec<f32>) {
+/// The recorded demo activations: (source rows, held-out queries, d), or why not.
+fn real_activations() -> Result<(Vec<f32>, Vec<f32>, usize), String> {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/benches/fixtures/demo-activations.safetensors"
+    );
+    let bytes = std::fs::read(path).map_err(|_| "fixture missing".to_string())?;
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| format!("{e}"))?;
+    let get = |name: &str| -> Result<(Vec<f32>, Vec<usize>), String> {
+        let t = st.tensor(name).map_err(|e| format!("{name}: {e}"))?;
+        if t.dtype() != safetensors::Dtype::F32 || t.shape().len() != 2 {
+            return Err(format!("{name}: expected a 2-d F32 tensor"));
+        }
+        let v = t
+            .data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        Ok((v, t.shape().to_vec()))
+    };
+    let (source, ss) = get("source")?;
+    let (queries, qs) = get("queries")?;
+    if ss[1] != qs[1] || ss[0] == 0 || qs[0] == 0 {
+        return Err("source and queries disagree on d (or are empty)".into());
+    }
+    Ok((source, queries, ss[1]))
+}
+
+/// Source rows, queries (at least CALLS × TOKENS × VARIANTS, cycled) and d of a distribution.
+fn data(dist: &str) -> Result<(Vec<f32>, Vec<f32>, usize), String> {
     let mut rng = Rng::new(11);
     let q = CALLS * TOKENS * VARIANTS;
-    match dist {
-        "isotropic" => (rng.normal_vec(N * D), rng.normal_vec(q * D)),
+    if dist == "real" {
+        let (source, queries, d) = real_activations()?;
+        let rows = queries.len() / d;
+        let mut cycled = Vec::with_capacity(q.max(rows) * d);
+        for t in 0..q.max(rows) {
+            let r = t % rows;
+            cycled.extend_from_slice(&queries[r * d..(r + 1) * d]);
+        }
+        return Ok((source, cycled, d));
+    }
+    Ok(match dist {
+        "isotropic" => (rng.normal_vec(N * D), rng.normal_vec(q * D), D),
         _ => {
             let model = LowRank::new(&mut rng, D, 24, 8.0, 0.05);
             let source = model.sample(&mut rng, N);
@@ -75,18 +117,18 @@ fn data(dist: &str) -> (Vec<f32>, Vec<f32>) {
             } else {
                 model.sample(&mut rng, q)
             };
-            (source, queries)
+            (source, queries, D)
         }
-    }
+    })
 }
 
-fn prepared(source: &[f32], dtype: Dtype, tokens: &[usize]) -> Prepared {
-    let mut b = ArtifactBuilder::new(Method::Dimas, D, 1, tokens);
+fn prepared(source: &[f32], d: usize, dtype: Dtype, tokens: &[usize]) -> Prepared {
+    let mut b = ArtifactBuilder::new(Method::Dimas, d, 1, tokens);
     b.manifest_mut().gate.aggregation = Aggregation::Majority;
     if dtype != Dtype::F32 {
         b.manifest_mut().requires.push("half-precision".into());
     }
-    b.gate(0, vec![0.0; D], 1.0);
+    b.gate(0, vec![0.0; d], 1.0);
     let image: Vec<f32> = source.iter().map(|v| v * 0.9 + 0.1).collect();
     b.dimas_dtype(0, dtype, source.to_vec(), image);
     Prepared::new(&b.build().expect("valid artifact"))
@@ -103,19 +145,26 @@ fn bandwidth() -> f64 {
     2.0 * 4.0 * src.len() as f64 / (us * 1e3)
 }
 
-/// Measured read bandwidth (GB/s): a summing pass over a buffer larger than the caches.
+/// Measured read bandwidth (GB/s): a faer f32 GEMV (SIMD, runtime-dispatched) over a 64 MB
+/// matrix, larger than the caches. (A plain summing loop measures the baseline-SSE2 add rate,
+/// not the memory.)
 fn read_bandwidth() -> f64 {
-    let src = vec![1.0f32; 16 << 20];
+    let (r, c) = (4096, 4096);
+    let a = vec![1.0f32; r * c];
+    let x = vec![0.5f32; c];
+    let mut y = vec![0.0f32; r];
     let us = time_us(1.0, |_| {
-        let mut acc = [0.0f32; 16];
-        for c in black_box(&src).chunks_exact(16) {
-            for (a, &v) in acc.iter_mut().zip(c) {
-                *a += v;
-            }
-        }
-        black_box(acc);
+        faer::linalg::matmul::matmul(
+            MatMut::from_column_major_slice_mut(&mut y, r, 1),
+            Accum::Replace,
+            MatRef::from_row_major_slice(black_box(&a), r, c),
+            MatRef::from_column_major_slice(&x, c, 1),
+            1.0f32,
+            Par::Seq,
+        );
+        black_box(&mut y);
     });
-    4.0 * src.len() as f64 / (us * 1e3)
+    4.0 * a.len() as f64 / (us * 1e3)
 }
 
 /// Measured single-thread f32 GEMM rate (GFLOP/s) with faer, 512³.
@@ -150,17 +199,22 @@ fn main() {
         "measured read bandwidth {bw:.1} GB/s (copy {copy_bw:.1} GB/s read+write), faer f32 SGEMM (1 thread, 512^3) {peak:.1} GFLOP/s"
     );
     println!(
-        "source set: {:.1} MB f32; one full scan at {bw:.1} GB/s = {:.0} us; n x d x 2 = {:.1} MFLOP per query = {:.0} us at the SGEMM rate",
+        "source set: {:.1} MB f32 = {:.0} us per full scan at {bw:.1} GB/s; int8 codes {:.1} MB = {:.0} us; n x d x 2 = {:.1} MFLOP per query = {:.0} us at the SGEMM rate",
         (N * D * 4) as f64 / 1e6,
         (N * D * 4) as f64 / (bw * 1e3),
+        (N * D.div_ceil(32) * 32) as f64 / 1e6,
+        (N * D.div_ceil(32) * 32) as f64 / (bw * 1e3),
         2.0 * (N * D) as f64 / 1e6,
         2.0 * (N * D) as f64 / (peak * 1e3)
     );
     println!();
     println!(
-        "| distribution | storage | 1 token us | 10 tok us/call (per-token path) | 10 tok us/token | 8x10 us/token (per-token path) | load |"
+        "new = Auto (PCA bound, then the integer prefilter); (old) = AutoF32 (PCA bound, then the f32 GEMV / blocked GEMM filter), same run"
     );
-    println!("|---|---|---:|---:|---:|---:|---:|");
+    println!(
+        "| distribution | storage | n x d | 1 token us new (old) | 10 tok us/call new (old) | 10 tok us/token new | 8x10 us/token new (old) | load |"
+    );
+    println!("|---|---|---|---:|---:|---:|---:|---:|");
     let storages: &[(Dtype, &str)] = if quick {
         &[(Dtype::F32, "F32")]
     } else {
@@ -171,80 +225,54 @@ fn main() {
         ]
     };
     let tokens10: Vec<usize> = (0..TOKENS).collect();
-    for dist in ["near", "structured", "isotropic"] {
-        let (source, queries) = data(dist);
+    for dist in ["near", "structured", "isotropic", "real"] {
+        let (source, queries, d) = match data(dist) {
+            Ok(v) => v,
+            Err(why) => {
+                println!("| {dist} | - | - | skipped ({why}) | | | | {} |", load());
+                continue;
+            }
+        };
+        let n = source.len() / d;
         for &(dtype, dname) in storages {
-            let p1 = prepared(&source, dtype, &[0]);
-            let p10 = prepared(&source, dtype, &tokens10);
-            // The (rounded) source rows, for the per-token reference path.
-            let rows = match dtype {
-                Dtype::F32 => source.clone(),
-                _ => {
-                    let mut b = ArtifactBuilder::new(Method::Dimas, D, 1, &[0]);
-                    b.manifest_mut().requires.push("half-precision".into());
-                    b.gate(0, vec![0.0; D], 1.0);
-                    b.dimas_dtype(0, dtype, source.clone(), source.clone());
-                    let a = b.build().unwrap();
-                    match &a.steps()[0].map {
-                        StepMap::Dimas { source, .. } => source.values().to_vec(),
-                        _ => unreachable!(),
-                    }
-                }
-            };
-            let index = NnIndex::new(rows, D);
-            let mut nn = index.scratch();
             let alpha = 0.5;
-            let mut s1 = p1.scratch();
-            let mut buf1 = vec![0.0f32; D];
-            let t1 = time_us(budget, |i| {
-                let q = i % (queries.len() / D);
-                buf1.copy_from_slice(&queries[q * D..(q + 1) * D]);
-                black_box(p1.apply(&mut s1, 0, &mut buf1, 1, alpha).unwrap().len());
-            });
-            let mut s10 = p10.scratch();
-            let mut buf10 = vec![0.0f32; TOKENS * D];
-            let blocks10 = queries.len() / (TOKENS * D);
-            let t10 = time_us(budget, |i| {
-                let b = i % blocks10;
-                buf10.copy_from_slice(&queries[b * TOKENS * D..(b + 1) * TOKENS * D]);
-                black_box(
-                    p10.apply(&mut s10, 0, &mut buf10, TOKENS, alpha)
-                        .unwrap()
-                        .len(),
-                );
-            });
-            let t10_old = time_us(budget, |i| {
-                let b = i % blocks10;
-                for t in 0..TOKENS {
-                    let q = &queries[(b * TOKENS + t) * D..(b * TOKENS + t + 1) * D];
-                    black_box(index.search(q, &mut nn));
+            let mut cells = Vec::new();
+            for (calls, tokens) in [(1usize, &[0usize][..]), (1, &tokens10), (CALLS, &tokens10)] {
+                let new = prepared(&source, d, dtype, tokens);
+                let mut old = new.clone();
+                old.set_nn_strategy(Strategy::AutoF32);
+                let nt = tokens.len();
+                let len = calls * nt * d;
+                let units = queries.len() / len;
+                let mut pair = [0.0f64; 2];
+                for (slot, p) in [&new, &old].into_iter().enumerate() {
+                    let mut sc = p.scratch_for_batch(calls);
+                    let mut buf = vec![0.0f32; len];
+                    pair[slot] = time_us(budget, |i| {
+                        let u = i % units;
+                        buf.copy_from_slice(&queries[u * len..(u + 1) * len]);
+                        let steered = if calls == 1 {
+                            p.apply(&mut sc, 0, &mut buf, nt, alpha).unwrap().len()
+                        } else {
+                            p.apply_batch(&mut sc, 0, &mut buf, calls, nt, alpha)
+                                .unwrap()
+                                .len()
+                        };
+                        black_box(steered);
+                    });
                 }
-            });
-            let mut sb = p10.scratch_for_batch(CALLS);
-            let mut bufb = vec![0.0f32; CALLS * TOKENS * D];
-            let batches = queries.len() / (CALLS * TOKENS * D);
-            let tb = time_us(budget, |i| {
-                let b = i % batches;
-                let len = CALLS * TOKENS * D;
-                bufb.copy_from_slice(&queries[b * len..(b + 1) * len]);
-                black_box(
-                    p10.apply_batch(&mut sb, 0, &mut bufb, CALLS, TOKENS, alpha)
-                        .unwrap()
-                        .len(),
-                );
-            });
-            let tb_old = time_us(budget, |i| {
-                let b = i % batches;
-                for t in 0..CALLS * TOKENS {
-                    let r = b * CALLS * TOKENS + t;
-                    black_box(index.search(&queries[r * D..(r + 1) * D], &mut nn));
-                }
-            });
+                cells.push(pair);
+            }
+            let per = (CALLS * TOKENS) as f64;
             println!(
-                "| {dist} | {dname} | {t1:.1} | {t10:.1} ({t10_old:.1}) | {:.1} | {:.1} ({:.1}) | {} |",
-                t10 / TOKENS as f64,
-                tb / (CALLS * TOKENS) as f64,
-                tb_old / (CALLS * TOKENS) as f64,
+                "| {dist} | {dname} | {n} x {d} | {:.1} ({:.1}) | {:.1} ({:.1}) | {:.1} | {:.1} ({:.1}) | {} |",
+                cells[0][0],
+                cells[0][1],
+                cells[1][0],
+                cells[1][1],
+                cells[1][0] / TOKENS as f64,
+                cells[2][0] / per,
+                cells[2][1] / per,
                 load()
             );
         }

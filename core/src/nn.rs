@@ -13,21 +13,33 @@
 //! ‖h − x_i‖² = ‖p_h − p_i‖² + ‖r_h − r_i‖² ≥ ‖p_h − p_i‖² + (ρ_h − ρ_i)² =: L_i .
 //! ```
 //!
-//! At apply time L_i is computed for every row with one f32 GEMV (n × k instead of n × d), the
-//! row with the smallest L_i gives an initial best distance D, and rows are scanned in
-//! increasing index; a row's exact distance is computed only when
-//! `L_i ≤ D·(1 + 1e-4) + slack`, where `slack` bounds the rounding error of L_i (f32 storage,
-//! GEMV and combination, f64 projections and the cancellation in ρ² = ‖x − μ‖² − ‖p‖²)
-//! relative to the scale (‖h − μ‖ + max‖x_i − μ‖)². The true winner always passes the test.
+//! The same holds for the first k₁ = 8 components alone with the residual ρ'_i beyond them
+//! (a weaker bound L'_i ≤ L_i). At apply time L'_i is computed for every row (8 + 1 f32 values
+//! per row, column-major, instead of n × k), the row with the smallest L'_i gives an initial
+//! best distance D, and rows are scanned in increasing index; a row's full bound L_i is
+//! computed only when `L'_i ≤ thr`, and its exact distance only when also `L_i ≤ thr`, with
+//! `thr = D·(1 + 1e-4) + slack`, where `slack` bounds the rounding error of the bounds (f32
+//! storage and arithmetic, f64 projections and the cancellation in ρ² = ‖x − μ‖² − ‖p‖²)
+//! relative to the scale (‖h − μ‖ + max‖x_i − μ‖)². The true winner always passes both tests.
+//! When the coarse bound keeps more than n/8 rows, L_i is computed for every row instead.
 //!
 //! **GEMV filter.** When the bound cannot prune (isotropic data), one f32 GEMV gives
 //! `‖x_i‖² − 2x_i·h + ‖h‖²` for all rows with a rigorous error bound γ_d(‖x_i‖² + ‖h‖²);
 //! exact distances are computed only for rows whose lower bound is below the smallest upper
 //! bound.
 //!
-//! Data whose scale risks f32 overflow or underflow falls back to brute force.
+//! **Integer prefilter** ([`quant`]). An i8 copy of the rows with per-row scales and proven
+//! per-row error bounds; one integer GEMV (a quarter of the bytes of the f32 rows) brackets
+//! every distance, and only rows the bracket cannot exclude get the exact f64 distance. It is
+//! valid at every f32 scale (the bounds are evaluated in f64), so it replaces the GEMV filter in
+//! [`Strategy::Auto`].
+//!
+//! Data whose scale risks f32 overflow or underflow falls back to brute force in the f32
+//! stages (PCA bound, GEMV/GEMM filter).
 
 use std::sync::Arc;
+
+mod quant;
 
 use faer::{Accum, MatMut, MatRef, Par};
 
@@ -100,9 +112,16 @@ pub struct SearchStats {
 /// result; they differ only in speed.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
 pub enum Strategy {
-    /// PCA lower bound first; if it cannot prune enough, the GEMV filter.
+    /// PCA lower bound first; if it cannot prune enough, the integer prefilter (one query at a
+    /// time, also in [`NnIndex::search_many`]).
     #[default]
     Auto,
+    /// The previous default (kept for comparison): the single-level PCA bound (all kp
+    /// components for every row), then the f32 GEMV filter (one query) or the blocked f32 GEMM
+    /// filter ([`NnIndex::search_many`]).
+    AutoF32,
+    /// The integer prefilter alone (i8 rows × i16 query, proven error bounds, exact re-ranking).
+    QuantFilter,
     /// One f32 GEMV `‖x‖² − 2x·h + ‖h‖²` over all rows with a rigorous rounding-error band,
     /// then exact distances for the rows inside the band.
     GemvFilter,
@@ -123,6 +142,7 @@ pub struct NnIndex {
     row_norms: Vec<f64>,
     max_row_norm: f64,
     pruner: Option<Pruner>,
+    quant: Option<quant::Quant>,
     strategy: Strategy,
 }
 
@@ -145,6 +165,10 @@ pub struct NnScratch {
     block_q: Vec<f32>,
     /// Which query of the current chunk each gathered row is.
     block_ids: Vec<usize>,
+    /// The i16 query codes of the integer prefilter (padded dimension).
+    hq: Vec<i16>,
+    /// n integer dot products of the prefilter.
+    idots: Vec<i32>,
     last: SearchStats,
 }
 
@@ -170,6 +194,8 @@ impl NnScratch {
         grow(&mut self.block_dots, QUERY_BLOCK * n);
         grow(&mut self.block_q, QUERY_BLOCK * d);
         grow(&mut self.block_ids, QUERY_BLOCK);
+        grow(&mut self.hq, quant::padded(d));
+        grow(&mut self.idots, n);
     }
 }
 
@@ -180,11 +206,13 @@ struct Pruner {
     mean: Vec<f64>,
     /// d × kp, row-major: basis[l·kp + j] = U_lj.
     basis: Vec<f64>,
-    /// n × kp, column-major projections p_i (f32): proj[j·n + i] = (p_i)_j, so the bound GEMV
-    /// is kp contiguous axpy passes.
+    /// The first [`COARSE_K`] projections, column-major (coarse[j·n + i] = (p_i)_j): the
+    /// coarse bound is COARSE_K contiguous passes over n.
+    coarse: Vec<f32>,
+    /// n residual norms beyond the coarse components, ‖(x_i − μ) − U₈U₈ᵀ(x_i − μ)‖ (f32).
+    coarse_resid: Vec<f32>,
+    /// n × kp, row-major projections p_i (f32): the full bound of one row is contiguous.
     proj: Vec<f32>,
-    /// ‖p_i‖² of the stored f32 projections.
-    proj_norms: Vec<f32>,
     /// n residual norms ρ_i (f32).
     resid: Vec<f32>,
     /// max_i ‖x_i − μ‖.
@@ -195,6 +223,12 @@ struct Pruner {
 
 /// When more than n / PRUNE_FRACTION rows pass the PCA bound, the GEMV filter is used instead.
 const PRUNE_FRACTION: usize = 32;
+/// Components of the coarse PCA bound (read for every row; the full kp-component bound is
+/// evaluated only for the rows the coarse bound keeps).
+const COARSE_K: usize = 8;
+/// When more than n / COARSE_FRACTION rows pass the coarse bound, the full bound is evaluated
+/// for every row instead.
+const COARSE_FRACTION: usize = 8;
 
 impl NnIndex {
     /// Prepares the index; `rows` is n × d row-major (shared, not copied).
@@ -211,6 +245,11 @@ impl NnIndex {
             .map(|x| x.iter().map(|&v| f64::from(v) * f64::from(v)).sum())
             .collect();
         let max_row_norm = row_norms.iter().copied().fold(0.0, f64::max);
+        let quant = if n > PRUNE_FRACTION {
+            quant::Quant::build(&rows, n, d)
+        } else {
+            None
+        };
         NnIndex {
             n,
             d,
@@ -218,6 +257,7 @@ impl NnIndex {
             row_norms,
             max_row_norm,
             pruner,
+            quant,
             strategy: Strategy::Auto,
         }
     }
@@ -266,14 +306,20 @@ impl NnIndex {
             return None;
         }
         scratch.fit(self.n, self.d, self.subspace_dim());
-        if self.strategy == Strategy::Auto && self.n <= PRUNE_FRACTION {
+        let auto = matches!(self.strategy, Strategy::Auto | Strategy::AutoF32);
+        if auto && self.n <= PRUNE_FRACTION {
             return self.brute(h, scratch);
         }
-        if self.strategy == Strategy::Auto {
+        if auto {
             if let Some(p) = self.pruner.as_ref() {
-                if let Some((i, evals)) =
-                    p.search(&self.rows, self.d, h, self.n / PRUNE_FRACTION, scratch)
-                {
+                if let Some((i, evals)) = p.search(
+                    &self.rows,
+                    self.d,
+                    h,
+                    self.n / PRUNE_FRACTION,
+                    self.strategy == Strategy::Auto,
+                    scratch,
+                ) {
                     scratch.last = SearchStats {
                         exact_evaluations: evals,
                         strategy: Strategy::Auto,
@@ -282,7 +328,12 @@ impl NnIndex {
                 }
             }
         }
-        if self.strategy != Strategy::BruteForce {
+        if matches!(self.strategy, Strategy::Auto | Strategy::QuantFilter) {
+            if let Some(i) = self.quant_search(h, scratch) {
+                return Some(i);
+            }
+        }
+        if matches!(self.strategy, Strategy::AutoF32 | Strategy::GemvFilter) {
             if let Some((i, evals)) = self.gemv_filter(h, &mut scratch.dots) {
                 scratch.last = SearchStats {
                     exact_evaluations: evals,
@@ -300,6 +351,63 @@ impl NnIndex {
             strategy: Strategy::BruteForce,
         };
         brute_force(&self.rows, self.d, h)
+    }
+
+    /// The integer prefilter with its statistics; `None` without a prefilter (tiny n or d).
+    fn quant_search(&self, h: &[f32], scratch: &mut NnScratch) -> Option<usize> {
+        let (i, evals) = self.quant_filter(h, scratch)?;
+        scratch.last = SearchStats {
+            exact_evaluations: evals,
+            strategy: Strategy::QuantFilter,
+        };
+        Some(i)
+    }
+
+    /// Integer dot products `q_x·q_h` for every row, then the proven bracket of every distance
+    /// (see [`quant`]); exact distances only for rows whose lower bound is not above the
+    /// smallest upper bound. Returns (index, exact evaluations).
+    fn quant_filter(&self, h: &[f32], scratch: &mut NnScratch) -> Option<(usize, usize)> {
+        let q = self.quant.as_ref()?;
+        let (n, d) = (self.n, self.d);
+        let hq = scratch.hq.get_mut(..q.padded_dim())?;
+        let code = q.code_query(h, hq)?;
+        let idots = scratch.idots.get_mut(..n)?;
+        q.dots(hq, idots);
+        let h2 = code.sq_norm;
+        // Every f64 rounding (norms, scales, products, the combination, and the exact distance
+        // sq_dist itself) is below γ(‖x‖² + ‖h‖²).
+        let gamma = 8.0 * (d as f64 + 16.0) * f64::EPSILON;
+        let tiny = 1e-300;
+        let bracket = |i: usize, dot: i32, rn: f64| {
+            let (s, ex, an) = q.row(i);
+            let approx = rn + h2 - 2.0 * (s * code.scale) * f64::from(dot);
+            let err = 2.0 * (an * code.err + ex * code.norm) + gamma * (rn + h2) + tiny;
+            (approx, err)
+        };
+        let mut upper = f64::INFINITY;
+        for (i, (&dot, &rn)) in idots.iter().zip(&self.row_norms).enumerate() {
+            let (approx, err) = bracket(i, dot, rn);
+            upper = upper.min(approx + err);
+        }
+        let mut best: Option<(usize, f64)> = None;
+        let mut evals = 0usize;
+        for (i, ((&dot, &rn), x)) in idots
+            .iter()
+            .zip(&self.row_norms)
+            .zip(self.rows.chunks_exact(d))
+            .enumerate()
+        {
+            let (approx, err) = bracket(i, dot, rn);
+            if approx - err > upper {
+                continue;
+            }
+            evals += 1;
+            let dist = sq_dist(h, x);
+            if best.is_none_or(|(_, b)| dist < b) {
+                best = Some((i, dist));
+            }
+        }
+        best.map(|(i, _)| (i, evals))
     }
 
     /// f32 GEMV `X·h`, then exact distances only for rows whose approximate distance is within
@@ -390,9 +498,11 @@ impl NnIndex {
         }
         scratch.fit(n, d, self.subspace_dim());
         let query = |q: usize| queries.get(q * stride..q * stride + d);
-        let use_gemm = self.strategy != Strategy::BruteForce
-            && !(self.strategy == Strategy::Auto && n <= PRUNE_FRACTION);
+        let auto = matches!(self.strategy, Strategy::Auto | Strategy::AutoF32);
+        let use_gemm = self.strategy != Strategy::BruteForce && !(auto && n <= PRUNE_FRACTION);
+        let use_quant = matches!(self.strategy, Strategy::Auto | Strategy::QuantFilter);
         let mut start = 0usize;
+        let mut misses = 0usize;
         while start < out.len() {
             let end = (start + QUERY_BLOCK).min(out.len());
             // Pass 1: per-query PCA bound (Auto) or brute force; collect the rest for the GEMM.
@@ -401,11 +511,21 @@ impl NnIndex {
                 let q = select.get(j).copied().unwrap_or(j);
                 let Some(h) = query(q) else { continue };
                 if use_gemm {
-                    if self.strategy == Strategy::Auto {
+                    // After four PCA misses in a row the bound is probably useless for this
+                    // batch (isotropic data): it is retried only every 16th query (speed only;
+                    // every path is exact).
+                    let try_pca = self.strategy == Strategy::AutoF32 || misses < 4 || j % 16 == 0;
+                    if auto && try_pca {
                         if let Some(p) = self.pruner.as_ref() {
-                            if let Some((i, evals)) =
-                                p.search(&self.rows, d, h, n / PRUNE_FRACTION, scratch)
-                            {
+                            if let Some((i, evals)) = p.search(
+                                &self.rows,
+                                d,
+                                h,
+                                n / PRUNE_FRACTION,
+                                self.strategy == Strategy::Auto,
+                                scratch,
+                            ) {
+                                misses = 0;
                                 scratch.last = SearchStats {
                                     exact_evaluations: evals,
                                     strategy: Strategy::Auto,
@@ -415,9 +535,19 @@ impl NnIndex {
                                 }
                                 continue;
                             }
+                            misses += 1;
                         }
                     }
-                    if self.gemm_safe(h).is_some() {
+                    if use_quant {
+                        // The integer prefilter reads a quarter of the bytes of one f32 pass per
+                        // query, which is faster than a share of the blocked f32 GEMM.
+                        if let Some(i) = self.quant_search(h, scratch) {
+                            if let Some(o) = out.get_mut(j) {
+                                *o = Some(i);
+                            }
+                            continue;
+                        }
+                    } else if self.gemm_safe(h).is_some() {
                         if let (Some(dst), Some(id)) = (
                             scratch.block_q.get_mut(gathered * d..(gathered + 1) * d),
                             scratch.block_ids.get_mut(gathered),
@@ -487,14 +617,20 @@ impl NnIndex {
         }
     }
 
-    /// Bytes of this index's own buffers (row norms and the PCA pruning structure), beyond the
-    /// shared source rows.
+    /// Bytes of this index's own buffers (row norms, the PCA pruning structure and the integer
+    /// prefilter), beyond the shared source rows.
     pub fn extra_bytes(&self) -> usize {
         let p = self.pruner.as_ref().map_or(0, |p| {
             8 * (p.mean.len() + p.basis.len())
-                + 4 * (p.proj.len() + p.proj_norms.len() + p.resid.len())
+                + 4 * (p.proj.len() + p.coarse.len() + p.coarse_resid.len() + p.resid.len())
         });
-        8 * self.row_norms.len() + p
+        let q = self.quant.as_ref().map_or(0, quant::Quant::bytes);
+        8 * self.row_norms.len() + p + q
+    }
+
+    /// Whether the integer prefilter was built.
+    pub fn has_quant(&self) -> bool {
+        self.quant.is_some()
     }
 }
 
@@ -617,8 +753,10 @@ impl Pruner {
         }
 
         // Project every row: P = (X − μ) U, in f64 blocks.
+        let k1 = COARSE_K.min(kp);
         let mut proj = vec![0.0f32; n * kp];
-        let mut proj_norms = vec![0.0f32; n];
+        let mut coarse = vec![0.0f32; n * k1];
+        let mut coarse_resid = vec![0.0f32; n];
         let mut resid = vec![0.0f32; n];
         let mut r_max = 0.0f64;
         let block = PROJECT_BLOCK.min(n);
@@ -651,20 +789,21 @@ impl Pruner {
                 };
                 let c2: f64 = xr.iter().map(|v| v * v).sum();
                 let p2: f64 = pr.iter().map(|v| v * v).sum();
+                let p2_coarse: f64 = pr.iter().take(k1).map(|v| v * v).sum();
                 r_max = r_max.max(c2.sqrt());
                 if let Some(rho) = resid.get_mut(i) {
                     *rho = (c2 - p2).max(0.0).sqrt() as f32;
                 }
-                let mut pn = 0.0f64;
-                for (j, &v) in pr.iter().enumerate() {
-                    let v32 = v as f32;
-                    pn += f64::from(v32) * f64::from(v32);
-                    if let Some(o) = proj.get_mut(j * n + i) {
-                        *o = v32;
-                    }
+                if let Some(rho) = coarse_resid.get_mut(i) {
+                    *rho = (c2 - p2_coarse).max(0.0).sqrt() as f32;
                 }
-                if let Some(o) = proj_norms.get_mut(i) {
-                    *o = pn as f32;
+                for (j, &v) in pr.iter().enumerate() {
+                    if let Some(o) = proj.get_mut(i * kp + j) {
+                        *o = v as f32;
+                    }
+                    if let Some(o) = coarse.get_mut(j * n + i).filter(|_| j < k1) {
+                        *o = v as f32;
+                    }
                 }
             }
             start += b;
@@ -681,8 +820,9 @@ impl Pruner {
             kp,
             mean,
             basis,
+            coarse,
+            coarse_resid,
             proj,
-            proj_norms,
             resid,
             r_max,
             slack_coef,
@@ -698,6 +838,7 @@ impl Pruner {
         d: usize,
         h: &[f32],
         max_evals: usize,
+        coarse_first: bool,
         scratch: &mut NnScratch,
     ) -> Option<(usize, usize)> {
         let kp = self.kp;
@@ -730,44 +871,76 @@ impl Pruner {
         ph32.iter_mut()
             .zip(ph.iter())
             .for_each(|(o, &v)| *o = v as f32);
-        let ph2 = ph32.iter().map(|&v| v * v).sum::<f32>();
+        let k1 = COARSE_K.min(kp);
+        let p2_coarse: f64 = ph.iter().take(k1).map(|v| v * v).sum();
+        let rho1_h = (c2 - p2_coarse).max(0.0).sqrt() as f32;
 
-        // L_i = ‖p_i‖² + ‖p_h‖² − 2 p_i·p_h + (ρ_h − ρ_i)², one f32 GEMV.
-        faer::linalg::matmul::matmul(
-            MatMut::from_column_major_slice_mut(&mut *bounds, n, 1),
-            Accum::Replace,
-            MatRef::from_column_major_slice(&self.proj, n, kp),
-            MatRef::from_column_major_slice(ph32, kp, 1),
-            -2.0f32,
-            Par::Seq,
-        );
-        let mut best_i = 0usize;
-        let mut best_l = f32::INFINITY;
-        for (i, ((l, &pn), &rho)) in bounds
+        // Coarse bound L'_i = ‖p_h − p_i‖² over the first k1 components + (ρ'_h − ρ'_i)²
+        // (ρ' the residual beyond them): a lower bound on ‖h − x_i‖² for the same reason as
+        // L_i, from k1 + 1 values per row (column-major: contiguous passes over n).
+        bounds
             .iter_mut()
-            .zip(&self.proj_norms)
-            .zip(&self.resid)
-            .enumerate()
-        {
-            let dr = rho_h - rho;
-            *l += pn + ph2 + dr * dr;
-            if *l < best_l {
-                best_l = *l;
+            .zip(&self.coarse_resid)
+            .for_each(|(l, &rho)| {
+                let dr = rho1_h - rho;
+                *l = dr * dr;
+            });
+        for (col, &pj) in self.coarse.chunks_exact(n).zip(ph32.iter()).take(k1) {
+            bounds.iter_mut().zip(col).for_each(|(l, &p)| {
+                let t = pj - p;
+                *l += t * t;
+            });
+        }
+        let full = |i: usize| -> f32 {
+            let Some(p) = self.proj.get(i * kp..(i + 1) * kp) else {
+                return 0.0;
+            };
+            let mut acc = [0.0f32; LANES];
+            for (pc, hc) in p.chunks_exact(LANES).zip(ph32.chunks_exact(LANES)) {
+                for q in 0..LANES {
+                    let t = hc[q] - pc[q];
+                    acc[q] += t * t;
+                }
+            }
+            let dr = rho_h - self.resid.get(i).copied().unwrap_or(0.0);
+            acc.iter().sum::<f32>() + dr * dr
+        };
+        let (mut best_i, mut best_l) = (0usize, f32::INFINITY);
+        for (i, &l) in bounds.iter().enumerate() {
+            if l < best_l {
+                best_l = l;
                 best_i = i;
             }
         }
-
         let slack = self.slack_coef * scale2 + 1e-37;
         let mut best_d = sq_dist(h, rows.get(best_i * d..(best_i + 1) * d)?);
         let mut thr = (best_d * (1.0 + 1e-4) + slack) as f32;
-        // Give up early (before any further exact distance) when the bound cannot prune.
-        if bounds.iter().filter(|&&l| l <= thr).count() > max_evals {
-            return None;
+        // Too many rows pass the coarse bound: the full bound for every row instead.
+        let coarse_pass = bounds.iter().filter(|&&l| l <= thr).count();
+        let refined = !coarse_first || coarse_pass > n / COARSE_FRACTION;
+        if refined {
+            for (i, l) in bounds.iter_mut().enumerate() {
+                *l = full(i);
+            }
+            // Give up early (before any further exact distance) when the bound cannot prune.
+            if bounds.iter().filter(|&&l| l <= thr).count() > max_evals {
+                return None;
+            }
         }
         let mut evals = 1usize;
+        let mut checked = 0usize;
         for (i, (&l, x)) in bounds.iter().zip(rows.chunks_exact(d)).enumerate() {
             if l > thr || i == best_i {
                 continue;
+            }
+            if !refined {
+                if full(i) > thr {
+                    continue;
+                }
+                checked += 1;
+                if checked > max_evals {
+                    return None;
+                }
             }
             let dist = sq_dist(h, x);
             evals += 1;

@@ -9,7 +9,13 @@ use steermap::nn::{NnIndex, QUERY_BLOCK, Strategy, brute_force};
 use steermap::synth::Rng;
 use steermap::{ArtifactBuilder, Prepared};
 
-const STRATEGIES: [Strategy; 3] = [Strategy::Auto, Strategy::GemvFilter, Strategy::BruteForce];
+const STRATEGIES: [Strategy; 5] = [
+    Strategy::Auto,
+    Strategy::AutoF32,
+    Strategy::QuantFilter,
+    Strategy::GemvFilter,
+    Strategy::BruteForce,
+];
 
 fn check_many(rows: &[f32], d: usize, queries: &[f32]) {
     let m = queries.len() / d;

@@ -35,7 +35,12 @@ fn check(rows: &[f32], d: usize, queries: &[Vec<f32>]) -> usize {
         // `Strategy::BruteForce` for a single query *is* `brute_force` (comparing them would test
         // nothing); the pruned strategies are checked against it here, and `brute_force` itself
         // against hand-derived answers in nn.rs's unit tests.
-        for strategy in [Strategy::GemvFilter, Strategy::Auto] {
+        for strategy in [
+            Strategy::GemvFilter,
+            Strategy::QuantFilter,
+            Strategy::AutoF32,
+            Strategy::Auto,
+        ] {
             idx.set_strategy(strategy);
             assert_eq!(idx.search(q, &mut scratch), want, "{strategy:?}");
         }
@@ -46,7 +51,13 @@ fn check(rows: &[f32], d: usize, queries: &[Vec<f32>]) -> usize {
     let flat: Vec<f32> = queries.iter().flatten().copied().collect();
     let want: Vec<Option<usize>> = queries.iter().map(|q| brute_force(rows, d, q)).collect();
     let reversed: Vec<usize> = (0..queries.len()).rev().collect();
-    for strategy in [Strategy::GemvFilter, Strategy::BruteForce, Strategy::Auto] {
+    for strategy in [
+        Strategy::GemvFilter,
+        Strategy::QuantFilter,
+        Strategy::AutoF32,
+        Strategy::BruteForce,
+        Strategy::Auto,
+    ] {
         idx.set_strategy(strategy);
         let mut got = vec![Some(usize::MAX); queries.len()];
         idx.search_many(&flat, d, &[], &mut got, &mut scratch);

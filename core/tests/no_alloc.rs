@@ -26,6 +26,15 @@ unsafe impl GlobalAlloc for Counting {
     }
 }
 
+/// Every search strategy (the prefilters, the blocked GEMM, brute force).
+const ALL: [Strategy; 5] = [
+    Strategy::Auto,
+    Strategy::AutoF32,
+    Strategy::QuantFilter,
+    Strategy::GemvFilter,
+    Strategy::BruteForce,
+];
+
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
@@ -83,7 +92,7 @@ fn apply_does_not_allocate() {
         );
         // The blocked batch path (one GEMM over every steered token of every call).
         let mut prepared = prepared;
-        for strategy in [Strategy::Auto, Strategy::GemvFilter, Strategy::BruteForce] {
+        for strategy in ALL {
             prepared.set_nn_strategy(strategy);
             let calls = 8;
             let mut scratch = prepared.scratch_for_batch(calls);
@@ -103,7 +112,7 @@ fn apply_does_not_allocate() {
             );
         }
         let mut s = Steerer::new(&artifact);
-        for strategy in [Strategy::Auto, Strategy::GemvFilter, Strategy::BruteForce] {
+        for strategy in ALL {
             s.set_nn_strategy(strategy);
             let mut h: Vec<f32> = (0..5 * d).map(|_| rnd()).collect();
             let before = ALLOCS.load(Ordering::SeqCst);
@@ -136,7 +145,7 @@ fn apply_on_a_fresh_thread_does_not_allocate() {
         scope
             .spawn(|| {
                 let mut h: Vec<f32> = (0..d).map(|i| i as f32 / 64.0).collect();
-                for strategy in [Strategy::GemvFilter, Strategy::Auto] {
+                for strategy in ALL {
                     s.set_nn_strategy(strategy);
                     let before = ALLOCS.load(Ordering::SeqCst);
                     s.apply(0, &mut h, 1, 0.5).unwrap();
