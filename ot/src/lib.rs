@@ -10,6 +10,7 @@ pub mod cost;
 mod error;
 pub mod exact;
 mod fastmath;
+pub mod gate;
 pub mod lowrank;
 mod par;
 pub mod prof;

@@ -26,6 +26,7 @@ use pyo3::types::{PyBool, PyBytes, PyInt, PyList};
 
 use steermap::{Artifact, Error, ErrorCode, Prepared, Scratch};
 
+mod gate;
 mod ot;
 mod ot_lowrank;
 
@@ -877,6 +878,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(error_codes, m)?)?;
     ot::register(m)?;
     ot_lowrank::register(m)?;
+    gate::register(m)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }
