@@ -1,8 +1,13 @@
 """Regenerate the demo policies: scripted demos -> stock ``lerobot-train`` (tiny SmolVLA, CPU) -> checkpoints.
 
-    cd examples && python -m paper_demo.train --work outputs/paper_demo_train --seed 0   # -> checkpoints/seed0
-    cd examples && python -m paper_demo.train --work outputs/paper_demo_train --seed 1 --skip_demos
-    cd examples && python -m paper_demo.train --work outputs/paper_demo_train --seed 2 --skip_demos
+    cd examples && python -m paper_demo.train --work outputs/paper_demo_train --seed 1 --finetune 400@5e-4
+    cd examples && python -m paper_demo.train --work outputs/paper_demo_train --seed 2 --skip_demos --finetune 400@5e-4
+    ... --resume      # after an interruption: go on from the last checkpoint (every --save_freq steps)
+
+The recipe of the shipped seeds 1 and 2 (``checkpoints/seed<N>/training.json``): 3000 steps from
+scratch at lr 1e-3 (``--steps 3000``, the default), then 400 steps at lr 5e-4 from that result
+(``--finetune 400@5e-4``), batch 32; seed 0 ran the same two stages, its first stage on the
+previous demonstrations (see its ``training.json``).
 
 The three shipped policies share one set of demonstrations (``--demo_seed``, default 0) and
 differ in the training seed (initialisation, batch order, flow noise).
@@ -13,6 +18,12 @@ own training entry point (``lerobot.scripts.lerobot_train``, the code behind ``l
 local dataset, on CPU, no hub, no wandb; (4) copy ``pretrained_model`` (safetensors + configs) and the
 VLM description into ``--ship`` (default: this example's ``checkpoint/``) with a relative VLM path;
 (5) measure the success rate on the held-out init states (:func:`.policy.success_rate`).
+
+Training runs through :mod:`.fast_loading` (``lerobot_train`` with a bit-identical, faster frame
+query; ``--stock_loader`` runs the unpatched entry point). Each stage keeps a checkpoint every
+``--save_freq`` steps and a ``sessions.json`` (wall seconds per session), so ``--resume`` can
+spread a long training over several sessions: LeRobot restores the weights, optimizer,
+scheduler, RNG states and the sampler's position (``--resume=true --config_path=...``).
 """
 
 from __future__ import annotations
@@ -50,7 +61,15 @@ def policy_args(vlm_dir: Path) -> list[str]:
 
 
 def train_args(
-    dataset_root: Path, vlm_dir: Path, out: Path, steps: int, batch_size: int, seed: int, lr: float, init=None
+    dataset_root: Path,
+    vlm_dir: Path,
+    out: Path,
+    steps: int,
+    batch_size: int,
+    seed: int,
+    lr: float,
+    init=None,
+    save_freq: int | None = None,
 ) -> list[str]:
     arch = [f"--policy.path={init}"] if init else policy_args(vlm_dir)
     return [
@@ -69,7 +88,7 @@ def train_args(
         f"--seed={seed}",
         "--num_workers=0",
         "--wandb.enable=false",
-        f"--save_freq={steps}",
+        f"--save_freq={save_freq or steps}",
         "--log_freq=100",
         f"--output_dir={out}",
         "--job_name=paper_demo",
@@ -97,11 +116,107 @@ def ship(pretrained: Path, vlm_dir: Path, dest: Path) -> Path:
     return dest
 
 
+def _last_step(out: Path) -> int:
+    f = out / "checkpoints" / "last" / "training_state" / "training_step.json"
+    return int(json.loads(f.read_text())["step"]) if f.exists() else 0
+
+
+def _sessions(out: Path) -> list:
+    f = out / "sessions.json"
+    return json.loads(f.read_text()) if f.exists() else []
+
+
+def run_stage(
+    demos: Path,
+    vlm: Path,
+    out: Path,
+    steps: int,
+    batch_size: int,
+    seed: int,
+    lr: float,
+    init: Path | None,
+    save_freq: int,
+    resume: bool,
+    stock_loader: bool = False,
+) -> dict:
+    """One ``lerobot_train`` run into ``out`` (fresh, or resumed from ``out``'s last checkpoint);
+    returns {steps, lr, init, seconds, sessions}. A finished stage is not rerun under ``resume``."""
+    done = _last_step(out) if resume else 0
+    if done > 0 and not (out / "sessions.json").exists():  # checkpoints written by another command
+        note = "an earlier session not run by this script: its time is not known here"
+        (out / "sessions.json").write_text(
+            json.dumps([{"started": None, "seconds": None, "from_step": 0, "to_step": done, "note": note}], indent=2)
+        )
+    cwd = None
+    if init is not None:  # run from inside a copy: a shipped config names the VLM as "vlm" (relative)
+        cwd = out.parent / f"{out.name}-init"
+        if not (resume and cwd.exists()):
+            if cwd.exists():
+                shutil.rmtree(cwd)
+            shutil.copytree(init, cwd)
+    if done >= steps:
+        print(f"[train] {out.name}: already at step {done} of {steps}", flush=True)
+    else:
+        if done > 0:
+            cfg = out / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+            args = ["--resume=true", f"--config_path={cfg}"]
+            print(f"[train] {out.name}: resuming at step {done} of {steps}", flush=True)
+        else:
+            if out.exists():
+                shutil.rmtree(out)
+            args = train_args(demos, vlm, out, steps, batch_size, seed, lr, cwd, save_freq)
+        entry = "lerobot.scripts.lerobot_train" if stock_loader else "paper_demo.fast_loading"
+        cmd = [sys.executable, "-m", entry, *args]
+        print("[train] " + " ".join(cmd), flush=True)
+        env = dict(
+            os.environ,
+            OMP_NUM_THREADS="1",
+            HF_HUB_OFFLINE="1",
+            HF_DATASETS_OFFLINE="1",
+            PYTHONPATH=os.pathsep.join([str(HERE.parent), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep),
+        )
+        started, t = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), time.time()
+        subprocess.run(cmd, check=True, env=env, cwd=cwd)
+        out.mkdir(parents=True, exist_ok=True)
+        sessions = [
+            *_sessions(out),
+            {
+                "started": started,
+                "seconds": round(time.time() - t),
+                "from_step": done,
+                "to_step": _last_step(out),
+                "loader": "stock" if stock_loader else "fast_loading",
+            },
+        ]
+        (out / "sessions.json").write_text(json.dumps(sessions, indent=2))
+    sessions = _sessions(out)
+    known = [s["seconds"] for s in sessions]
+    return {
+        "steps": steps,
+        "lr": lr,
+        "init": str(init) if init is not None else None,
+        # None when a session's time is not known (see its "note"): never a partial sum
+        "seconds": None if None in known else sum(known),
+        "sessions": sessions,
+    }
+
+
+def parse_finetune(text: str | None) -> tuple[int, float] | None:
+    """``"400@5e-4"`` -> (400, 5e-4)."""
+    if not text:
+        return None
+    steps, _, lr = text.partition("@")
+    try:
+        return int(steps), float(lr)
+    except ValueError:
+        raise SystemExit(f"--finetune wants STEPS@LR (e.g. 400@5e-4), got {text!r}") from None
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--work", default="outputs/paper_demo_train")
     p.add_argument("--ship", default=None, help="default: checkpoints/seed<SEED>")
-    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--batch_size", type=int, default=32)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0, help="training seed")
@@ -114,7 +229,12 @@ def main(argv=None) -> int:
         default=None,
         help="fine-tune this checkpoint (a directory written by this script) instead of training from scratch",
     )
+    p.add_argument("--finetune", default=None, help="a second stage STEPS@LR from the first stage's result")
+    p.add_argument("--save_freq", type=int, default=500, help="checkpoint every N steps (what --resume resumes)")
+    p.add_argument("--resume", action="store_true", help="go on from each stage's last checkpoint in WORK")
+    p.add_argument("--stock_loader", action="store_true", help="LeRobot's unpatched frame query (slower)")
     a = p.parse_args(argv)
+    finetune = parse_finetune(a.finetune)
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
 
@@ -127,9 +247,9 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     vlm = write_tiny_vlm_dir(work / "vlm")
     demos = work / "demos"
+    demo_json = work / "demos.json"
     t0 = time.time()
-    demo_info = None
-    if not a.skip_demos:
+    if not a.skip_demos and not (a.resume and demo_json.exists()):
         if demos.exists():
             shutil.rmtree(demos)
         ds, ok = collect(demos, repeats=a.repeats, seed=a.demo_seed)
@@ -138,48 +258,63 @@ def main(argv=None) -> int:
             f" ({time.time() - t0:.0f} s)",
             flush=True,
         )
-        demo_info = {
-            "episodes": ds.num_episodes,
-            "frames": ds.num_frames,
-            "scripted_success": ok,
-            "repeats": a.repeats,
-            "demo_seed": a.demo_seed,
-            "seconds": round(time.time() - t0),
-        }
+        demo_json.write_text(
+            json.dumps(
+                {
+                    "episodes": ds.num_episodes,
+                    "frames": ds.num_frames,
+                    "scripted_success": ok,
+                    "repeats": a.repeats,
+                    "demo_seed": a.demo_seed,
+                    "seconds": round(time.time() - t0),
+                },
+                indent=2,
+            )
+        )
+    demo_info = json.loads(demo_json.read_text()) if demo_json.exists() else None
     out = work / f"run-seed{a.seed}"
-    if out.exists():
-        shutil.rmtree(out)
-    t1 = time.time()
-    init = cwd = None
-    if a.init:  # a copy, run from inside it: its config and tokenizer name the VLM as "vlm" (relative)
-        init = work / f"init-seed{a.seed}"
-        if init.exists():
-            shutil.rmtree(init)
-        shutil.copytree(Path(a.init).resolve(), init)
-        cwd = init
-    cmd = [
-        sys.executable,
-        "-m",
-        "lerobot.scripts.lerobot_train",
-        *train_args(demos, vlm, out, a.steps, a.batch_size, a.seed, a.lr, init),
+    init = Path(a.init).resolve() if a.init else None
+    stages = [
+        run_stage(demos, vlm, out, a.steps, a.batch_size, a.seed, a.lr, init, a.save_freq, a.resume, a.stock_loader)
     ]
-    print("[train] " + " ".join(cmd), flush=True)
-    env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1", HF_DATASETS_OFFLINE="1")
-    subprocess.run(cmd, check=True, env=env, cwd=cwd)
-    train_s = time.time() - t1
+    if finetune:
+        ft = work / f"run-seed{a.seed}-finetune"
+        first = out / "checkpoints" / "last" / "pretrained_model"
+        stages.append(
+            run_stage(
+                demos,
+                vlm,
+                ft,
+                finetune[0],
+                a.batch_size,
+                a.seed,
+                finetune[1],
+                first,
+                a.save_freq,
+                a.resume,
+                a.stock_loader,
+            )
+        )
+        stages[-1]["init"] = "the first stage's result"
+        out = ft
+    train_s = None if any(s["seconds"] is None for s in stages) else sum(s["seconds"] for s in stages)
     pretrained = out / "checkpoints" / "last" / "pretrained_model"
     dest = ship(pretrained, vlm, Path(a.ship) if a.ship else CHECKPOINTS / f"seed{a.seed}")
-    print(f"[train] lerobot-train: {a.steps} steps in {train_s:.0f} s; shipped to {dest}", flush=True)
+    steps = sum(s["steps"] for s in stages)
+    print(f"[train] lerobot-train: {steps} steps in {train_s} s; shipped to {dest}", flush=True)
     from .policy import success_rate
 
     sr = success_rate(dest, n_per_task=a.eval_episodes)
     info = {
-        "steps": a.steps,
+        "steps": steps,
         "batch_size": a.batch_size,
         "lr": a.lr,
         "seed": a.seed,
         "init": str(a.init) if a.init else None,
-        "train_seconds": round(train_s),
+        "from_scratch": a.init is None,
+        "stages": stages,
+        "train_seconds": train_s,
+        "machine": f"{os.cpu_count()} CPU cores shared with other jobs, torch threads 1",
         "demos": demo_info,
         "demo_seed": a.demo_seed,
         "eval_init_states": f"the first {a.eval_episodes} held-out init states per task (40.., never in a demo)",
