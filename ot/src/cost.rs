@@ -84,6 +84,7 @@ pub fn sqeuclidean_cost(xs: Mat<'_>, xt: Mat<'_>, threads: usize) -> Result<Vec<
     }
     check_finite("source samples", xs.data)?;
     check_finite("target samples", xt.data)?;
+    let _span = crate::prof::span("cost matrix");
     let (n, m) = (xs.rows, xt.rows);
     let len = dense_len(n, m)?;
     let sq = |x: Mat<'_>| -> Vec<f64> {

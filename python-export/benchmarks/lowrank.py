@@ -94,8 +94,12 @@ def main() -> None:
     for n in args.n or [1000]:
         xs, xt = tails_data(n, args.d, args.seed)
         for name in ("native",) if args.skip_pot else ("pot", "native"):
-            print(f"[run] n={n} d={args.d} {name} ...", flush=True)
+            load0 = os.getloadavg()[0]
+            print(f"[run] n={n} d={args.d} {name} (load {load0:.2f}) ...", flush=True)
+            c0 = time.process_time()
             factors, dt, info = run_pot(xs, xt) if name == "pot" else run_native(xs, xt, args.threads)
+            info["cpu_seconds"] = time.process_time() - c0
+            info["load"] = [load0, os.getloadavg()[0]]
             images = lowrank_barycentric(*factors, xt)
             np.save(args.out / f"n{n}-{name}-images.npy", images)
             rec = {
@@ -118,9 +122,9 @@ def table(out: Path) -> str:
         r = json.loads(f.read_text())
         recs[(r["n"], r["side"])] = r
     lines = [
-        "| n = m | d | side | fit time / step (s) | 10 steps (s, 10 x step) | Dykstra iterations | "
-        "steps at numItermax | image diff vs POT | speed-up vs POT |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| n = m | d | side | fit time / step (s) | CPU (s) | load (1 min) | 10 steps (s, 10 x step) | "
+        "Dykstra iterations | steps at numItermax | image diff vs POT | speed-up vs POT |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for (n, side), r in sorted(recs.items()):
         pot = recs.get((n, "pot"))
@@ -131,8 +135,10 @@ def table(out: Path) -> str:
             diff = f"{np.mean(np.linalg.norm(y - y0, axis=1) / np.linalg.norm(y0, axis=1)):.2e}"
             speed = f"{pot['seconds'] / r['seconds']:.1f}x"
         info = r["info"]
+        cpu = f"{info['cpu_seconds']:.1f}" if "cpu_seconds" in info else ""
+        load = "–".join(f"{x:.1f}" for x in info.get("load", []))
         lines.append(
-            f"| {n} | {r['d']} | {side} | {r['seconds']:.1f} | {10 * r['seconds']:.0f} | "
+            f"| {n} | {r['d']} | {side} | {r['seconds']:.1f} | {cpu} | {load} | {10 * r['seconds']:.0f} | "
             f"{info.get('dykstra_iterations', '—')} | {info['steps_at_numItermax']} | {diff} | {speed} |"
         )
     return "\n".join(lines)

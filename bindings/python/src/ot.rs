@@ -150,6 +150,7 @@ fn ot_sinkhorn<'py>(
     info.set_item("converged", sol.converged)?;
     info.set_item("marginal_error", sol.marginal_error)?;
     info.set_item("rescued_passes", sol.rescued_passes)?;
+    info.set_item("absorptions", sol.absorptions)?;
     info.set_item("reg", reg)?;
     info.set_item("f", PyArray1::from_vec(py, sol.f))?;
     info.set_item("g", PyArray1::from_vec(py, sol.g))?;
