@@ -1,6 +1,7 @@
-"""Gate benchmark: the scikit-learn gate (fit/gate.py) against one OT solve, same data, one run.
+"""Gate benchmark: the scikit-learn gate (eleven and six SVM fits) and the native gate, same data,
+one run, per n:
 
-    nice -n 10 python python-export/benchmarks/gate.py --n 3500 --d 720 --solver emd
+    nice -n 10 python python-export/benchmarks/gate.py --n 1000 --n 3500 --d 720
 
 Data: two tails of ``n`` rows each in R^d. ``--data overlap`` (default) draws N(0, I) with the
 source tail shifted by ``--shift`` along a random unit direction (Bayes accuracy Phi(shift/2), about
@@ -8,11 +9,16 @@ source tail shifted by ``--shift`` along a random unit direction (Bayes accuracy
 ``--data synthetic`` takes the high and low speed tails of ``steermap_export.data.make_synthetic``
 (well separated clusters).
 
-Timed, the reference last: ``fit_gate`` as the fitter runs it (calibration + out-of-fold accuracy,
-libsvm on a precomputed Gram matrix), other scikit-learn candidates (a larger libsvm kernel cache,
-liblinear's hinge-loss LinearSVC), ``transport.solve`` at the same n and d, and the gate as it was
-before (``SVC(kernel="linear")``); each gate with ``max |p - p_ref|`` over held-out rows against
-the linear-kernel gate.
+Timed per n, in this order (``--skip`` leaves any out): ``sklearn-11`` -- the gate as it was
+(CalibratedClassifierCV on the Gram-matrix SVC, then ``cross_val_predict`` again for the
+out-of-fold accuracy: 11 SVM fits); ``sklearn-6`` -- ``fit_gate(backend="sklearn")`` (the
+calibration's out-of-fold values reused: 6 fits, same numbers); ``native`` --
+``fit_gate(backend="native")``. Optional: ``cached`` (libsvm with a 4 GB kernel cache),
+``liblinear`` (LinearSVC hinge, a different problem), ``reference`` (``SVC(kernel="linear")``,
+the gate before the Gram matrix), and ``--solver NAME`` (``transport.solve`` at the same n, d).
+Each row: wall and CPU seconds (CPU of this process, all threads: wall time lies on a loaded
+machine), SVM iterations, ``max |p - p_sklearn-11|`` over held-out rows; the load average
+(``uptime``) is printed before every row. Ratios against ``sklearn-11`` close each n.
 """
 
 from __future__ import annotations
@@ -94,6 +100,22 @@ def variant_liblinear(X, y, Xte, C, cv, seed):
     return m.predict_proba(Xte)[:, 1]
 
 
+def sklearn_eleven_fits(X, y, C, cv, seed):
+    """fit_gate before issue 13's six-fit change: CalibratedClassifierCV (6 fits) + cross_val_predict
+    (5 more) on the Gram-matrix SVC. Returns (calibrated model, out-of-fold decision values)."""
+    from steermap_export.fit.gate import _svc
+
+    m = _calibrated(_svc(C), X, y, cv, seed)
+    s_oof = cross_val_predict(_svc(C), X, y, cv=_cv(cv, seed), method="decision_function")
+    return m, s_oof
+
+
+def load() -> str:
+    import os
+
+    return "load {:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
+
+
 CPU = {}  # what -> CPU seconds of this process (all its threads): wall time lies on a loaded machine
 
 
@@ -104,68 +126,103 @@ def timed(fn, *a, **kw):
     return time.perf_counter() - t0, out
 
 
+def run_n(a, n: int) -> list[dict]:
+    if a.data == "overlap":
+        Xs, Xt, Hs, Ht = overlap_tails(n, a.d, a.shift, a.seed)
+    else:
+        Xs, Xt, Hs, Ht = synthetic_tails(n, a.d, a.seed)
+    X = np.concatenate([Xs, Xt])
+    y = np.r_[np.ones(len(Xs), np.int64), np.zeros(len(Xt), np.int64)]
+    Xte = np.concatenate([Hs, Ht])
+    rows: list[dict] = []
+    ref = {}
+
+    def row(key, name, sec, proba=None, iterations=None, extra=""):
+        diff = None if proba is None or "p" not in ref else float(np.max(np.abs(proba - ref["p"])))
+        cpu = CPU.get("last")
+        rows.append(
+            {
+                "n": n,
+                "key": key,
+                "what": name,
+                "seconds": round(sec, 3),
+                "cpu_seconds": None if cpu is None else round(cpu, 3),
+                "iterations": iterations,
+                "max_abs_dp": diff,
+                "note": extra,
+                "load": load(),
+            }
+        )
+        d = "" if diff is None else f"  max|dp| = {diff:.2e}"
+        print(f"  {name:<52} {sec:9.2f} s wall {cpu:9.2f} s CPU{d}  {extra}", flush=True)
+
+    print(f"n = {n} per tail, d = {a.d}, data = {a.data}, C = {a.C}, cv = {a.cv}", flush=True)
+    if "sklearn-11" not in a.skip:
+        print(f"  [{load()}]", flush=True)
+        sec, (m, s_oof) = timed(sklearn_eleven_fits, X, y, a.C, a.cv, a.seed)
+        ref["p"] = m.predict_proba(Xte)[:, 1]
+        it = int(m.calibrated_classifiers_[0].estimator.named_steps["svm"].n_iter_[0])
+        row("sklearn-11", "sklearn gate, 11 fits (calibration + OOF again)", sec, None, [it], "all-rows fit")
+    for key, backend, name in (
+        ("sklearn-6", "sklearn", "sklearn gate, 6 fits (fit_gate backend=sklearn)"),
+        ("native", "native", "native gate (fit_gate backend=native)"),
+    ):
+        if key in a.skip:
+            continue
+        print(f"  [{load()}]", flush=True)
+        sec, gate = timed(fit_gate, Xs, Xt, C=a.C, cv=a.cv, seed=a.seed, oof_accuracy=True, backend=backend)
+        row(key, name, sec, gate.proba(Xte), gate.iterations, f"oof acc {gate.oof_accuracy:.3f}")
+    variants = {
+        "cached": ("linear-kernel gate, cache_size=4000 MB (calib. + OOF)", variant_cached),
+        "liblinear": ("LinearSVC hinge, liblinear (calibration only)", variant_liblinear),
+    }
+    for key, (name, fn) in variants.items():
+        if key not in a.include:
+            continue
+        print(f"  [{load()}]", flush=True)
+        sec, p = timed(fn, X, y, Xte, a.C, a.cv, a.seed)
+        row(key, name, sec, p)
+    for name in a.solver or []:
+        if name not in transport.SOLVERS:
+            print(f"{name}: not a solver here (known: {', '.join(transport.SOLVERS)})")
+            continue
+        print(f"  [{load()}]", flush=True)
+        sec, res = timed(transport.solve, name, Xs, Xt)
+        row(f"solve:{name}", f"transport.solve({name!r})", sec, None, None, f"converged={res.info.get('converged')}")
+    if "reference" in a.include:
+        print(f"  [{load()}]", flush=True)
+        sec, (w, b, A, B, n_sv) = timed(linear_kernel_gate, Xs, Xt, a.C, a.cv, a.seed)
+        p = 1.0 / (1.0 + np.exp(A * (Xte @ w + b) + B))
+        row("reference", "linear-kernel gate (before the Gram matrix)", sec, p, None, f"{n_sv} SVs")
+    base = next((r for r in rows if r["key"] == "sklearn-11"), None)
+    if base is not None:
+        for r in rows:
+            if r is not base and r["cpu_seconds"]:
+                print(
+                    f"  ratio {base['key']} / {r['key']}: wall {base['seconds'] / r['seconds']:.1f}x, "
+                    f"CPU {base['cpu_seconds'] / r['cpu_seconds']:.1f}x",
+                    flush=True,
+                )
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--n", type=int, default=3500, help="rows per tail")
+    ap.add_argument("--n", type=int, action="append", help="rows per tail (repeatable; default 1000 and 3500)")
     ap.add_argument("--d", type=int, default=720)
     ap.add_argument("--data", choices=("overlap", "synthetic"), default="overlap")
     ap.add_argument("--shift", type=float, default=2.0)
     ap.add_argument("--C", type=float, default=0.1)
     ap.add_argument("--cv", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--solver", action="append", help="transport.solve names to time (default: emd)")
-    ap.add_argument("--skip", action="append", default=[], help="leave out: cached, liblinear, reference")
+    ap.add_argument("--solver", action="append", help="transport.solve names to time too (e.g. emd)")
+    ap.add_argument("--skip", action="append", default=[], help="leave out: sklearn-11, sklearn-6, native")
+    ap.add_argument("--include", action="append", default=[], help="add: cached, liblinear, reference")
     ap.add_argument("--json", help="write the rows here")
     a = ap.parse_args(argv)
-    if a.data == "overlap":
-        Xs, Xt, Hs, Ht = overlap_tails(a.n, a.d, a.shift, a.seed)
-    else:
-        Xs, Xt, Hs, Ht = synthetic_tails(a.n, a.d, a.seed)
-    X = np.concatenate([Xs, Xt])
-    y = np.r_[np.ones(len(Xs), np.int64), np.zeros(len(Xt), np.int64)]
-    Xte = np.concatenate([Hs, Ht])
     rows = []
-    p_ref = np.zeros(len(Xte))
-
-    def row(name, sec, proba=None, extra=""):
-        diff = None if proba is None else float(np.max(np.abs(proba - p_ref)))
-        cpu = CPU.get("last")
-        rows.append({"what": name, "seconds": round(sec, 3), "cpu_seconds": cpu, "max_abs_dp": diff, "note": extra})
-        d = "" if diff is None else f"  max|dp| = {diff:.2e}"
-        print(f"{name:<56} {sec:9.2f} s wall {cpu:9.2f} s CPU{d}  {extra}", flush=True)
-
-    print(f"n = {a.n} per tail, d = {a.d}, data = {a.data}, C = {a.C}, cv = {a.cv}", flush=True)
-    # the candidates first and the reference last (the slowest), so that a long run reports early
-    probas = {}
-    sec, gate = timed(fit_gate, Xs, Xt, C=a.C, cv=a.cv, seed=a.seed, oof_accuracy=True)
-    probas["fit_gate"] = gate.proba(Xte)
-    name = "fit_gate: Gram-matrix SVC (calibration + OOF)"
-    rows.append({"what": name, "seconds": round(sec, 3), "cpu_seconds": CPU["last"], "key": "fit_gate"})
-    print(f"{name:<56} {sec:9.2f} s wall {CPU['last']:9.2f} s CPU  oof acc {gate.oof_accuracy:.3f}", flush=True)
-    variants = {
-        "cached": ("linear-kernel gate, cache_size=4000 MB (calib. + OOF)", variant_cached),
-        "liblinear": ("LinearSVC hinge, liblinear (calibration only)", variant_liblinear),
-    }
-    for key, (name, fn) in variants.items():
-        if key in a.skip:
-            continue
-        sec, probas[key] = timed(fn, X, y, Xte, a.C, a.cv, a.seed)
-        rows.append({"what": name, "seconds": round(sec, 3), "cpu_seconds": CPU["last"], "key": key})
-        print(f"{name:<56} {sec:9.2f} s wall {CPU['last']:9.2f} s CPU", flush=True)
-    for name in a.solver or ["emd"]:
-        if name not in transport.SOLVERS:
-            print(f"{name}: not a solver here (known: {', '.join(transport.SOLVERS)})")
-            continue
-        sec, res = timed(transport.solve, name, Xs, Xt)
-        row(f"transport.solve({name!r})", sec, None, f"converged={res.info.get('converged')}")
-    if "reference" not in a.skip:
-        sec, (w, b, A, B, n_sv) = timed(linear_kernel_gate, Xs, Xt, a.C, a.cv, a.seed)
-        p_ref[:] = 1.0 / (1.0 + np.exp(A * (Xte @ w + b) + B))
-        row("linear-kernel gate (before; calibration + OOF)", sec, None, f"{n_sv} SVs")
-        for r in rows:
-            if "key" in r:
-                r["max_abs_dp"] = float(np.max(np.abs(probas[r["key"]] - p_ref)))
-                print(f"{r['what']:<56} max |p - p_gate| = {r['max_abs_dp']:.2e}", flush=True)
+    for n in a.n or [1000, 3500]:
+        rows += run_n(a, n)
     if a.json:
         with open(a.json, "w") as f:
             json.dump({"args": vars(a), "rows": rows}, f, indent=1)

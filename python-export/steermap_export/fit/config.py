@@ -21,6 +21,7 @@ from typing import Any
 
 from ..data import resolve_feature
 from ..errors import ExportError
+from .gate import GATE_BACKENDS
 from .splits import Split
 from .transport import check_solver
 
@@ -106,7 +107,10 @@ class GateConfig:
     C: float = _opt(0.1, "SVM regularisation")
     cv: int = _opt(5, "calibration folds")
     threshold: float = _opt(0.5, "gate fires when the calibrated probability >= threshold, in (0, 1)")
-    oof_accuracy: bool = _opt(True, "compute the out-of-fold gate accuracy (costs cv more SVM fits)")
+    oof_accuracy: bool = _opt(True, "report the out-of-fold gate accuracy (the calibration's fold SVMs)")
+    backend: str = _opt(
+        "native", "native (Rust, steermap.ot) | sklearn (libsvm via scikit-learn)", choices=GATE_BACKENDS
+    )
 
 
 @dataclass(frozen=True)
@@ -224,6 +228,8 @@ class FitConfig:
         _unit_interval("gate_threshold", g.threshold, True, True)
         if not (isinstance(g.C, numbers.Real) and g.C > 0):
             raise ExportError("invalid_argument", f"gate_C must be > 0, got {g.C!r}")
+        if g.backend not in GATE_BACKENDS:
+            raise ExportError("invalid_argument", f"gate backend must be one of {GATE_BACKENDS}, got {g.backend!r}")
         if not (isinstance(g.cv, numbers.Integral) and g.cv >= 2):
             raise ExportError("invalid_argument", f"gate_cv must be an integer >= 2, got {g.cv!r}")
         if not (isinstance(t.min_samples, numbers.Integral) and t.min_samples >= 1):
@@ -332,6 +338,7 @@ _KWARGS = {
     "gate_cv": ("gate", "cv"),
     "gate_threshold": ("gate", "threshold"),
     "gate_oof_accuracy": ("gate", "oof_accuracy"),
+    "gate_backend": ("gate", "backend"),
     "ridge_alpha": ("ridge", "alpha"),
     "ridge_standardize": ("ridge", "standardize"),
     "policy_id": ("target", "policy_id"),

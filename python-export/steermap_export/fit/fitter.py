@@ -206,6 +206,8 @@ def prepare(data, cfg: FitConfig) -> Prepared:
 class GateFit:
     accuracy: float | None  # held-out (split) or out-of-fold accuracy
     train_accuracy: float | None
+    iterations: list | None = None  # SVM iterations per fit (folds, then all rows)
+    converged: bool | None = None
 
 
 def _fit_step(m: int, prep: Prepared, cfg: FitConfig) -> tuple[dict, GateFit, StepFit]:
@@ -229,6 +231,7 @@ def _fit_step_here(m: int, prep: Prepared, cfg: FitConfig) -> tuple[dict, GateFi
         seed=cfg.seed,
         threshold=threshold,
         oof_accuracy=cfg.gate.oof_accuracy and not has_test,
+        backend=cfg.gate.backend,
     )
     tensors = builder.gate_tensors(m, gate.weight, gate.bias, platt=(gate.A, gate.B))
     if has_test:
@@ -238,7 +241,11 @@ def _fit_step_here(m: int, prep: Prepared, cfg: FitConfig) -> tuple[dict, GateFi
         )
     else:
         acc = gate.oof_accuracy
-    return tensors, GateFit(acc, gate.train_accuracy), STEP_FITTERS[cfg.method].fit_step(m, X, prep, cfg)
+    return (
+        tensors,
+        GateFit(acc, gate.train_accuracy, gate.iterations, gate.converged),
+        STEP_FITTERS[cfg.method].fit_step(m, X, prep, cfg),
+    )
 
 
 def _disabled_step(m: int, prep: Prepared, cfg: FitConfig) -> dict:

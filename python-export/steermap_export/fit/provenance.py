@@ -46,7 +46,14 @@ def fit_provenance(cfg: FitConfig, prep: Prepared, res: StepsResult) -> dict:
         "gate_accuracy": [x.accuracy for x in res.gates],
         "gate_accuracy_kind": _gate_accuracy_kind(cfg, sp.has_test),
         "gate_train_accuracy": [x.train_accuracy for x in res.gates],
-        "gate": {"model": f"SVC(kernel='linear', C={g.C})", "calibration": calibration, "labels": "1 = source tail"},
+        "gate": {
+            "model": f"SVC(kernel='linear', C={g.C})",
+            "calibration": calibration,
+            "labels": "1 = source tail",
+            "backend": g.backend,
+            "iterations": [x.iterations for x in res.gates],
+            "converged": all(x.converged is not False for x in res.gates),
+        },
         "tails": {
             "rule": ("phi <= q_low" if cfg.tails.low_rule == "le" else "phi < q_low") + " | phi > q_high",
             "quantiles": "numpy.quantile (linear) on the training rows",

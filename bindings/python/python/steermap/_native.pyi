@@ -108,3 +108,20 @@ def ot_lowrank_barycentric(
     threads: int = 0,
 ) -> npt.NDArray[np.float64]:
     """Barycentric images under ``Q diag(1/g) R^T`` without forming the plan."""
+
+# Linear-SVM gate (steermap_ot::gate); public API: steermap.ot.fit_linear_svm_gate.
+def ot_fit_linear_svm_gate(
+    x: npt.NDArray[np.float64],
+    labels: npt.NDArray[np.bool_],
+    folds: npt.NDArray[np.int64],
+    c: float,
+    eps: float,
+    shrinking: bool,
+    max_iter: int,
+    require_convergence: bool,
+    threads: int,
+) -> dict[str, Any]:
+    """The gate (SVM per fold and on all rows, Platt on the out-of-fold values). Returns
+    ``weight``, ``bias``, ``A``, ``B``, ``train_decision``, ``oof_decision``, ``converged``,
+    ``platt_iterations``, ``platt_gradient`` and ``fits`` (per fit: ``rows``, ``dual_coef``,
+    ``intercept``, ``iterations``, ``gap``, ``objective``, ``n_support``, ``converged``)."""

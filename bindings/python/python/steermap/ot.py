@@ -7,6 +7,7 @@
     res.rows, res.cols, res.values, res.cost, res.info
     sk = ot.sinkhorn(xs, xt, reg=0.5)                # log-domain Sinkhorn, dense plan
     Y = ot.barycentric_images(res, xt)               # Y_i = sum_j P_ij t_j / sum_j P_ij
+    gate = ot.fit_linear_svm_gate(X, y, folds)       # linear SVM + Platt, scikit-learn's gate
 
 Inputs are converted to C-contiguous float64 (``numpy.ascontiguousarray``); outputs are float64
 (indices int64). ``a`` and ``b`` default to uniform weights; given weights must be finite,
@@ -32,14 +33,17 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from . import _native
+from ._ot_gate import LinearSvmGate, fit_linear_svm_gate  # the exporter's gate (SVM + Platt)
 from ._ot_lowrank import lowrank_barycentric, lowrank_sinkhorn  # POT's interface, native solver
 
 __all__ = [
     "EmdResult",
+    "LinearSvmGate",
     "SinkhornResult",
     "barycentric_images",
     "emd",
     "emd_with_cost",
+    "fit_linear_svm_gate",
     "lowrank_barycentric",
     "lowrank_sinkhorn",
     "sinkhorn",

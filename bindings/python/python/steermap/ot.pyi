@@ -5,10 +5,12 @@ from numpy.typing import ArrayLike
 
 __all__ = [
     "EmdResult",
+    "LinearSvmGate",
     "SinkhornResult",
     "barycentric_images",
     "emd",
     "emd_with_cost",
+    "fit_linear_svm_gate",
     "sinkhorn",
     "sinkhorn_with_cost",
     "sqeuclidean_cost",
@@ -73,3 +75,31 @@ def sinkhorn(
 def barycentric_images(
     plan: EmdResult | SinkhornResult | ArrayLike, targets: ArrayLike, *, threads: int = 0
 ) -> np.ndarray: ...
+
+class LinearSvmGate(NamedTuple):
+    weight: np.ndarray
+    bias: float
+    A: float
+    B: float
+    train_decision: np.ndarray
+    oof_decision: np.ndarray
+    converged: bool
+    fits: list[dict[str, Any]]
+    platt_iterations: int
+    @property
+    def iterations(self) -> list[int]: ...
+    def decision_function(self, X: ArrayLike) -> np.ndarray: ...
+    def predict_proba(self, X: ArrayLike) -> np.ndarray: ...
+
+def fit_linear_svm_gate(
+    X: ArrayLike,
+    y: ArrayLike,
+    folds: Any,
+    *,
+    C: float = 0.1,
+    tol: float = 1e-3,
+    shrinking: bool = True,
+    max_iter: int = 100_000_000,
+    require_convergence: bool = True,
+    threads: int = 0,
+) -> LinearSvmGate: ...
