@@ -50,7 +50,7 @@ from .stages import (
     validate_native,
     validate_wasm,
 )
-from .stats import baseline_summary, markdown, read_csv, table, write_csv
+from .stats import baseline_summary, markdown, read_csv, table
 
 FULL = {
     "seeds": (0, 1, 2),
@@ -108,10 +108,89 @@ def episode_record(
 
 def _fresh_out(out: Path) -> None:
     if out.exists() and any(out.iterdir()):
-        if not ((out / "results.json").exists() or any(out.glob("seed*"))):
+        if not ((out / "results.json").exists() or (out / "run-config.json").exists() or any(out.glob("seed*"))):
             raise SystemExit(f"{out} exists and is not a previous paper-demo output; choose another --out")
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
+
+
+def unit_key(r: dict) -> tuple:
+    """One unit of the run's work, an episode: (policy seed, setting, feature, direction, row,
+    task, held-out init state). Every unit appears once in ``episodes.csv``."""
+    return (
+        int(r["policy_seed"]),
+        int(r["setting"]),
+        r["feature"],
+        r["direction"],
+        r["row"],
+        r["task"],
+        int(r["init_state"]),
+    )
+
+
+class Stopped(Exception):
+    """Raised when a session has run its ``max_episodes`` (the run goes on with ``--resume``)."""
+
+
+class Ledger:
+    """The run's record of finished work, kept on disk as it happens so that ``--resume`` can
+    skip it: ``episodes.csv`` (one line per finished episode, appended and flushed when it ends)
+    and ``agreement.jsonl`` (the native-vs-reference summary of each steered episode, written
+    just before its CSV line). A killed session loses at most the episode it was running."""
+
+    def __init__(self, out: Path, resume: bool, max_episodes: int | None = None):
+        from .stats import read_complete_csv
+
+        self.csv = out / "episodes.csv"
+        self.agreement_path = out / "agreement.jsonl"
+        self.records = read_complete_csv(self.csv) if resume else []
+        self.done = {unit_key(r) for r in self.records}
+        self.agreement: dict[str, dict[str, dict]] = {}  # artifact -> unit -> summary
+        if resume and self.agreement_path.exists():
+            for line in self.agreement_path.read_text().splitlines():
+                try:
+                    d = json.loads(line)
+                except json.JSONDecodeError:  # a line cut by a kill
+                    continue
+                self.agreement.setdefault(d["artifact"], {})[json.dumps(d["unit"])] = d["summary"]
+        self.resumed = len(self.records)
+        self.new = 0
+        self.max_episodes = max_episodes
+
+    def todo(self, keys: list[tuple]) -> list[int]:
+        return [i for i, k in enumerate(keys) if k not in self.done]
+
+    def add(self, rec: dict, artifact: str | None = None, agreement: dict | None = None) -> None:
+        from .stats import append_csv
+
+        key = unit_key(rec)
+        if artifact is not None:
+            self.agreement.setdefault(artifact, {})[json.dumps(list(key))] = agreement
+            with open(self.agreement_path, "a") as f:
+                f.write(json.dumps({"artifact": artifact, "unit": list(key), "summary": agreement}) + "\n")
+        append_csv(self.csv, [rec])
+        self.records.append(rec)
+        self.done.add(key)
+        self.new += 1
+        if self.max_episodes is not None and self.new >= self.max_episodes:
+            raise Stopped(f"{self.new} new episodes this session")
+
+    def agreement_of(self, artifact: str) -> dict:
+        from .stages import Agreement
+
+        return Agreement.merge(list(self.agreement.get(artifact, {}).values()))
+
+
+def _progress(sdir: Path) -> dict:
+    f = sdir / "progress.json"
+    return json.loads(f.read_text()) if f.exists() else {}
+
+
+def _save_progress(sdir: Path, prog: dict) -> None:
+    sdir.mkdir(parents=True, exist_ok=True)
+    tmp = sdir / "progress.json.tmp"
+    tmp.write_text(json.dumps(prog, indent=2))
+    tmp.replace(sdir / "progress.json")  # atomic: a kill leaves the old or the new file
 
 
 def run_seed(
@@ -127,16 +206,20 @@ def run_seed(
     checkpoints=None,
     max_tail: int = MAX_TAIL_SAMPLES,
     dimas_solver: str = DIMAS_SOLVER,
+    ledger: Ledger | None = None,
 ):
-    """Everything for one policy seed; returns its per-episode records."""
+    """Everything for one policy seed; its episodes go to ``ledger`` (units already there are
+    skipped, so an interrupted run goes on where it stopped). Returns the seed's records."""
     from steermap_export.lerobot.dataset_io import load_step_data
     from steermap_export.lerobot.evaluate import run_condition
 
     from .policy import checkpoint_of, load_policy
     from .stages import LAYER
 
+    ledger = ledger or Ledger(out, resume=False)
     sres = res["seeds"][str(seed)] = {}
     sdir = out / f"seed{seed}"
+    prog = _progress(sdir)
     ck = checkpoint_of(seed, checkpoints)
     if not (ck / "model.safetensors").exists():
         raise SystemExit(
@@ -146,31 +229,52 @@ def run_seed(
     log(f"[seed {seed}] 1/5 loading {ck}")
     policy, pre, post = load_policy(ck)
 
-    log(f"[seed {seed}] 2/5 recording rollouts for fitting ({n_fit} per task, training init states 0..{n_fit - 1})")
-    fit_eps = record_baseline(policy, pre, post, sdir / "rollouts", n_fit)
-    sres["fit_episodes"] = len(fit_eps)
-    sres["fit_success_rate"] = float(np.mean([e.success for e in fit_eps]))
-    # the authors' code fits on successful rollouts; with too few of them (--quick) use all
-    success_only = sres["fit_success_rate"] >= 0.3
-    sres["fit_success_only"] = success_only
-    log(f"   {len(fit_eps)} episodes, success {100 * sres['fit_success_rate']:.0f} %")
+    if "fit" in prog:
+        log(f"[seed {seed}] 2/5 fitting rollouts: recorded by an earlier session ({sdir / 'rollouts'})")
+    else:
+        log(f"[seed {seed}] 2/5 recording rollouts for fitting ({n_fit} per task, training init states 0..{n_fit - 1})")
+        fit_eps = record_baseline(policy, pre, post, sdir / "rollouts", n_fit)
+        rate = float(np.mean([e.success for e in fit_eps]))
+        # the authors' code fits on successful rollouts; with too few of them (--quick) use all
+        prog["fit"] = {"fit_episodes": len(fit_eps), "fit_success_rate": rate, "fit_success_only": rate >= 0.3}
+        _save_progress(sdir, prog)
+    sres.update(prog["fit"])
+    success_only = sres["fit_success_only"]
+    log(f"   {sres['fit_episodes']} episodes, success {100 * sres['fit_success_rate']:.0f} %")
 
     log(f"[seed {seed}] 3/5 fitting {len(rows)} rows x {len(FEATURES)} features x 2 directions")
     data = load_step_data(sdir / "rollouts", layer=LAYER)
     t = time.time()
+    fitted = {tuple(g) for g in prog.get("fitted", [])}
+
+    def group_done(setting):
+        def mark(group):
+            prog.setdefault("fitted", []).append([setting, *group])
+            _save_progress(sdir, prog)
+
+        return mark
+
+    def done_in(setting):
+        return {(f, d) for s, f, d in fitted if s == setting}
+
+    art_dir = sdir / "artifacts"
     arts = {
         (2, *k): v
-        for k, v in fit_rows(data, sdir / "artifacts", seed, success_only, rows, 2, max_tail, dimas_solver).items()
+        for k, v in fit_rows(
+            data, art_dir, seed, success_only, rows, 2, max_tail, dimas_solver, done_in(2), group_done(2)
+        ).items()
     }
     if 3 in settings:
         lift = task_rows(data, "pick up the red cube")
         arts |= {
             (3, *k): v
             for k, v in fit_rows(
-                lift, sdir / "artifacts", seed, success_only, ["dimas"], 3, max_tail, dimas_solver
+                lift, art_dir, seed, success_only, ["dimas"], 3, max_tail, dimas_solver, done_in(3), group_done(3)
             ).items()
         }
-    sres["fit_seconds"] = time.time() - t
+    prog["fit_seconds"] = prog.get("fit_seconds", 0.0) + time.time() - t
+    _save_progress(sdir, prog)
+    sres["fit_seconds"] = prog["fit_seconds"]
 
     log(f"[seed {seed}] 4/5 validating {len(arts)} artifacts (Rust CLI --deep, wasm in Node)")
     paths = list(arts.values())
@@ -180,74 +284,82 @@ def run_seed(
         f"   native {sum(v['ok'] for v in sres['validate_native'].values())}/{len(paths)}, "
         f"wasm {sum(v['ok'] for v in sres['validate_wasm'].values())}/{len(paths)}"
     )
+    tj = ck / "training.json"
+    sres["training"] = json.loads(tj.read_text()) if tj.exists() else None
 
     log(f"[seed {seed}] 5/5 held-out rollouts ({n_eval} per task, {2 * n_eval} pairs per condition)")
     runs = held_out_runs(n_eval)
-    recs = []
-    eps = run_condition(policy, [r[:2] for r in runs], preprocessor=pre, postprocessor=post, desc="baseline")
-    for ep, r in zip(eps, runs, strict=True):
-        recs.append(episode_record(ep, seed=seed, setting=2, task=r[2], init_state=r[3]))
-    log(f"   baseline success {100 * np.mean([e.success for e in eps]):.0f} %")
-    agreement = sres["agreement"] = {}
-    for (setting, feature, row, direction), path in arts.items():
-        rr = [r for r in runs if setting == 2 or r[2] == "place"]
-        spec = ROW[row]
-        eps, pert, ag, layer = steered_condition(
-            policy, pre, post, rr, path, spec.alpha, f"s{seed} {feature} {row} {direction} (setting {setting})"
-        )
-        for ep, r, pr in zip(eps, rr, pert, strict=True):
-            recs.append(
-                episode_record(
-                    ep,
-                    seed=seed,
-                    setting=setting,
-                    feature=feature,
-                    direction=direction,
-                    row=row,
-                    kind=spec.kind,
-                    alpha=spec.alpha,
-                    task=r[2],
-                    init_state=r[3],
-                    layer=layer,
-                    pert=pr,
+    first = len(ledger.records)
+
+    def rec_of(ep, r, **kw):
+        return episode_record(ep, seed=seed, task=r[2], init_state=r[3], **kw)
+
+    def keys(rr, **kw):
+        return [unit_key({"policy_seed": seed, "task": r[2], "init_state": r[3], **kw}) for r in rr]
+
+    try:
+        base = {"setting": 2, "feature": "", "direction": "", "row": "baseline"}
+        todo = ledger.todo(keys(runs, **base))
+        for i in todo:
+            (ep,) = run_condition(policy, [runs[i][:2]], preprocessor=pre, postprocessor=post, progress=False)
+            ledger.add(rec_of(ep, runs[i], setting=2))
+        if todo:
+            base_eps = [r for r in ledger.records if r["policy_seed"] == seed and r["row"] == "baseline"]
+            log(f"   baseline success {100 * np.mean([r['success'] for r in base_eps]):.0f} %")
+        for (setting, feature, row, direction), path in arts.items():
+            rr = [r for r in runs if setting == 2 or r[2] == "place"]
+            spec = ROW[row]
+            kw = {"setting": setting, "feature": feature, "direction": direction, "row": row}
+            todo = ledger.todo(keys(rr, **kw))
+            if not todo:
+                continue
+            sub = [rr[i] for i in todo]
+
+            def record(i, ep, pert, agree, layer, sub=sub, spec=spec, kw=kw, name=path.name):
+                ledger.add(
+                    rec_of(ep, sub[i], kind=spec.kind, alpha=spec.alpha, layer=layer, pert=pert, **kw),
+                    artifact=name,
+                    agreement=agree,
                 )
-            )
-        agreement[path.name] = ag.summary()
-    if prompts:
-        for (feature, direction), suffix in PROMPTS.items():
-            eps = run_condition(
+
+            steered_condition(
                 policy,
-                [r[:2] for r in runs],
-                task_suffix=suffix,
-                preprocessor=pre,
-                postprocessor=post,
-                desc=f"s{seed} prompt{suffix}",
+                pre,
+                post,
+                sub,
+                path,
+                spec.alpha,
+                f"s{seed} {feature} {row} {direction} (setting {setting})",
+                on_episode=record,
             )
-            for ep, r in zip(eps, runs, strict=True):
-                recs.append(
-                    episode_record(
-                        ep,
-                        seed=seed,
-                        setting=2,
-                        feature=feature,
-                        direction=direction,
-                        row=f"prompt:{suffix.strip()}",
-                        kind="prompt",
-                        task=r[2],
-                        init_state=r[3],
+        if prompts:
+            for (feature, direction), suffix in PROMPTS.items():
+                kw = {"setting": 2, "feature": feature, "direction": direction, "row": f"prompt:{suffix.strip()}"}
+                for i in ledger.todo(keys(runs, **kw)):
+                    (ep,) = run_condition(
+                        policy,
+                        [runs[i][:2]],
+                        task_suffix=suffix,
+                        preprocessor=pre,
+                        postprocessor=post,
+                        progress=False,
                     )
-                )
-    for env, *_ in runs:
-        env.close()
-    tj = ck / "training.json"
-    sres["training"] = json.loads(tj.read_text()) if tj.exists() else None
+                    ledger.add(rec_of(ep, runs[i], kind="prompt", **kw))
+    finally:
+        for env, *_ in runs:
+            env.close()
+        sres["agreement"] = {p.name: ledger.agreement_of(p.name) for p in paths}
+    agreement = sres["agreement"]
     n_calls = sum(x["calls"] for x in agreement.values())
     log(
         f"   native vs reference: {n_calls} calls, max |diff| "
         f"{max((x['max_abs_diff'] for x in agreement.values()), default=0):.1e}, all agree: "
         f"{all(x['agree'] for x in agreement.values())}"
     )
-    return recs
+    return ledger.records[first:]
+
+
+RUN_CONFIG_KEYS = ("seeds", "n_fit", "n_eval", "rows", "settings", "prompts", "max_tail", "dimas_solver", "quick")
 
 
 def run(
@@ -262,8 +374,16 @@ def run(
     checkpoints=None,
     max_tail: int = MAX_TAIL_SAMPLES,
     dimas_solver: str = DIMAS_SOLVER,
+    resume: bool = False,
+    max_episodes: int | None = None,
 ) -> dict:
-    """Every stage for every seed; writes ``episodes.csv``, ``table.*``, ``results.json`` and ``report.md``."""
+    """Every stage for every seed; writes ``episodes.csv``, ``table.*``, ``results.json`` and ``report.md``.
+
+    ``resume``: go on with the run in ``out`` (same configuration, checked against its
+    ``run-config.json``): every (seed, setting, condition, episode) already in ``episodes.csv`` is
+    skipped, as are the fitting rollouts and artifact groups an earlier session finished.
+    ``max_episodes``: end this session after that many new held-out episodes (``res["complete"]``
+    is then false and no table is written); the next ``resume`` goes on from there."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
 
@@ -271,15 +391,38 @@ def run(
     from .report import write_report
 
     t0 = time.time()
+    started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     rows = [r.name for r in ROWS] if rows is None else list(rows)
-    _fresh_out(out)
+    config = {
+        "seeds": list(seeds),
+        "n_fit": n_fit,
+        "n_eval": n_eval,
+        "rows": rows,
+        "settings": list(settings),
+        "prompts": prompts,
+        "max_tail": max_tail,
+        "dimas_solver": dimas_solver,
+        "quick": quick,
+    }
+    cfg_path = out / "run-config.json"
+    if resume and cfg_path.exists():
+        old = json.loads(cfg_path.read_text())
+        diff = {k: (old.get(k), config[k]) for k in RUN_CONFIG_KEYS if old.get(k) != config[k]}
+        if diff:
+            raise SystemExit(f"--resume: {out} was started with another configuration (was, now): {diff}")
+        log(f"resuming the run in {out}")
+    else:
+        _fresh_out(out)
+        cfg_path.write_text(json.dumps(config, indent=2))
+    sessions_path = out / "sessions.json"
+    sessions = json.loads(sessions_path.read_text()) if resume and sessions_path.exists() else []
     cli = steermap_cli()
     if cli is None:
         raise SystemExit(
             "steermap CLI not found: build it (scripts/setup.sh or cargo build --release) or set STEERMAP_CLI"
         )
     res: dict = {
-        "started": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "started": sessions[0]["started"] if sessions else started,
         "quick": quick,
         "machine": f"{os.cpu_count()} CPU cores, torch threads 1",
         "policy_seeds": list(seeds),
@@ -291,12 +434,27 @@ def run(
         "settings": {str(s): SETTINGS[s] for s in settings},
         "seeds": {},
     }
-    recs = []
-    for seed in seeds:
-        recs += run_seed(
-            seed, out, cli, n_fit, n_eval, rows, settings, prompts, res, checkpoints, max_tail, dimas_solver
-        )
-        write_csv(out / "episodes.csv", recs)  # after every seed: a partial run keeps its data
+    ledger = Ledger(out, resume=resume, max_episodes=max_episodes)
+    if ledger.resumed:
+        log(f"   {ledger.resumed} episodes recorded by earlier sessions are skipped")
+    complete = True
+    try:
+        for seed in seeds:
+            run_seed(
+                seed, out, cli, n_fit, n_eval, rows, settings, prompts, res, checkpoints, max_tail, dimas_solver, ledger
+            )
+    except Stopped as e:
+        complete = False
+        log(f"stopped: {e}; go on with --resume")
+    sessions.append(
+        {"started": started, "seconds": round(time.time() - t0), "new_episodes": ledger.new, "complete": complete}
+    )
+    sessions_path.write_text(json.dumps(sessions, indent=2))
+    res["sessions"] = sessions
+    res["complete"] = complete
+    res["wall_s"] = sum(s["seconds"] for s in sessions)
+    if not complete:
+        return res
     # the table is computed from the CSV as written, so stats.py reproduces it exactly
     back = read_csv(out / "episodes.csv")
     tab, base = table(back), baseline_summary(back)
@@ -304,10 +462,9 @@ def run(
     (out / "table.md").write_text(markdown(tab, base))
     res["baseline"] = base
     res["table"] = tab
-    res["wall_s"] = time.time() - t0
     (out / "results.json").write_text(json.dumps(res, indent=2, default=str))
     write_report(res, out)
-    log(f"done in {res['wall_s']:.0f} s: {out / 'report.md'}")
+    log(f"done in {time.time() - t0:.0f} s ({len(sessions)} session(s), {res['wall_s']} s): {out / 'report.md'}")
     return res
 
 
@@ -332,6 +489,17 @@ def main(argv=None) -> int:
         help=f"override the primary DiMaS row's solver for this run (default {DIMAS_SOLVER}; the report says so)",
     )
     p.add_argument("--checkpoints", default=None, help="folder of seed<N>/ checkpoints (default: the shipped ones)")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="go on with the run in --out (same options): skip every episode already in its episodes.csv",
+    )
+    p.add_argument(
+        "--max-episodes",
+        type=int,
+        default=None,
+        help="end this session after this many new held-out episodes (then --resume goes on)",
+    )
     a = p.parse_args(argv)
     cfg = dict(QUICK if a.quick else FULL)
     if a.seeds:
@@ -356,7 +524,11 @@ def main(argv=None) -> int:
         checkpoints=Path(a.checkpoints) if a.checkpoints else None,
         max_tail=cfg["max_tail"],
         dimas_solver=a.dimas_solver,
+        resume=a.resume,
+        max_episodes=a.max_episodes,
     )
+    if not res["complete"]:
+        return 0
     ok = all(
         all(v["ok"] for v in s["validate_native"].values())
         and all(v["ok"] for v in s["validate_wasm"].values())

@@ -113,6 +113,20 @@ class Agreement:
             "agree": self.steered_set_mismatches == 0 and self.max_rel_diff <= 1e-6,
         }
 
+    @staticmethod
+    def merge(summaries: list[dict]) -> dict:
+        """One :meth:`summary` over the calls of several (e.g. per-episode) summaries."""
+        a = Agreement()
+        for s in summaries:
+            a.calls += s["calls"]
+            a.calls_with_steering += s["calls_with_steering"]
+            a.max_abs_diff = max(a.max_abs_diff, s["max_abs_diff"])
+            a.max_rel_diff = max(a.max_rel_diff, s["max_rel_diff"])
+            a.steered_set_mismatches += s["steered_set_mismatches"]
+            if s["calls"]:
+                a.alphas.add(float(s["alpha"]))
+        return a.summary()
+
 
 class CheckedBackend:
     """The in-policy backend (native) with a per-call reference check: every call is also run
@@ -224,9 +238,15 @@ def fit_rows(
     setting: int = 2,
     max_tail: int = MAX_TAIL_SAMPLES,
     dimas_solver: str = DIMAS_SOLVER,
+    done=(),
+    on_done=None,
 ) -> dict:
     """Every row of :data:`.conditions.ROWS` (or ``rows``), both features and directions:
-    {(feature, row, direction): path}. Controls are built from the fitted artifacts."""
+    {(feature, row, direction): path}. Controls are built from the fitted artifacts.
+
+    A resumable run passes the (feature, direction) groups whose files an earlier session wrote
+    in full as ``done`` (they are not refitted: fitting is deterministic) and records each newly
+    written group with ``on_done((feature, direction))``."""
     from steermap_export.fit.baselines import random_direction_control, shuffle_feature_labels, target_mean_control
 
     art_dir.mkdir(parents=True, exist_ok=True)
@@ -235,6 +255,13 @@ def fit_rows(
     out = {}
     for feature in FEATURES:
         for direction in DIRECTIONS:
+            if (feature, direction) in done and all(
+                (art_dir / artifact_name(feature, row, direction, setting)).exists() for row in names
+            ):
+                for row in names:
+                    out[(feature, row, direction)] = art_dir / artifact_name(feature, row, direction, setting)
+                log(f"reused the {feature} {direction} artifacts of an earlier session")
+                continue
             fitted = {}
             for row in names:
                 t = time.time()
@@ -270,6 +297,8 @@ def fit_rows(
                 write_artifact(path, art)
                 out[(feature, row, direction)] = path
                 log(f"fitted {path.name} in {time.time() - t:.1f} s")
+            if on_done is not None:
+                on_done((feature, direction))
     return out
 
 
@@ -306,12 +335,14 @@ def held_out_runs(n_per_task: int, tasks=TASKS):
     return [(DemoEnv(t), seed_of(t, HELD_OUT[i]), t, HELD_OUT[i]) for t in tasks for i in range(n_per_task)]
 
 
-def steered_condition(policy, pre, post, runs, path: Path, alpha: float, desc: str):
+def steered_condition(policy, pre, post, runs, path: Path, alpha: float, desc: str, on_episode=None):
     """Rollouts steered by the native runtime (the ``steermap`` wheel), each call checked against
-    the reference: (episodes, per-episode perturbation dicts, :class:`Agreement`, layer).
+    the reference: (episodes, per-episode perturbation dicts, per-episode agreement summaries,
+    layer); :meth:`Agreement.merge` of the summaries is the condition's agreement.
 
     Episodes run one at a time so that each gets its own perturbation size (mean ||dh|| over
-    its (call, selected token) rows, gate firing or not)."""
+    its (call, selected token) rows, gate firing or not) and agreement; ``on_episode(index,
+    episode, perturbation, agreement, layer)`` is called after each (a resumable run records it)."""
     from tqdm.auto import tqdm
 
     from steermap_export.lerobot.evaluate import run_condition
@@ -321,17 +352,19 @@ def steered_condition(policy, pre, post, runs, path: Path, alpha: float, desc: s
         raise SystemExit("the steermap wheel is not installed: scripts/build-python-wheel.sh (or scripts/setup.sh)")
     plan = load_steering(policy, path, alpha=alpha, backend="native")
     plan.backend = CheckedBackend(plan.backend, BACKENDS["reference"](str(path)))
-    ag = plan.backend.agreement
-    eps, pert = [], []
-    for run in tqdm(runs, desc=desc):
-        before = (ag.dh_sum, ag.h_sum, ag.rows, ag.rows_steered)
+    eps, pert, agree = [], [], []
+    for i, run in enumerate(tqdm(runs, desc=desc)):
+        ag = plan.backend.agreement = Agreement()
         eps += run_condition(policy, [run[:2]], steering=plan, preprocessor=pre, postprocessor=post, progress=False)
-        dh, h, n, ns = (x - y for x, y in zip((ag.dh_sum, ag.h_sum, ag.rows, ag.rows_steered), before, strict=True))
+        n = ag.rows
         pert.append(
             {
-                "mean_dh": dh / n if n else float("nan"),
-                "mean_h": h / n if n else float("nan"),
-                "steered_fraction": ns / n if n else float("nan"),
+                "mean_dh": ag.dh_sum / n if n else float("nan"),
+                "mean_h": ag.h_sum / n if n else float("nan"),
+                "steered_fraction": ag.rows_steered / n if n else float("nan"),
             }
         )
-    return eps, pert, ag, plan.layer
+        agree.append(ag.summary())
+        if on_episode is not None:
+            on_episode(i, eps[-1], pert[-1], agree[-1], plan.layer)
+    return eps, pert, agree, plan.layer

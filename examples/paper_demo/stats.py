@@ -19,6 +19,7 @@ import argparse
 import csv
 import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -69,18 +70,48 @@ def read_csv(path) -> list[dict]:
     return rows
 
 
+def _csv_row(r: dict) -> dict:
+    return {
+        k: (f"{v:.9g}" if isinstance(v, float) else int(v) if isinstance(v, bool) else v)
+        for k, v in r.items()
+        if k in COLUMNS
+    }
+
+
 def write_csv(path, rows: list[dict]) -> None:
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
         w.writeheader()
         for r in rows:
-            w.writerow(
-                {
-                    k: (f"{v:.9g}" if isinstance(v, float) else int(v) if isinstance(v, bool) else v)
-                    for k, v in r.items()
-                    if k in COLUMNS
-                }
-            )
+            w.writerow(_csv_row(r))
+
+
+def append_csv(path, rows: list[dict]) -> None:
+    """Append ``rows`` to the CSV at ``path`` (written with the header first if it is new), in
+    :func:`write_csv`'s format, flushed: a resumable run's record of finished episodes."""
+    path = Path(path)
+    new = not path.exists() or path.stat().st_size == 0
+    with open(path, "a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
+        if new:
+            w.writeheader()
+        for r in rows:
+            w.writerow(_csv_row(r))
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def read_complete_csv(path) -> list[dict]:
+    """:func:`read_csv` of a CSV that a killed run may have left with a cut last line: that line
+    is dropped from the file (the episode is run again), the complete rows are returned."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    text = path.read_text()
+    if text and not text.endswith("\n"):
+        text = text[: text.rfind("\n") + 1]
+        path.write_text(text)
+    return read_csv(path) if text else []
 
 
 def holm(p: list[float]) -> list[float]:
