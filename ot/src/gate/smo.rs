@@ -39,6 +39,36 @@ fn flags_of(y: f64, st: u8) -> u8 {
 
 const LANES: usize = 8;
 
+/// `−y_t G_t` on I_up, −inf elsewhere.
+#[inline(always)]
+fn up_value(f: u8, gt: f64) -> f64 {
+    let v = if f & Y_POS != 0 { -gt } else { gt };
+    if f & IN_UP != 0 { v } else { f64::NEG_INFINITY }
+}
+
+/// libsvm's `obj_diff` for j (+inf off I_low or where `grad_diff <= 0`) and `y_j G_j` on I_low
+/// (−inf elsewhere), with libsvm's arithmetic.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn low_value(f: u8, gj: f64, qdj: f64, q: f32, gmax: f64, qdi: f64, yi2: f64) -> (f64, f64) {
+    let low = f & IN_LOW != 0;
+    let pos = f & Y_POS != 0;
+    let yg = if pos { gj } else { -gj };
+    let grad_diff = gmax + yg;
+    // QD_i + QD_j − 2 y_i Q_ij for y_j = +1, + 2 y_i Q_ij for y_j = −1
+    let t = yi2 * f64::from(q);
+    let sum = qdi + qdj;
+    let quad = if pos { sum - t } else { sum + t };
+    let den = if quad > 0.0 { quad } else { TAU };
+    let obj = -(grad_diff * grad_diff) / den;
+    let o = if low & (grad_diff > 0.0) {
+        obj
+    } else {
+        f64::INFINITY
+    };
+    (o, if low { yg } else { f64::NEG_INFINITY })
+}
+
 /// `argmax_{t ∈ I_up} −y_t G_t`, the last index among equal maxima (libsvm's `>=` scan).
 #[inline(never)]
 fn select_i(fl: &[u8], g: &[f64]) -> Option<(usize, f64)> {
@@ -47,17 +77,12 @@ fn select_i(fl: &[u8], g: &[f64]) -> Option<(usize, f64)> {
         || {
             let mut best = [f64::NEG_INFINITY; LANES];
             let mut idx = [0usize; LANES];
-            #[inline(always)]
-            fn value(f: u8, gt: f64) -> f64 {
-                let v = if f & Y_POS != 0 { -gt } else { gt };
-                if f & IN_UP != 0 { v } else { f64::NEG_INFINITY }
-            }
             let (fc, gc) = (fl.chunks_exact(LANES), g.chunks_exact(LANES));
             let (fr, gr) = (fc.remainder(), gc.remainder());
             for (c, (f8, g8)) in fc.zip(gc).enumerate() {
                 let base = c * LANES;
                 for k in 0..LANES {
-                    let v = value(f8[k], g8[k]);
+                    let v = up_value(f8[k], g8[k]);
                     let take = v >= best[k];
                     best[k] = if take { v } else { best[k] };
                     idx[k] = if take { base + k } else { idx[k] };
@@ -65,7 +90,7 @@ fn select_i(fl: &[u8], g: &[f64]) -> Option<(usize, f64)> {
             }
             let base = g.len() - gr.len();
             for (t, (&f, &gt)) in fr.iter().zip(gr).enumerate() {
-                let v = value(f, gt);
+                let v = up_value(f, gt);
                 if v >= best[0] {
                     best[0] = v;
                     idx[0] = base + t;
@@ -100,10 +125,13 @@ fn reduce_last(
 
 /// libsvm's choice of j for a given i: over I_low, `obj_diff = −(grad_diff²)/quad` where
 /// `grad_diff = Gmax + y_j G_j > 0`, minimal, the last index among equal minima (its `<=`
-/// scan); also `Gmax2 = max_{I_low} y_j G_j`. Per element the arithmetic is libsvm's.
+/// scan); also `Gmax2 = max_{I_low} y_j G_j`. Per element the arithmetic is libsvm's. One
+/// vectorised pass writes every `obj_diff` to `buf` and reduces min and max; the index is then
+/// the last position holding the minimum.
 #[allow(clippy::too_many_arguments)]
 #[inline(never)]
 fn select_j(
+    buf: &mut [f64],
     fl: &[u8],
     g: &[f64],
     qd: &[f64],
@@ -112,69 +140,108 @@ fn select_j(
     qdi: f64,
     yi2: f64,
 ) -> (Option<(usize, f64)>, f64) {
-    arch().dispatch(
+    struct Pass<'a> {
+        buf: &'a mut [f64],
+        fl: &'a [u8],
+        g: &'a [f64],
+        qd: &'a [f64],
+        qi: &'a [f32],
+        gmax: f64,
+        qdi: f64,
+        yi2: f64,
+    }
+    impl pulp::WithSimd for Pass<'_> {
+        type Output = (f64, f64);
         #[inline(always)]
-        || {
+        fn with_simd<S: pulp::Simd>(self, _simd: S) -> (f64, f64) {
+            let Pass {
+                buf,
+                fl,
+                g,
+                qd,
+                qi,
+                gmax,
+                qdi,
+                yi2,
+            } = self;
             let mut best = [f64::INFINITY; LANES];
-            let mut idx = [0usize; LANES];
             let mut gmax2 = [f64::NEG_INFINITY; LANES];
-            let body = |f: u8, gj: f64, qdj: f64, q: f32| -> (f64, f64) {
-                let low = f & IN_LOW != 0;
-                let pos = f & Y_POS != 0;
-                let yg = if pos { gj } else { -gj };
-                let grad_diff = gmax + yg;
-                // QD_i + QD_j − 2 y_i Q_ij for y_j = +1, + 2 y_i Q_ij for y_j = −1
-                let t = yi2 * f64::from(q);
-                let sum = qdi + qdj;
-                let quad = if pos { sum - t } else { sum + t };
-                let den = if quad > 0.0 { quad } else { TAU };
-                let obj = -(grad_diff * grad_diff) / den;
-                let o = if low & (grad_diff > 0.0) {
-                    obj
-                } else {
-                    f64::INFINITY
-                };
-                (o, if low { yg } else { f64::NEG_INFINITY })
-            };
-            let (fc, gc) = (fl.chunks_exact(LANES), g.chunks_exact(LANES));
+            let (bc, fc, gc) = (
+                buf.chunks_exact_mut(LANES),
+                fl.chunks_exact(LANES),
+                g.chunks_exact(LANES),
+            );
             let (dc, qc) = (qd.chunks_exact(LANES), qi.chunks_exact(LANES));
-            let (fr, gr, dr, qr) = (fc.remainder(), gc.remainder(), dc.remainder(), qc.remainder());
-            for (c, (((f8, g8), d8), q8)) in fc.zip(gc).zip(dc).zip(qc).enumerate() {
-                let base = c * LANES;
+            for ((((b8, f8), g8), d8), q8) in bc.zip(fc).zip(gc).zip(dc).zip(qc) {
                 for k in 0..LANES {
-                    let (o, m) = body(f8[k], g8[k], d8[k], q8[k]);
-                    let take = o <= best[k];
-                    best[k] = if take { o } else { best[k] };
-                    idx[k] = if take { base + k } else { idx[k] };
+                    let (o, m) = low_value(f8[k], g8[k], d8[k], q8[k], gmax, qdi, yi2);
+                    b8[k] = o;
+                    best[k] = if o < best[k] { o } else { best[k] };
                     gmax2[k] = if m > gmax2[k] { m } else { gmax2[k] };
                 }
             }
-            let base = g.len() - gr.len();
-            for (t, (((&f, &gj), &qdj), &q)) in fr.iter().zip(gr).zip(dr).zip(qr).enumerate() {
-                let (o, m) = body(f, gj, qdj, q);
-                if o <= best[0] {
-                    best[0] = o;
-                    idx[0] = base + t;
-                }
+            let full = g.len() / LANES * LANES;
+            for j in full..g.len() {
+                let (o, m) = low_value(fl[j], g[j], qd[j], qi[j], gmax, qdi, yi2);
+                buf[j] = o;
+                best[0] = if o < best[0] { o } else { best[0] };
                 gmax2[0] = if m > gmax2[0] { m } else { gmax2[0] };
             }
-            let g2 = gmax2.iter().fold(f64::NEG_INFINITY, |a, &b| a.max(b));
-            (reduce_last(&best, &idx, |a, b| a < b, f64::INFINITY), g2)
-        },
-    )
+            (
+                best.iter().fold(f64::INFINITY, |a, &b| a.min(b)),
+                gmax2.iter().fold(f64::NEG_INFINITY, |a, &b| a.max(b)),
+            )
+        }
+    }
+    let (mn, g2) = arch().dispatch(Pass {
+        buf: &mut *buf,
+        fl,
+        g,
+        qd,
+        qi,
+        gmax,
+        qdi,
+        yi2,
+    });
+    if mn == f64::INFINITY {
+        return (None, g2);
+    }
+    (buf.iter().rposition(|&v| v == mn).map(|j| (j, mn)), g2)
 }
 
 /// `G_k += Q_ik Δα_i + Q_jk Δα_j` (libsvm's update, elementwise).
 #[inline(never)]
 fn update_gradient(g: &mut [f64], qi: &[f32], qj: &[f32], dai: f64, daj: f64) {
-    arch().dispatch(
+    struct Update<'a> {
+        g: &'a mut [f64],
+        qi: &'a [f32],
+        qj: &'a [f32],
+        dai: f64,
+        daj: f64,
+    }
+    impl pulp::WithSimd for Update<'_> {
+        type Output = ();
         #[inline(always)]
-        || {
+        fn with_simd<S: pulp::Simd>(self, _simd: S) {
+            let Update {
+                g,
+                qi,
+                qj,
+                dai,
+                daj,
+            } = self;
             for ((gk, &a), &b) in g.iter_mut().zip(qi).zip(qj) {
                 *gk += f64::from(a) * dai + f64::from(b) * daj;
             }
-        },
-    )
+        }
+    }
+    arch().dispatch(Update {
+        g,
+        qi,
+        qj,
+        dai,
+        daj,
+    })
 }
 
 /// Result of one SVM fit, in the problem's row order.
@@ -214,6 +281,8 @@ struct Smo {
     c: f64,
     eps: f64,
     unshrink: bool,
+    /// Scratch of the working-set selection.
+    buf: Vec<f64>,
 }
 
 impl Smo {
@@ -290,14 +359,15 @@ impl Smo {
 
     /// libsvm's WSS 3: `None` when already optimal (`m − M < eps` or no j). Same pair as
     /// libsvm's scans (its arithmetic per element, its tie rule), computed in SIMD lanes.
-    fn select_working_set(&self) -> Option<(usize, usize)> {
+    fn select_working_set(&mut self) -> Option<(usize, usize)> {
         let active = self.active;
         let (fl, g) = (&self.flags[..active], &self.g[..active]);
         let (i, gmax) = select_i(fl, g)?; // I_up empty: libsvm's Gmax + Gmax2 = −inf < eps
         let r = self.row[i];
         let qi = &self.q[r * self.l..r * self.l + active];
         let (qdi, yi2) = (self.qd[i], 2.0 * self.y[i]);
-        let (j, gmax2) = select_j(fl, g, &self.qd[..active], qi, gmax, qdi, yi2);
+        let buf = &mut self.buf[..active];
+        let (j, gmax2) = select_j(buf, fl, g, &self.qd[..active], qi, gmax, qdi, yi2);
         if gmax + gmax2 < self.eps {
             return None;
         }
@@ -527,6 +597,7 @@ pub(crate) fn solve(
         c,
         eps,
         unshrink: false,
+        buf: vec![0.0; l],
     };
     // α = 0: every status is LOWER, G = p = −1 and G_bar = 0 (libsvm's initial gradient loop
     // adds nothing for variables at the lower bound).
