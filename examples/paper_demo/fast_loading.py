@@ -8,12 +8,12 @@ its PNG image 13 times (1 + 1 + 10 + 1) and deep-copies the dataset's features p
 the demo's 64x64 images that is ~75 % of a training step (``docs/paper-demo.md``, "Training
 cost").
 
-What: :func:`install` replaces that one method with a version that reads non-image columns
-from a per-reader tensor cache (built once per column, through the same transform) and formats
-only the queried column for image keys. Every value is the one the stock method returns
-(same transform, same dtype; :func:`check_identical` compares them, and the demo's test trains
-a few steps both ways and compares the weights bit for bit), so training is unchanged; only the
-time goes.
+What: :func:`install` makes ``get_item`` and that query read every column from a per-reader
+tensor cache, built once per loaded dataset through LeRobot's own transform (the demo's 6 253
+64x64 frames: ~300 MB of float32 images). Every value is the one the stock code returns (same
+transform, same dtype, a fresh tensor per item; :func:`check_identical` compares whole items,
+and the demo's test trains a few steps both ways and compares the weights bit for bit), so
+training is unchanged; only the time goes.
 
 Resuming: LeRobot 0.6.1 restores the global RNG state from the checkpoint *before* it creates
 the data iterator, and creating a ``DataLoader`` iterator draws a base seed from the global
@@ -39,68 +39,110 @@ def _relative(reader, q_idx):
     return q_idx if m is None else [m[i] for i in q_idx]
 
 
-def fast_query(reader, query_indices: dict[str, list[int]]) -> dict:
-    """The stock ``_query_hf_dataset``'s result, without formatting the rows' other columns."""
+def _columns(reader) -> dict | None:
+    """Every column of the reader's dataset as one tensor (row i = the stock row's value), built
+    once per loaded dataset through LeRobot's own transform; None if a column is not a tensor."""
     hf = reader.hf_dataset
-    cache = reader.__dict__.get("_steermap_cache")
-    if cache is None or cache[0] is not hf:  # (re)built whenever the reader loads its dataset
-        cache = reader._steermap_cache = (hf, {})
-    cols = cache[1]
-    result: dict = {}
-    for key, q_idx in query_indices.items():
-        if key in reader._meta.video_keys:
-            continue
-        rel = _relative(reader, q_idx)
-        if reader._meta.features[key]["dtype"] in _IMAGE_DTYPES:
-            sub = cols.get(("column", key))
-            if sub is None:
-                sub = cols[("column", key)] = hf.select_columns([key])
-            result[key] = torch.stack(sub[rel][key])
-        else:
-            col = cols.get(key)
-            if col is None:
-                col = cols[key] = torch.stack(hf.select_columns([key])[:][key])
-            result[key] = col[rel]
-    return result
+    cache = reader.__dict__.get("_steermap_columns")
+    if cache is None or cache[0] is not hf:
+        cols: dict | None = {}
+        for name in hf.column_names:
+            values = hf.select_columns([name])[:][name]
+            if not values or not all(isinstance(v, torch.Tensor) for v in values):
+                cols = None  # e.g. a language column: the stock path serves this dataset
+                break
+            cols[name] = torch.stack(values)
+        cache = reader._steermap_columns = (hf, cols)
+    return cache[1]
+
+
+def fast_query(reader, query_indices: dict[str, list[int]]) -> dict:
+    """The stock ``_query_hf_dataset``'s result, read from :func:`_columns`."""
+    cols = _columns(reader)
+    if cols is None:
+        return _installed["query"](reader, query_indices)
+    return {
+        key: cols[key][_relative(reader, q_idx)]  # a new tensor, as torch.stack's
+        for key, q_idx in query_indices.items()
+        if key not in reader._meta.video_keys
+    }
+
+
+class _Rows:
+    """Stands in for the reader's ``hf_dataset`` during one ``get_item``: ``[int]`` is served from
+    :func:`_columns` (copies, never views of the cache); everything else goes to the dataset."""
+
+    def __init__(self, source, cols):
+        self.source, self.cols = source, cols
+
+    def __getitem__(self, key):
+        if isinstance(key, int):
+            return {name: col[key].clone() for name, col in self.cols.items()}
+        return self.source[key]
+
+    def __getattr__(self, name):
+        return getattr(self.source, name)
+
+
+def fast_get_item(reader, idx) -> dict:
+    """The stock ``get_item`` with the frame's own row read from :func:`_columns`."""
+    cols = _columns(reader)
+    if cols is None:
+        return _installed["get_item"](reader, idx)
+    hf = reader.hf_dataset
+    reader.hf_dataset = _Rows(hf, cols)
+    reader._steermap_columns = (reader.hf_dataset, cols)  # the query sees the same cache
+    try:
+        return _installed["get_item"](reader, idx)
+    finally:
+        reader.hf_dataset = hf
+        reader._steermap_columns = (hf, cols)
 
 
 _installed = {}
 
 
 def install() -> None:
-    """Patch ``DatasetReader._query_hf_dataset`` (idempotent; :func:`uninstall` restores it)."""
+    """Patch ``DatasetReader.get_item`` and ``_query_hf_dataset`` (idempotent; :func:`uninstall`
+    restores them)."""
     from lerobot.datasets.dataset_reader import DatasetReader
 
-    if "stock" not in _installed:
-        _installed["stock"] = DatasetReader._query_hf_dataset
+    if "query" not in _installed:
+        _installed["query"] = DatasetReader._query_hf_dataset
+        _installed["get_item"] = DatasetReader.get_item
         DatasetReader._query_hf_dataset = fast_query
+        DatasetReader.get_item = fast_get_item
 
 
 def uninstall() -> None:
     from lerobot.datasets.dataset_reader import DatasetReader
 
-    if "stock" in _installed:
-        DatasetReader._query_hf_dataset = _installed.pop("stock")
+    if "query" in _installed:
+        DatasetReader._query_hf_dataset = _installed.pop("query")
+        DatasetReader.get_item = _installed.pop("get_item")
 
 
 def check_identical(dataset, indices) -> int:
-    """Compare the stock and the fast query on ``dataset``'s items at ``indices`` (a
-    ``LeRobotDataset`` with delta timestamps); returns how many tensors were compared, raises
-    ``AssertionError`` on the first difference."""
-    from lerobot.datasets.dataset_reader import DatasetReader
-
-    stock = _installed.get("stock", DatasetReader._query_hf_dataset)
-    reader = dataset._ensure_reader()
-    if reader.hf_dataset is None:
-        reader.load_and_activate()
+    """Compare the stock and the fast path on ``dataset``'s items at ``indices`` (a
+    ``LeRobotDataset`` with delta timestamps): every value of every item, dtype and shape
+    included. Returns how many values were compared; raises ``AssertionError`` on a difference."""
+    was = "query" in _installed
+    uninstall()
+    stock = [dataset[int(i)] for i in indices]
+    install()
+    try:
+        fast = [dataset[int(i)] for i in indices]
+    finally:
+        if not was:
+            uninstall()
     n = 0
-    for idx in indices:
-        item = reader.hf_dataset[int(idx)]
-        q, _ = reader._get_query_indices(item["index"].item(), item["episode_index"].item())
-        a, b = stock(reader, q), fast_query(reader, q)
-        assert a.keys() == b.keys(), (a.keys(), b.keys())
+    for i, a, b in zip(indices, stock, fast, strict=True):
+        assert list(a) == list(b), (i, list(a), list(b))
         for k in a:
-            assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape and torch.equal(a[k], b[k]), (idx, k)
+            if isinstance(a[k], torch.Tensor):
+                assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape and torch.equal(a[k], b[k]), (i, k)
+            else:
+                assert a[k] == b[k], (i, k)
             n += 1
     return n
 

@@ -3,7 +3,7 @@ same weights as an uninterrupted run.
 
 A 4-demo dataset, a few ``lerobot_train`` steps each way (batch 4), compared byte for byte:
 
-* :func:`paper_demo.fast_loading.check_identical` (stock vs fast query on every frame) and the
+* :func:`paper_demo.fast_loading.check_identical` (stock vs fast, every value of every frame) and the
   weights after training with the stock entry point vs :mod:`paper_demo.fast_loading`;
 * an uninterrupted run vs one killed after its first checkpoint and resumed with
   :func:`paper_demo.train.run_stage` (``resume=True``): LeRobot restores weights, optimizer,
@@ -62,7 +62,7 @@ def test_fast_query_returns_the_stock_values(demos):
     _, ds, _ = demos
     dt = {"action": [i / 20 for i in range(10)], "observation.images.image": [0], "observation.state": [0]}
     d = LeRobotDataset("local/paper_demo_demos", root=ds, delta_timestamps=dt, video_backend="pyav")
-    assert fast_loading.check_identical(d, range(len(d))) == 3 * len(d)
+    assert fast_loading.check_identical(d, range(len(d))) >= 10 * len(d)  # every value of every item
 
 
 def test_fast_loading_trains_the_same_weights_as_stock(demos):
