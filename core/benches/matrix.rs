@@ -33,7 +33,9 @@ const CALLS: usize = 8;
 const TOKENS: usize = 10;
 const VARIANTS: usize = 8;
 
-/// Median µs of `f` over about `budget_s` seconds (at least 5 calls).
+/// Median µs of `f` over about `budget_s` seconds (at least 5 calls); the minimum with
+/// `STEERMAP_MATRIX_STAT=min` (on a loaded machine long calls are preempted more often than
+/// short ones, which inflates the median of the batch cells more than that of the 1-token ones).
 fn time_us(budget_s: f64, mut f: impl FnMut(usize)) -> f64 {
     for i in 0..3 {
         f(i);
@@ -48,7 +50,11 @@ fn time_us(budget_s: f64, mut f: impl FnMut(usize)) -> f64 {
         i += 1;
     }
     t.sort_by(f64::total_cmp);
-    t[t.len() / 2]
+    if std::env::var("STEERMAP_MATRIX_STAT").is_ok_and(|v| v == "min") {
+        t[0]
+    } else {
+        t[t.len() / 2]
+    }
 }
 
 fn load() -> String {
@@ -192,6 +198,8 @@ fn main() {
     let quick = std::env::var_os("STEERMAP_MATRIX_QUICK").is_some();
     let budget = if quick { 0.5 } else { 1.0 };
     println!("load average at start: {}", load());
+    let stat = std::env::var("STEERMAP_MATRIX_STAT").unwrap_or_else(|_| "median".into());
+    println!("statistic: {stat} of repeated calls");
     let copy_bw = bandwidth();
     let bw = read_bandwidth();
     let peak = sgemm_peak();

@@ -197,15 +197,19 @@ impl Quant {
     }
 }
 
-/// The portable kernel (other targets; wasm with simd128 vectorises it).
+/// The portable kernel (other targets and CPUs without AVX2). Written as pairs of i16
+/// products, which wasm32 with simd128 compiles to `i16x8.extend_low_i8x16_s` +
+/// `i32x4.extmul_low_i16x8_s` (checked with `--emit asm`); the plain one-product form compiles
+/// to a 32-bit multiply per lane.
 #[inline]
 fn dot_portable(row: &[i8], hq: &[i16]) -> i32 {
     let (rx, _) = row.as_chunks::<32>();
     let (qc, _) = hq.as_chunks::<32>();
-    let mut acc = [0i32; 32];
+    let mut acc = [0i32; 16];
     for (x, y) in rx.iter().zip(qc) {
-        for l in 0..32 {
-            acc[l] += i32::from(x[l]) * i32::from(y[l]);
+        for l in 0..16 {
+            acc[l] += i32::from(x[2 * l]) * i32::from(y[2 * l])
+                + i32::from(x[2 * l + 1]) * i32::from(y[2 * l + 1]);
         }
     }
     acc.iter().sum()
@@ -255,5 +259,52 @@ mod x86 {
                 *o = s.iter().sum();
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Both kernels (the dispatched one and the portable one) give the exact integer sums,
+    /// including at the extreme codes.
+    #[test]
+    fn kernels_are_exact() {
+        let d = 100;
+        let mut state = 3u64;
+        let mut next = move || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 33) as i64
+        };
+        let rows: Vec<f32> = (0..40 * d).map(|_| (next() % 2001 - 1000) as f32).collect();
+        let q = Quant::build(&rows, 40, d).unwrap();
+        let mut hq = vec![0i16; q.padded_dim()];
+        for (t, v) in hq.iter_mut().enumerate().take(d) {
+            *v = match t % 3 {
+                0 => 16383,
+                1 => -16383,
+                _ => (next() % 32767 - 16383) as i16,
+            };
+        }
+        let mut got = vec![0i32; 40];
+        q.dots(&hq, &mut got);
+        for (i, row) in q.codes.chunks_exact(q.dp).enumerate() {
+            let want: i64 = row
+                .iter()
+                .zip(&hq)
+                .map(|(&a, &b)| i64::from(a) * i64::from(b))
+                .sum();
+            assert_eq!(i64::from(got[i]), want);
+            assert_eq!(i64::from(dot_portable(row, &hq)), want);
+        }
+        // Extreme codes everywhere: the largest possible sum still fits.
+        let all = vec![127i8; q.dp];
+        let top = vec![q.qmax as i16; q.dp];
+        assert_eq!(
+            i64::from(dot_portable(&all, &top)),
+            127 * q.qmax as i64 * q.dp as i64
+        );
     }
 }
