@@ -4,14 +4,16 @@
 //!
 //! The kernel is faer's f32 GEMV `y = X·h` (X row-major n × d, one thread, runtime-dispatched
 //! SIMD), i.e. the search's own access pattern, so "bytes read per query / this bandwidth" is
-//! the floor of a full scan. The old probe (a plain summing loop over 16 accumulators, compiled
-//! for the baseline x86-64 target without runtime dispatch) is timed beside it: it measures the
-//! loop, not the memory. A copy (read + write) is timed too.
+//! the floor of a full scan. The old probe (core/benches/matrix.rs: a summing loop over
+//! 16 accumulators, over 64 MB) is timed beside it at both sizes: its loop is fast enough, but
+//! 64 MB is beyond a 32 MB L3, so it measured DRAM while a repeated scan of the 10 MB source set
+//! runs from L3 (on the 2-core EPYC here: about 67 GB/s from L3, 7–11 GB/s from DRAM). A copy
+//! (read + write) is timed too.
 //!
 //! ```text
 //! cargo run --release -p steermap --example membw [-- --budget SECONDS] [--json]
 //! ```
-//! Times are medians over about `--budget` seconds per probe (default 1).
+//! Times are the fastest call over about `--budget` seconds per probe (default 1).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::hint::black_box;
@@ -21,8 +23,10 @@ use faer::{Accum, MatMut, MatRef, Par};
 
 const D: usize = 720;
 
-/// Median seconds of `f` over about `budget_s` seconds (at least 5 calls, after 2 warm-ups).
-fn median_s(budget_s: f64, mut f: impl FnMut()) -> f64 {
+/// Minimum seconds of `f` over about `budget_s` seconds (at least 5 calls, after 2 warm-ups):
+/// the probe measures what the hardware can do, and on a shared machine every slower call is a
+/// call that was preempted or shared the cache, so the fastest call is the estimate.
+fn min_s(budget_s: f64, mut f: impl FnMut()) -> f64 {
     f();
     f();
     let mut t = Vec::new();
@@ -32,8 +36,7 @@ fn median_s(budget_s: f64, mut f: impl FnMut()) -> f64 {
         f();
         t.push(s.elapsed().as_secs_f64());
     }
-    t.sort_by(f64::total_cmp);
-    t[t.len() / 2]
+    t.into_iter().fold(f64::INFINITY, f64::min)
 }
 
 /// GB/s of faer's f32 GEMV over an `n × D` row-major matrix (bytes of the matrix per call).
@@ -41,7 +44,7 @@ fn gemv_gbs(n: usize, budget_s: f64) -> f64 {
     let x: Vec<f32> = (0..n * D).map(|i| (i % 97) as f32 * 0.01).collect();
     let h: Vec<f32> = (0..D).map(|i| (i % 13) as f32 * 0.1).collect();
     let mut y = vec![0.0f32; n];
-    let s = median_s(budget_s, || {
+    let s = min_s(budget_s, || {
         faer::linalg::matmul::matmul(
             MatMut::from_column_major_slice_mut(&mut y, n, 1),
             Accum::Replace,
@@ -58,7 +61,7 @@ fn gemv_gbs(n: usize, budget_s: f64) -> f64 {
 /// GB/s of the old summing loop (16 f32 accumulators) over `len` f32.
 fn sum_loop_gbs(len: usize, budget_s: f64) -> f64 {
     let src: Vec<f32> = (0..len).map(|i| (i % 7) as f32).collect();
-    let s = median_s(budget_s, || {
+    let s = min_s(budget_s, || {
         let mut acc = [0.0f32; 16];
         for c in black_box(&src).chunks_exact(16) {
             for (a, &v) in acc.iter_mut().zip(c) {
@@ -74,7 +77,7 @@ fn sum_loop_gbs(len: usize, budget_s: f64) -> f64 {
 fn copy_gbs(len: usize, budget_s: f64) -> f64 {
     let src = vec![1.0f32; len];
     let mut dst = vec![0.0f32; len];
-    let s = median_s(budget_s, || {
+    let s = min_s(budget_s, || {
         dst.copy_from_slice(black_box(&src));
         black_box(&mut dst);
     });
