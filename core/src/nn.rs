@@ -141,8 +141,9 @@ pub struct NnIndex {
     /// ‖x_i‖² (f64 of the f32 rows).
     row_norms: Vec<f64>,
     max_row_norm: f64,
-    pruner: Option<Pruner>,
-    quant: Option<quant::Quant>,
+    // Boxed: keeps the index (and the runtime's per-step enum) small.
+    pruner: Option<Box<Pruner>>,
+    quant: Option<Box<quant::Quant>>,
     strategy: Strategy,
 }
 
@@ -236,7 +237,7 @@ impl NnIndex {
         let rows: Arc<[f32]> = rows.into();
         let n = rows.len().checked_div(d).unwrap_or(0);
         let pruner = if n >= MIN_ROWS && d >= MIN_DIM {
-            Pruner::build(&rows, n, d)
+            Pruner::build(&rows, n, d).map(Box::new)
         } else {
             None
         };
@@ -246,7 +247,7 @@ impl NnIndex {
             .collect();
         let max_row_norm = row_norms.iter().copied().fold(0.0, f64::max);
         let quant = if n > PRUNE_FRACTION {
-            quant::Quant::build(&rows, n, d)
+            quant::Quant::build(&rows, n, d).map(Box::new)
         } else {
             None
         };
@@ -624,7 +625,7 @@ impl NnIndex {
             8 * (p.mean.len() + p.basis.len())
                 + 4 * (p.proj.len() + p.coarse.len() + p.coarse_resid.len() + p.resid.len())
         });
-        let q = self.quant.as_ref().map_or(0, quant::Quant::bytes);
+        let q = self.quant.as_ref().map_or(0, |q| q.bytes());
         8 * self.row_norms.len() + p + q
     }
 

@@ -203,10 +203,8 @@ impl Quant {
 /// to a 32-bit multiply per lane.
 #[inline]
 fn dot_portable(row: &[i8], hq: &[i16]) -> i32 {
-    let (rx, _) = row.as_chunks::<32>();
-    let (qc, _) = hq.as_chunks::<32>();
     let mut acc = [0i32; 16];
-    for (x, y) in rx.iter().zip(qc) {
+    for (x, y) in row.chunks_exact(32).zip(hq.chunks_exact(32)) {
         for l in 0..16 {
             acc[l] += i32::from(x[2 * l]) * i32::from(y[2 * l])
                 + i32::from(x[2 * l + 1]) * i32::from(y[2 * l + 1]);
@@ -238,14 +236,15 @@ mod x86 {
         #[inline(always)]
         fn with_simd<S: Simd>(self, _: S) {
             let simd = self.simd;
-            let (qc, _) = self.hq.as_chunks::<32>();
             for (o, row) in self.out.iter_mut().zip(self.codes.chunks_exact(self.dp)) {
-                let (rx, _) = row.as_chunks::<32>();
                 let zero = simd.avx._mm256_setzero_si256();
                 let (mut a0, mut a1) = (zero, zero);
-                for (x, y) in rx.iter().zip(qc) {
-                    let [x0, x1]: [__m128i; 2] = pulp::cast(*x);
-                    let [y0, y1]: [__m256i; 2] = pulp::cast(*y);
+                for (x, y) in row.chunks_exact(32).zip(self.hq.chunks_exact(32)) {
+                    // Always 32 long (chunks_exact); the fallback is never taken.
+                    let x: [i8; 32] = x.try_into().unwrap_or([0; 32]);
+                    let y: [i16; 32] = y.try_into().unwrap_or([0; 32]);
+                    let [x0, x1]: [__m128i; 2] = pulp::cast(x);
+                    let [y0, y1]: [__m256i; 2] = pulp::cast(y);
                     let x0 = simd.avx2._mm256_cvtepi8_epi16(x0);
                     let x1 = simd.avx2._mm256_cvtepi8_epi16(x1);
                     a0 = simd
