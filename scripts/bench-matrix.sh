@@ -3,9 +3,9 @@
 #   1. the machine's limits: read bandwidth (faer GEMV over the 10 MB source set, L3-resident on
 #      a 32 MB L3, and over 256 MB, beyond the caches; the old summing loop beside it) and copy
 #      bandwidth (core/examples/membw.rs);
-#   2. the native matrix: distribution {near, structured, isotropic, demo (real activations of
+#   2. the native matrix: distribution {near, structured, isotropic, real (activations of
 #      the shipped demo policy, core/benches/fixtures/demo-activations.safetensors, when the
-#      matrix reads it)} × shape {1 token, 10 tokens majority, batch 8 × 10} × storage
+#      matrix reads it: the `real` rows)} × shape {1 token, 10 tokens majority, batch 8 × 10} × storage
 #      {F32, F16, BF16} (cargo bench -p steermap --bench matrix; it prints its own SGEMM peak);
 #   3. the criterion apply bench (not with --quick);
 #   4. `steermap bench` on near-source blocks: 1 token, and 10 tokens with --calls 8 (the batch
@@ -17,7 +17,9 @@
 #      the same core; --no-wasm-build uses the existing wasm/pkg (or $STEERMAP_WASM_PKG).
 # Usage: scripts/bench-matrix.sh [--quick] [--no-wasm-build]
 #   --quick: F32 only, shorter timings, no criterion.
-# Honours CARGO_TARGET_DIR. The machine is shared: compare within a row, not across runs.
+# Honours CARGO_TARGET_DIR and STEERMAP_MATRIX_STAT=min (minima instead of medians, in the native
+# matrix and the wasm rows; on a loaded machine long calls are preempted more often). The machine
+# is shared: compare within a row, not across runs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 quick=0

@@ -6,7 +6,7 @@
 //!     DIR/cases.json and, per case (distribution × storage), DIR/<case>-t1.steer.safetensors
 //!     (T = [0]), DIR/<case>-t10.steer.safetensors (T = 0..9, majority) and DIR/<dist>.queries.f32
 //!     (q × d f32 LE). Distributions as in core/benches/matrix.rs: near, structured, isotropic
-//!     (n = 3500, d = 720, seed 11, 640 queries); plus `demo` (F32 only) when the fixture
+//!     (n = 3500, d = 720, seed 11, 640 queries); plus `real` (F32 only) when the fixture
 //!     (default core/benches/fixtures/demo-activations.safetensors: tensors `source` [n, d] and
 //!     `queries` [q, d] F32, python-export/benchmarks/record_demo_activations.py) exists.
 //!     One step, gate always firing (w = 0, b = 1), image = 0.9 · source + 0.1. --quick: F32 only.
@@ -134,14 +134,14 @@ fn write(dir: &Path, quick: bool, fixture_path: &Path) {
     if let Some((source, queries, d)) = fixture(fixture_path) {
         let storages = &[(Dtype::F32, "F32")];
         data.push(Dist {
-            name: "demo",
+            name: "real",
             source,
             queries,
             d,
             storages,
         });
     } else {
-        eprintln!("no fixture at {}: no demo rows", fixture_path.display());
+        eprintln!("no fixture at {}: no real rows", fixture_path.display());
     }
     for Dist {
         name: dist,
@@ -171,8 +171,8 @@ fn write(dir: &Path, quick: bool, fixture_path: &Path) {
     eprintln!("wrote {} cases to {}", cases.len(), dir.display());
 }
 
-/// Median µs of `f` over about `budget_s` seconds (at least 5 calls, after 3 warm-ups), as in
-/// core/benches/matrix.rs.
+/// Median µs of `f` over about `budget_s` seconds (at least 5 calls, after 3 warm-ups), or the
+/// minimum with `STEERMAP_MATRIX_STAT=min`, as in core/benches/matrix.rs.
 fn time_us(budget_s: f64, mut f: impl FnMut(usize)) -> f64 {
     for i in 0..3 {
         f(i);
@@ -187,7 +187,11 @@ fn time_us(budget_s: f64, mut f: impl FnMut(usize)) -> f64 {
         i += 1;
     }
     t.sort_by(f64::total_cmp);
-    t[t.len() / 2]
+    if std::env::var("STEERMAP_MATRIX_STAT").is_ok_and(|v| v == "min") {
+        t[0]
+    } else {
+        t[t.len() / 2]
+    }
 }
 
 /// Block `b` of `k` query rows: rows b·k, b·k + 1, … (mod q), into `out`.

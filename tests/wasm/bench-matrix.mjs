@@ -4,14 +4,15 @@
 //   node tests/wasm/bench-matrix.mjs [--quick] [--budget SECONDS] [--json]
 // Cases (core/examples/matrix_data.rs writes them, the same data as core/benches/matrix.rs):
 // distribution {near, structured, isotropic} (n = 3500, d = 720) × storage {F32, F16, BF16}
-// (--quick: F32 only), plus `demo` (the recorded demo-policy activations, F32, when
+// (--quick: F32 only), plus `real` (the recorded demo-policy activations, F32, when
 // core/benches/fixtures/demo-activations.safetensors exists). Shapes, one step, gate always firing:
 //   1 tok   one apply with |T| = 1;
 //   10 tok  one apply with |T| = 10 (majority): µs per call and per token;
 //   8×10    native: Prepared::apply_batch of 8 calls × 10 tokens; wasm: the wasm API has no
 //           batch apply, so 8 applyInPlace calls of 10 tokens (µs per token of the 80).
 // wasm times applyInPlace (the block copied into the Float32Array first, as the native side
-// copies it into its buffer). Medians of single calls over about --budget s (default 1) each.
+// copies it into its buffer). Medians of single calls over about --budget s (default 1) each
+// (minima with STEERMAP_MATRIX_STAT=min, on both sides, as core/benches/matrix.rs).
 // Needs the wasm package (scripts/build-wasm.sh; STEERMAP_WASM_PKG picks another) and the
 // native example (cargo build --release -p steermap --examples, in $CARGO_TARGET_DIR or target/).
 import { mkdtempSync, readFileSync, rmSync } from 'node:fs';
@@ -29,7 +30,8 @@ if (!(budget > 0)) throw new Error('--budget needs a positive number of seconds'
 
 const load = () => os.loadavg()[0].toFixed(2);
 
-/** Median µs of fn(i) over about budgetS seconds (at least 5 calls, after 3 warm-ups). */
+const useMin = process.env.STEERMAP_MATRIX_STAT === 'min';
+/** Median (or minimum) µs of fn(i) over about budgetS seconds (at least 5 calls, after 3 warm-ups). */
 function medianUs(budgetS, fn) {
   for (let i = 0; i < 3; i++) fn(i);
   const t = [];
@@ -41,7 +43,7 @@ function medianUs(budgetS, fn) {
     t.push(Number(process.hrtime.bigint() - s) / 1e3);
   }
   t.sort((a, b) => a - b);
-  return t[t.length >> 1];
+  return useMin ? t[0] : t[t.length >> 1];
 }
 
 /** Block b of k query rows, rows b·k, b·k + 1, … (mod q), into out (as matrix_data's `fill`). */
@@ -98,7 +100,7 @@ if (asJson) console.log(JSON.stringify({ node: process.version, budget_s: budget
 
 function printRow(r, header, calls, tokens) {
   if (header) {
-    console.log(`wasm (Node ${process.version}, applyInPlace) vs native (release), one step, µs; ratio = wasm/native`);
+    console.log(`wasm (Node ${process.version}, applyInPlace) vs native (release), one step, µs (${useMin ? 'minimum' : 'median'} per call); ratio = wasm/native`);
     console.log('| distribution | storage | n × d | 1 tok native / wasm (ratio) | 10 tok µs/call native / wasm | 10 tok µs/token native / wasm (ratio) | 8×10 µs/token native batch / wasm 8 calls (ratio) | load native / wasm |');
     console.log('|---|---|---|---:|---:|---:|---:|---:|');
   }
