@@ -10,6 +10,7 @@
 
 mod assignment;
 mod network_simplex;
+mod sparse_assignment;
 
 use crate::error::{OtError, Result};
 
@@ -187,7 +188,12 @@ pub fn emd(
         Algorithm::NetworkSimplex => false,
     };
     let (plan, u, v, algorithm, iterations, converged) = if use_assignment {
-        let sol = assignment::solve(cost, n);
+        // The candidate subgraph first (certified on the full matrix), dense JV otherwise.
+        let sol = {
+            let _span = crate::prof::span("jv: candidate subgraph");
+            sparse_assignment::solve(cost, n)
+        }
+        .unwrap_or_else(|| assignment::solve(cost, n));
         let mass = mg.a.first().copied().unwrap_or(0.0);
         if sol.col_of_row.iter().any(|&j| j >= n) {
             return Err(OtError::SolverFailed(

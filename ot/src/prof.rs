@@ -68,6 +68,11 @@ mod imp {
     #[derive(Debug)]
     pub struct Span;
 
+    // Empty, so that `drop(span)` ends a phase the same way with and without the feature.
+    impl Drop for Span {
+        fn drop(&mut self) {}
+    }
+
     #[inline(always)]
     pub fn span(_name: &'static str) -> Span {
         Span

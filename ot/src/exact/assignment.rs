@@ -134,9 +134,25 @@ fn at(cost: &[f64], n: usize, i: usize, j: usize) -> f64 {
     cost.get(i * n + j).copied().unwrap_or(f64::INFINITY)
 }
 
+/// Jonker–Volgenant's start-up on the full matrix: a partial assignment `x` (column of each
+/// row), `y` (row of each column), column potentials `v` with `c_ij - v_j >= u_i` on every entry
+/// (`u_i = c_{i,x_i} - v_{x_i}` on assigned rows), and the rows left free.
+pub(crate) struct Start {
+    pub x: Vec<usize>,
+    pub y: Vec<usize>,
+    pub v: Vec<f64>,
+    pub free: Vec<usize>,
+}
+
 /// Solves the `n x n` assignment on the row-major `cost`.
 pub(crate) fn solve(cost: &[f64], n: usize) -> Assignment {
-    let span = crate::prof::span("jv: init");
+    let start = start(cost, n);
+    augment(cost, n, start)
+}
+
+/// Column reduction, reduction transfer and augmenting row reduction.
+pub(crate) fn start(cost: &[f64], n: usize) -> Start {
+    let _span = crate::prof::span("jv: init");
     let mut x = vec![NONE; n]; // column of each row
     let mut y = vec![NONE; n]; // row of each column
     let mut v = vec![f64::INFINITY; n];
@@ -223,12 +239,22 @@ pub(crate) fn solve(cost: &[f64], n: usize) -> Assignment {
         next_free.extend_from_slice(free.get(k..).unwrap_or(&[]));
         free = next_free;
     }
-    // Augmentation: Dijkstra from each free row over the dense reduced costs, in natural column
-    // order (contiguous, vectorisable). `dist[j]` is the tentative distance of an unfinished
-    // column and -inf once it is finished (so no later relaxation can touch it); `done` lists
-    // the finished columns with their final distances.
-    drop(span);
+    Start { x, y, v, free }
+}
+
+/// Augmentation: Dijkstra from each free row over the dense reduced costs, in natural column
+/// order (contiguous, vectorisable). `dist[j]` is the tentative distance of an unfinished
+/// column and -inf once it is finished (so no later relaxation can touch it); `done` lists
+/// the finished columns with their final distances.
+fn augment(cost: &[f64], n: usize, start: Start) -> Assignment {
     let _span = crate::prof::span("jv: augment");
+    let Start {
+        mut x,
+        mut y,
+        mut v,
+        free,
+    } = start;
+    let arch = pulp::Arch::new();
     let mut dist = vec![0.0f64; n];
     let mut pred = vec![0usize; n];
     let mut done: Vec<(usize, f64)> = Vec::with_capacity(n);

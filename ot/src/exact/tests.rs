@@ -212,3 +212,54 @@ fn bad_inputs_are_typed_errors() {
     );
     assert!(emd(&cost, usize::MAX, 2, None, None, &o).is_err());
 }
+
+/// The candidate-subgraph solver, where it answers, reaches the dense solver's optimum; on
+/// these problems it must answer (so the path is exercised), including a clustered point cloud
+/// where many rows share near columns.
+#[test]
+fn candidate_subgraph_matches_dense_assignment() {
+    let clustered = |n: usize| -> Vec<f64> {
+        let pts = |seed: u64, shift: f64| -> Vec<(f64, f64)> {
+            let r = lcg_costs(n, 2, seed);
+            (0..n)
+                .map(|i| {
+                    let cluster = (i % 3) as f64;
+                    (r[2 * i] + 3.0 * cluster + shift, r[2 * i + 1] - cluster)
+                })
+                .collect()
+        };
+        let (a, b) = (pts(11, 0.0), pts(12, 1.5));
+        a.iter()
+            .flat_map(|p| {
+                b.iter()
+                    .map(move |q| (p.0 - q.0).powi(2) + (p.1 - q.1).powi(2))
+            })
+            .collect()
+    };
+    for (n, cost) in [
+        (150, lcg_costs(150, 150, 4)),
+        (300, lcg_costs(300, 300, 5)),
+        (240, clustered(240)),
+    ] {
+        let dense = super::assignment::solve(&cost, n);
+        let sparse = super::sparse_assignment::solve(&cost, n);
+        assert!(sparse.is_some(), "candidate subgraph gave up at n = {n}");
+        let Some(sparse) = sparse else { return };
+        let total = |x: &[usize]| {
+            x.iter()
+                .enumerate()
+                .map(|(i, &j)| cost[i * n + j])
+                .sum::<f64>()
+        };
+        let (d, s) = (total(&dense.col_of_row), total(&sparse.col_of_row));
+        assert!(
+            (d - s).abs() <= 1e-12 * d.abs().max(1.0),
+            "n = {n}: {s} vs {d}"
+        );
+        let mut seen = vec![false; n];
+        for &j in &sparse.col_of_row {
+            assert!(!seen[j], "column {j} used twice");
+            seen[j] = true;
+        }
+    }
+}
