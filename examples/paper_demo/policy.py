@@ -10,7 +10,7 @@ from .envs import HELD_OUT, TASKS, DemoEnv, seed_of
 CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
 #: the shipped policies, one per training seed (:mod:`.train` regenerates them); the full run
 #: uses seeds 0, 1 and 2 and tells how to train a missing one
-SEEDS = (0,)
+SEEDS = (0, 1, 2)
 CHECKPOINT = CHECKPOINTS / "seed0"
 
 
