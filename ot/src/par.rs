@@ -1,10 +1,21 @@
 //! Work splitting over `std::thread::scope` with fixed-size blocks, so that every result is
 //! computed in the same order whatever the number of threads (deterministic reductions).
 
-/// Threads to use: `requested`, or the machine's parallelism when 0 (at most 64).
+/// Environment variable that sets what `threads = 0` means: a process that runs several solvers
+/// side by side (the exporter's step workers) gives each its share of the cores.
+pub const THREADS_ENV: &str = "STEERMAP_NUM_THREADS";
+
+/// Threads to use: `requested`, or when 0 the positive integer in [`THREADS_ENV`] if set, else
+/// the machine's parallelism (at most 64).
 pub fn thread_count(requested: usize) -> usize {
-    let auto = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let n = if requested == 0 { auto } else { requested };
+    let auto = || {
+        std::env::var(THREADS_ENV)
+            .ok()
+            .and_then(|v| v.trim().parse::<usize>().ok())
+            .filter(|&n| n > 0)
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+    };
+    let n = if requested == 0 { auto() } else { requested };
     n.clamp(1, 64)
 }
 

@@ -259,7 +259,7 @@ fn duplicated_rows_are_fine() {
     let (mut x, mut labels) = clouds(30, 30, 4, 0.8, 9);
     let copy = x[..40].to_vec(); // rows 0..10 again, with their labels
     x.extend_from_slice(&copy);
-    labels.extend_from_slice(&labels[..10].to_vec());
+    labels.extend_from_within(..10);
     let n = labels.len();
     let gram = Gram::new(Mat::new(&x, n, 4).unwrap(), 1).unwrap();
     let rows: Vec<usize> = (0..n).collect();

@@ -27,7 +27,7 @@ def test_gate_matches_sklearn_predict_proba(data):
     rng = np.random.default_rng(1)
     src, tgt = rng.permutation(high), rng.permutation(low)
     ntr_s, ntr_t = int(0.7 * len(src)), int(0.7 * len(tgt))
-    gate = fit_gate(X[src[:ntr_s]], X[tgt[:ntr_t]], oof_accuracy=True)
+    gate = fit_gate(X[src[:ntr_s]], X[tgt[:ntr_t]], oof_accuracy=True, backend="sklearn")
     held = np.concatenate([X[src[ntr_s:]], X[tgt[ntr_t:]]])
     p_sk = gate.model.predict_proba(held)[:, 1]  # class 1 = source
     # float64 parameters reproduce scikit-learn to rounding

@@ -8,7 +8,6 @@ import threading
 
 import numpy as np
 import pytest
-
 from steermap import SteermapError, ot
 
 sklearn = pytest.importorskip("sklearn")

@@ -289,9 +289,11 @@ def resolve_jobs(jobs: int | None, n_tasks: int, values_per_task: int | None = N
 
 
 def limit_threads(threads: int) -> None:
-    """Give this worker process ``threads`` threads for OpenMP and a not yet started Rayon pool
-    (the native solvers, whose results do not depend on it). BLAS is pinned to one thread inside
-    every step (:func:`_fit_step`), in the parent as in a worker."""
+    """Give this worker process ``threads`` threads for the native solvers and gate
+    (``STEERMAP_NUM_THREADS``, what their ``threads=0`` means; results do not depend on it),
+    OpenMP and a not yet started Rayon pool. BLAS is pinned to one thread inside every step
+    (:func:`_fit_step`), in the parent as in a worker."""
+    os.environ["STEERMAP_NUM_THREADS"] = str(threads)
     os.environ["RAYON_NUM_THREADS"] = str(threads)
     os.environ["OMP_NUM_THREADS"] = str(threads)
 

@@ -93,7 +93,7 @@ def fit_linear_svm_gate(
     test index arrays, each row held out exactly once; or an int array with the fold number of
     each row. ``C``, ``tol``, ``shrinking``, ``max_iter`` are ``SVC``'s (``max_iter`` bounds each
     SVM fit; reaching it is a ``not_converged`` error unless ``require_convergence=False``).
-    ``threads=0`` uses every core (the SVM fits run in parallel; the result does not depend on
+    ``threads=0`` uses every core, or ``$STEERMAP_NUM_THREADS`` (the SVM fits run in parallel; the result does not depend on
     it). The GIL is released while the gate is fitted.
     """
     X = np.ascontiguousarray(X, dtype=np.float64)

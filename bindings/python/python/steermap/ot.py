@@ -12,8 +12,8 @@
 Inputs are converted to C-contiguous float64 (``numpy.ascontiguousarray``); outputs are float64
 (indices int64). ``a`` and ``b`` default to uniform weights; given weights must be finite,
 non-negative, with equal total mass to 1e-6 relative (``b`` is then rescaled to the mass of
-``a``, as POT does). The GIL is released while a solver runs; ``threads=0`` uses every core and
-results do not depend on the thread count.
+``a``, as POT does). The GIL is released while a solver runs; ``threads=0`` uses every core (or
+``$STEERMAP_NUM_THREADS`` when set) and results do not depend on the thread count.
 
 Exactness of :func:`emd`: uniform weights with ``n == m`` are solved as an assignment
 (Jonker-Volgenant shortest augmenting paths), anything else by a network simplex. Both return
