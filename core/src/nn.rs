@@ -129,6 +129,12 @@ pub enum Strategy {
     BruteForce,
 }
 
+/// Whether [`NnIndex::new`] builds the integer prefilter. Natively it wins (AVX2 through pulp);
+/// in wasm32 (simd128) it measured slower than the f32 filters it replaces (1 isotropic token
+/// 1277 vs 277 µs, docs/apply-performance.md, "wasm"), so there [`Strategy::Auto`] goes from
+/// the PCA bound to the f32 GEMV/GEMM filters.
+const BUILD_QUANT: bool = !cfg!(target_arch = "wasm32");
+
 /// A prepared nearest-neighbour index over the source rows of one step. Immutable after
 /// [`NnIndex::new`] (apart from the strategy), so one index serves any number of threads, each
 /// with its own [`NnScratch`].
@@ -246,7 +252,7 @@ impl NnIndex {
             .map(|x| x.iter().map(|&v| f64::from(v) * f64::from(v)).sum())
             .collect();
         let max_row_norm = row_norms.iter().copied().fold(0.0, f64::max);
-        let quant = if n > PRUNE_FRACTION {
+        let quant = if n > PRUNE_FRACTION && BUILD_QUANT {
             quant::Quant::build(&rows, n, d).map(Box::new)
         } else {
             None
@@ -334,7 +340,12 @@ impl NnIndex {
                 return Some(i);
             }
         }
-        if matches!(self.strategy, Strategy::AutoF32 | Strategy::GemvFilter) {
+        let f32_filter = match self.strategy {
+            Strategy::AutoF32 | Strategy::GemvFilter => true,
+            Strategy::Auto => self.quant.is_none(),
+            _ => false,
+        };
+        if f32_filter {
             if let Some((i, evals)) = self.gemv_filter(h, &mut scratch.dots) {
                 scratch.last = SearchStats {
                     exact_evaluations: evals,
@@ -501,7 +512,8 @@ impl NnIndex {
         let query = |q: usize| queries.get(q * stride..q * stride + d);
         let auto = matches!(self.strategy, Strategy::Auto | Strategy::AutoF32);
         let use_gemm = self.strategy != Strategy::BruteForce && !(auto && n <= PRUNE_FRACTION);
-        let use_quant = matches!(self.strategy, Strategy::Auto | Strategy::QuantFilter);
+        let use_quant =
+            matches!(self.strategy, Strategy::Auto | Strategy::QuantFilter) && self.quant.is_some();
         let mut start = 0usize;
         let mut misses = 0usize;
         while start < out.len() {
