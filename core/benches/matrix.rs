@@ -19,125 +19,35 @@
 #![allow(clippy::unwrap_used, clippy::panic, clippy::expect_used)]
 
 use std::hint::black_box;
-use std::time::Instant;
 
 use faer::{Accum, MatMut, MatRef, Par};
-use steermap::manifest::{Aggregation, Method};
 use steermap::nn::Strategy;
-use steermap::synth::{LowRank, Rng};
-use steermap::{ArtifactBuilder, Dtype, Prepared};
+use steermap::{Dtype, Prepared};
 
-const N: usize = 3500;
-const D: usize = 720;
-const CALLS: usize = 8;
-const TOKENS: usize = 10;
-const VARIANTS: usize = 8;
-
-/// Median µs of `f` over about `budget_s` seconds (at least 5 calls); the minimum with
-/// `STEERMAP_MATRIX_STAT=min` (on a loaded machine long calls are preempted more often than
-/// short ones, which inflates the median of the batch cells more than that of the 1-token ones).
-fn time_us(budget_s: f64, mut f: impl FnMut(usize)) -> f64 {
-    for i in 0..3 {
-        f(i);
-    }
-    let mut t = Vec::new();
-    let start = Instant::now();
-    let mut i = 0;
-    while t.len() < 5 || (start.elapsed().as_secs_f64() < budget_s && t.len() < 20_000) {
-        let s = Instant::now();
-        f(i);
-        t.push(s.elapsed().as_secs_f64() * 1e6);
-        i += 1;
-    }
-    t.sort_by(f64::total_cmp);
-    if std::env::var("STEERMAP_MATRIX_STAT").is_ok_and(|v| v == "min") {
-        t[0]
-    } else {
-        t[t.len() / 2]
-    }
-}
-
-fn load() -> String {
-    std::fs::read_to_string("/proc/loadavg")
-        .ok()
-        .and_then(|s| s.split_whitespace().next().map(str::to_string))
-        .unwrap_or_else(|| "?".into())
-}
-
-/// The recorded demo activations: (source rows, held-out queries, d), or why not.
-fn real_activations() -> Result<(Vec<f32>, Vec<f32>, usize), String> {
-    let path = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/benches/fixtures/demo-activations.safetensors"
-    );
-    let bytes = std::fs::read(path).map_err(|_| "fixture missing".to_string())?;
-    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| format!("{e}"))?;
-    let get = |name: &str| -> Result<(Vec<f32>, Vec<usize>), String> {
-        let t = st.tensor(name).map_err(|e| format!("{name}: {e}"))?;
-        if t.dtype() != safetensors::Dtype::F32 || t.shape().len() != 2 {
-            return Err(format!("{name}: expected a 2-d F32 tensor"));
-        }
-        let v = t
-            .data()
-            .chunks_exact(4)
-            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            .collect();
-        Ok((v, t.shape().to_vec()))
-    };
-    let (source, ss) = get("source")?;
-    let (queries, qs) = get("queries")?;
-    if ss[1] != qs[1] || ss[0] == 0 || qs[0] == 0 {
-        return Err("source and queries disagree on d (or are empty)".into());
-    }
-    Ok((source, queries, ss[1]))
-}
+mod matrix_common;
+use matrix_common::{
+    CALLS, D, N, TOKENS, VARIANTS, artifact, default_fixture, fixture, load, synthetic, time_us,
+};
 
 /// Source rows, queries (at least CALLS × TOKENS × VARIANTS, cycled) and d of a distribution.
 fn data(dist: &str) -> Result<(Vec<f32>, Vec<f32>, usize), String> {
-    let mut rng = Rng::new(11);
-    let q = CALLS * TOKENS * VARIANTS;
-    if dist == "real" {
-        let (source, queries, d) = real_activations()?;
-        let rows = queries.len() / d;
-        let mut cycled = Vec::with_capacity(q.max(rows) * d);
-        for t in 0..q.max(rows) {
-            let r = t % rows;
-            cycled.extend_from_slice(&queries[r * d..(r + 1) * d]);
-        }
-        return Ok((source, cycled, d));
+    if dist != "real" {
+        let (source, queries) = synthetic(dist);
+        return Ok((source, queries, D));
     }
-    Ok(match dist {
-        "isotropic" => (rng.normal_vec(N * D), rng.normal_vec(q * D), D),
-        _ => {
-            let model = LowRank::new(&mut rng, D, 24, 8.0, 0.05);
-            let source = model.sample(&mut rng, N);
-            let queries = if dist == "near" {
-                let mut out = Vec::with_capacity(q * D);
-                for t in 0..q {
-                    let i = (t * 7919) % N;
-                    let row = &source[i * D..(i + 1) * D];
-                    let scale = (row.iter().map(|v| v * v).sum::<f32>() / D as f32).sqrt();
-                    out.extend(row.iter().map(|&v| v + 0.01 * scale * rng.normal()));
-                }
-                out
-            } else {
-                model.sample(&mut rng, q)
-            };
-            (source, queries, D)
-        }
-    })
+    let (source, queries, d) = fixture(&default_fixture())?;
+    let q = CALLS * TOKENS * VARIANTS;
+    let rows = queries.len() / d;
+    let mut cycled = Vec::with_capacity(q.max(rows) * d);
+    for t in 0..q.max(rows) {
+        let r = t % rows;
+        cycled.extend_from_slice(&queries[r * d..(r + 1) * d]);
+    }
+    Ok((source, cycled, d))
 }
 
 fn prepared(source: &[f32], d: usize, dtype: Dtype, tokens: &[usize]) -> Prepared {
-    let mut b = ArtifactBuilder::new(Method::Dimas, d, 1, tokens);
-    b.manifest_mut().gate.aggregation = Aggregation::Majority;
-    if dtype != Dtype::F32 {
-        b.manifest_mut().requires.push("half-precision".into());
-    }
-    b.gate(0, vec![0.0; d], 1.0);
-    let image: Vec<f32> = source.iter().map(|v| v * 0.9 + 0.1).collect();
-    b.dimas_dtype(0, dtype, source.to_vec(), image);
-    Prepared::new(&b.build().expect("valid artifact"))
+    Prepared::new(&artifact(source, d, dtype, tokens))
 }
 
 /// Measured copy bandwidth (GB/s, bytes read + written) over a buffer larger than the caches.

@@ -20,79 +20,18 @@
 
 use std::hint::black_box;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
-use steermap::manifest::{Aggregation, Method};
-use steermap::synth::{LowRank, Rng};
-use steermap::{Artifact, ArtifactBuilder, Dtype, Prepared};
+use steermap::{Artifact, Dtype, Prepared};
 
-const N: usize = 3500;
-const D: usize = 720;
-const CALLS: usize = 8;
-const TOKENS: usize = 10;
-const VARIANTS: usize = 8;
-const ALPHA: f32 = 0.5;
+#[path = "../benches/matrix_common/mod.rs"]
+mod matrix_common;
+use matrix_common::{
+    ALPHA, CALLS, D, TOKENS, artifact, default_fixture, fixture, load, synthetic, time_us,
+};
 
-/// Source rows and queries of a synthetic distribution, exactly as core/benches/matrix.rs makes
-/// them (same seed, same order of draws).
-fn synthetic(dist: &str) -> (Vec<f32>, Vec<f32>) {
-    let mut rng = Rng::new(11);
-    let q = CALLS * TOKENS * VARIANTS;
-    match dist {
-        "isotropic" => (rng.normal_vec(N * D), rng.normal_vec(q * D)),
-        _ => {
-            let model = LowRank::new(&mut rng, D, 24, 8.0, 0.05);
-            let source = model.sample(&mut rng, N);
-            let queries = if dist == "near" {
-                let mut out = Vec::with_capacity(q * D);
-                for t in 0..q {
-                    let i = (t * 7919) % N;
-                    let row = &source[i * D..(i + 1) * D];
-                    let scale = (row.iter().map(|v| v * v).sum::<f32>() / D as f32).sqrt();
-                    out.extend(row.iter().map(|&v| v + 0.01 * scale * rng.normal()));
-                }
-                out
-            } else {
-                model.sample(&mut rng, q)
-            };
-            (source, queries)
-        }
-    }
-}
-
-/// `source` and `queries` of the recorded fixture: (source, queries, d).
-fn fixture(path: &Path) -> Option<(Vec<f32>, Vec<f32>, usize)> {
-    let bytes = std::fs::read(path).ok()?;
-    let st = safetensors::SafeTensors::deserialize(&bytes)
-        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let get = |name: &str| {
-        let t = st
-            .tensor(name)
-            .unwrap_or_else(|e| panic!("{}: {name}: {e}", path.display()));
-        assert!(
-            t.dtype() == safetensors::Dtype::F32 && t.shape().len() == 2,
-            "{}: {name} must be F32 [rows, d]",
-            path.display()
-        );
-        (steermap::f32s_from_le(t.data()), t.shape()[1])
-    };
-    let (source, d) = get("source");
-    let (queries, dq) = get("queries");
-    assert_eq!(d, dq, "source and queries differ in d");
-    Some((source, queries, d))
-}
-
-fn artifact(source: &[f32], d: usize, dtype: Dtype, tokens: &[usize]) -> Vec<u8> {
-    let mut b = ArtifactBuilder::new(Method::Dimas, d, 1, tokens);
-    b.manifest_mut().gate.aggregation = Aggregation::Majority;
-    if dtype != Dtype::F32 {
-        b.manifest_mut().requires.push("half-precision".into());
-    }
-    b.gate(0, vec![0.0; d], 1.0);
-    let image: Vec<f32> = source.iter().map(|v| v * 0.9 + 0.1).collect();
-    b.dimas_dtype(0, dtype, source.to_vec(), image);
-    b.build()
-        .and_then(|a| a.to_bytes())
+fn bytes(source: &[f32], d: usize, dtype: Dtype, tokens: &[usize]) -> Vec<u8> {
+    artifact(source, d, dtype, tokens)
+        .to_bytes()
         .expect("valid artifact")
 }
 
@@ -131,17 +70,15 @@ fn write(dir: &Path, quick: bool, fixture_path: &Path) {
             }
         })
         .collect();
-    if let Some((source, queries, d)) = fixture(fixture_path) {
-        let storages = &[(Dtype::F32, "F32")];
-        data.push(Dist {
+    match fixture(fixture_path) {
+        Ok((source, queries, d)) => data.push(Dist {
             name: "real",
             source,
             queries,
             d,
-            storages,
-        });
-    } else {
-        eprintln!("no fixture at {}: no real rows", fixture_path.display());
+            storages: &[(Dtype::F32, "F32")],
+        }),
+        Err(why) => eprintln!("{}: {why}: no real rows", fixture_path.display()),
     }
     for Dist {
         name: dist,
@@ -157,8 +94,8 @@ fn write(dir: &Path, quick: bool, fixture_path: &Path) {
         for &(dtype, dname) in *storages {
             let t1 = format!("{dist}-{dname}-t1.steer.safetensors");
             let t10 = format!("{dist}-{dname}-t10.steer.safetensors");
-            std::fs::write(dir.join(&t1), artifact(source, *d, dtype, &[0])).unwrap();
-            std::fs::write(dir.join(&t10), artifact(source, *d, dtype, &tokens10)).unwrap();
+            std::fs::write(dir.join(&t1), bytes(source, *d, dtype, &[0])).unwrap();
+            std::fs::write(dir.join(&t10), bytes(source, *d, dtype, &tokens10)).unwrap();
             cases.push(serde_json::json!({
                 "dist": dist, "storage": dname, "n": source.len() / d, "d": d,
                 "q": queries.len() / d, "t1": t1, "t10": t10, "queries": qfile,
@@ -171,29 +108,6 @@ fn write(dir: &Path, quick: bool, fixture_path: &Path) {
     eprintln!("wrote {} cases to {}", cases.len(), dir.display());
 }
 
-/// Median µs of `f` over about `budget_s` seconds (at least 5 calls, after 3 warm-ups), or the
-/// minimum with `STEERMAP_MATRIX_STAT=min`, as in core/benches/matrix.rs.
-fn time_us(budget_s: f64, mut f: impl FnMut(usize)) -> f64 {
-    for i in 0..3 {
-        f(i);
-    }
-    let mut t = Vec::new();
-    let start = Instant::now();
-    let mut i = 0;
-    while t.len() < 5 || (start.elapsed().as_secs_f64() < budget_s && t.len() < 20_000) {
-        let s = Instant::now();
-        f(i);
-        t.push(s.elapsed().as_secs_f64() * 1e6);
-        i += 1;
-    }
-    t.sort_by(f64::total_cmp);
-    if std::env::var("STEERMAP_MATRIX_STAT").is_ok_and(|v| v == "min") {
-        t[0]
-    } else {
-        t[t.len() / 2]
-    }
-}
-
 /// Block `b` of `k` query rows: rows b·k, b·k + 1, … (mod q), into `out`.
 fn fill(out: &mut [f32], queries: &[f32], d: usize, b: usize, k: usize) {
     let q = queries.len() / d;
@@ -201,13 +115,6 @@ fn fill(out: &mut [f32], queries: &[f32], d: usize, b: usize, k: usize) {
         let r = (b * k + j) % q;
         dst.copy_from_slice(&queries[r * d..(r + 1) * d]);
     }
-}
-
-fn load() -> String {
-    std::fs::read_to_string("/proc/loadavg")
-        .ok()
-        .and_then(|s| s.split_whitespace().next().map(str::to_string))
-        .unwrap_or_else(|| "?".into())
 }
 
 fn time(dir: &Path, case: usize, budget: f64) {
@@ -266,10 +173,9 @@ fn main() {
     let value = |name: &str| flag(name).and_then(|i| args.get(i + 1)).cloned();
     match (args.first().map(String::as_str), args.get(1)) {
         (Some("write"), Some(dir)) => {
-            let fixture = value("--fixture").map(PathBuf::from).unwrap_or_else(|| {
-                Path::new(env!("CARGO_MANIFEST_DIR"))
-                    .join("benches/fixtures/demo-activations.safetensors")
-            });
+            let fixture = value("--fixture")
+                .map(PathBuf::from)
+                .unwrap_or_else(default_fixture);
             write(Path::new(dir), flag("--quick").is_some(), &fixture);
         }
         (Some("time"), Some(dir)) => {
