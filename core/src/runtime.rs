@@ -588,6 +588,21 @@ impl Steerer {
         self.prepared
             .apply(&mut self.scratch, step, hidden, n_tokens, alpha)
     }
+
+    /// See [`Prepared::apply_batch`]: `n_calls` blocks of `n_tokens × d` values, one blocked
+    /// search; returns the steered rows (`call · n_tokens + token`). The scratch grows on the
+    /// first batch of a larger size, then stays allocation-free.
+    pub fn apply_batch(
+        &mut self,
+        step: usize,
+        blocks: &mut [f32],
+        n_calls: usize,
+        n_tokens: usize,
+        alpha: f32,
+    ) -> Result<&[usize], Error> {
+        self.prepared
+            .apply_batch(&mut self.scratch, step, blocks, n_calls, n_tokens, alpha)
+    }
 }
 
 impl Config {

@@ -92,6 +92,38 @@ test('apply returns new arrays, leaves the input alone, defaults alpha', () => {
   a.free();
 });
 
+test('applyBatchInPlace: bit for bit one applyInPlace per block; checks every block first', () => {
+  const a = api.loadArtifact(bytes);
+  const st = a.prepare();
+  const per = 3 * st.hiddenSize;
+  for (const [nCalls, seed] of [[1, 3], [5, 4], [8, 6]]) {
+    const { all } = nearSourceInputs(bytes, { blocks: nCalls, nTokens: 3, seed });
+    for (const step of [0, 1]) {
+      const one = all.slice();
+      const expected = [];
+      for (let c = 0; c < nCalls; c++) {
+        const s = st.applyInPlace(step, one.subarray(c * per, (c + 1) * per), 3, 0.5);
+        expected.push(...Array.from(s, (t) => c * 3 + t));
+      }
+      const batch = all.slice();
+      const steered = st.applyBatchInPlace(step, batch, nCalls, 3, 0.5);
+      assert.ok(steered instanceof Uint32Array);
+      assert.ok(sameBits(batch, one), `nCalls ${nCalls}, step ${step}: same values as per-call apply`);
+      assert.deepEqual(Array.from(steered), expected);
+    }
+    // a non-finite value in the last block: an error, and no block is changed
+    const bad = all.slice();
+    bad[bad.length - 1] = NaN;
+    const before = bad.slice();
+    assertSteermapError(() => st.applyBatchInPlace(0, bad, nCalls, 3, 0.5), 'non_finite_input');
+    assert.ok(sameBits(bad, before), 'batch unchanged on error');
+    assertSteermapError(() => st.applyBatchInPlace(0, all, nCalls + 1, 3, 0.5), 'hidden_size_mismatch');
+  }
+  assert.throws(() => st.applyBatchInPlace(0, new Float64Array(per), 1, 3, 0.5), TypeError);
+  st.free();
+  a.free();
+});
+
 test('gateScores: the gate apply uses, per selected token, with apply\'s checks', () => {
   const a = api.loadArtifact(bytes);
   const st = a.prepare();
@@ -172,6 +204,7 @@ test('TypeScript declarations (wasm-bindgen typescript output)', () => {
       'apply(step: number, hidden: Float32Array',
       'nTokens: number, alpha?: number | null): ApplyResult;',
       'applyInPlace(step: number, hidden: Float32Array, nTokens: number, alpha?: number | null): Uint32Array;',
+      'applyBatchInPlace(step: number, hidden: Float32Array, nCalls: number, nTokens: number, alpha?: number | null): Uint32Array;',
       'readonly hiddenSize: number;',
       'readonly numSteps: number;',
       'readonly tokens: Uint32Array;',

@@ -8,8 +8,8 @@
 // core/benches/fixtures/demo-activations.safetensors exists). Shapes, one step, gate always firing:
 //   1 tok   one apply with |T| = 1;
 //   10 tok  one apply with |T| = 10 (majority): µs per call and per token;
-//   8×10    native: Prepared::apply_batch of 8 calls × 10 tokens; wasm: the wasm API has no
-//           batch apply, so 8 applyInPlace calls of 10 tokens (µs per token of the 80).
+//   8×10    Prepared::apply_batch (native) / Steerer.applyBatchInPlace (wasm) of 8 calls ×
+//           10 tokens (µs per token of the 80).
 // wasm times applyInPlace (the block copied into the Float32Array first, as the native side
 // copies it into its buffer). Medians of single calls over about --budget s (default 1) each
 // (minima with STEERMAP_MATRIX_STAT=min, on both sides, as core/benches/matrix.rs).
@@ -78,11 +78,10 @@ try {
     if (fired !== tokens) throw new Error(`${c.dist}/${c.storage}: ${fired} of ${tokens} tokens steered`);
     const t1 = medianUs(budget, (i) => { fill(b1, queries, d, i, 1); s1.applyInPlace(0, b1, 1, alpha); });
     const t10 = medianUs(budget, (i) => { fill(b10, queries, d, i, tokens); s10.applyInPlace(0, b10, tokens, alpha); });
+    const bb = new Float32Array(calls * tokens * d);
     const tb = medianUs(budget, (i) => {
-      for (let k = 0; k < calls; k++) {
-        fill(b10, queries, d, i * calls + k, tokens); // the rows of call k of batch block i
-        s10.applyInPlace(0, b10, tokens, alpha);
-      }
+      fill(bb, queries, d, i, calls * tokens); // the rows of batch block i, as the native side
+      s10.applyBatchInPlace(0, bb, calls, tokens, alpha);
     });
     rows.push({
       dist: c.dist, storage: c.storage, n: c.n, d,
@@ -101,7 +100,7 @@ if (asJson) console.log(JSON.stringify({ node: process.version, budget_s: budget
 function printRow(r, header, calls, tokens) {
   if (header) {
     console.log(`wasm (Node ${process.version}, applyInPlace) vs native (release), one step, µs (${useMin ? 'minimum' : 'median'} per call); ratio = wasm/native`);
-    console.log('| distribution | storage | n × d | 1 tok native / wasm (ratio) | 10 tok µs/call native / wasm | 10 tok µs/token native / wasm (ratio) | 8×10 µs/token native batch / wasm 8 calls (ratio) | load native / wasm |');
+    console.log('| distribution | storage | n × d | 1 tok native / wasm (ratio) | 10 tok µs/call native / wasm | 10 tok µs/token native / wasm (ratio) | 8×10 µs/token native / wasm batch (ratio) | load native / wasm |');
     console.log('|---|---|---|---:|---:|---:|---:|---:|');
   }
   const f = (x) => x.toFixed(1);

@@ -432,6 +432,42 @@ impl Steerer {
         Ok(to_u32(steered))
     }
 
+    /// `nCalls` blocks of `nTokens × hiddenSize` values (the blocks of `nCalls` calls, one after
+    /// another in `hidden`, a Float32Array), steered in place with one blocked search over every
+    /// steered token of the batch: the same result, bit for bit, as one `applyInPlace` per block.
+    /// Returns the steered rows (`call · nTokens + token`). Every block is checked before any is
+    /// changed; on error `hidden` is unchanged.
+    #[wasm_bindgen(js_name = applyBatchInPlace)]
+    pub fn apply_batch_in_place(
+        &mut self,
+        step: f64,
+        #[wasm_bindgen(unchecked_param_type = "Float32Array")] hidden: JsValue,
+        #[wasm_bindgen(js_name = nCalls)] n_calls: f64,
+        #[wasm_bindgen(js_name = nTokens)] n_tokens: f64,
+        alpha: Option<f64>,
+    ) -> Result<Vec<u32>, JsValue> {
+        let array = hidden.dyn_into::<Float32Array>().map_err(|v| {
+            type_error(&format!(
+                "hidden must be a Float32Array (it is steered in place), got {}",
+                js_type(&v)
+            ))
+        })?;
+        let mut values = array.to_vec();
+        let alpha = alpha.map_or_else(|| self.inner.default_alpha(), alpha_arg);
+        let steered = self
+            .inner
+            .apply_batch(
+                index_arg(step),
+                &mut values,
+                index_arg(n_calls),
+                index_arg(n_tokens),
+                alpha,
+            )
+            .map_err(|e| js_error(&e))?;
+        array.copy_from(&values);
+        Ok(to_u32(steered))
+    }
+
     /// The §6.2 gate of step `step` on a block, without steering: one `GateScore` per selected
     /// token (or one for the token mean), computed by the core exactly as `apply` gates. The
     /// same argument checks and errors as `apply`.
