@@ -343,6 +343,17 @@ fn hidden_arg(v: &JsValue) -> Result<Vec<f32>, JsValue> {
     Ok(out)
 }
 
+/// The block of an in-place call: only a Float32Array can be steered in place (a converted copy
+/// would be dropped unsteered).
+fn in_place_arg(hidden: JsValue) -> Result<Float32Array, JsValue> {
+    hidden.dyn_into::<Float32Array>().map_err(|v| {
+        type_error(&format!(
+            "hidden must be a Float32Array (it is steered in place), got {}",
+            js_type(&v)
+        ))
+    })
+}
+
 fn to_u32(v: &[usize]) -> Vec<u32> {
     // Token indices are < max_token_index (§7, ≤ 2^32 for any sane configuration).
     v.iter()
@@ -415,13 +426,7 @@ impl Steerer {
         #[wasm_bindgen(js_name = nTokens)] n_tokens: f64,
         alpha: Option<f64>,
     ) -> Result<Vec<u32>, JsValue> {
-        // Only a Float32Array can be steered in place: a converted copy would be dropped.
-        let array = hidden.dyn_into::<Float32Array>().map_err(|v| {
-            type_error(&format!(
-                "hidden must be a Float32Array (it is steered in place), got {}",
-                js_type(&v)
-            ))
-        })?;
+        let array = in_place_arg(hidden)?;
         let mut values = array.to_vec();
         let alpha = alpha.map_or_else(|| self.inner.default_alpha(), alpha_arg);
         let steered = self
@@ -446,12 +451,7 @@ impl Steerer {
         #[wasm_bindgen(js_name = nTokens)] n_tokens: f64,
         alpha: Option<f64>,
     ) -> Result<Vec<u32>, JsValue> {
-        let array = hidden.dyn_into::<Float32Array>().map_err(|v| {
-            type_error(&format!(
-                "hidden must be a Float32Array (it is steered in place), got {}",
-                js_type(&v)
-            ))
-        })?;
+        let array = in_place_arg(hidden)?;
         let mut values = array.to_vec();
         let alpha = alpha.map_or_else(|| self.inner.default_alpha(), alpha_arg);
         let steered = self
