@@ -401,16 +401,32 @@ impl NnIndex {
             let (approx, err) = bracket(i, dot, rn);
             upper = upper.min(approx + err);
         }
+        let idots = &*idots;
+        self.rerank(h, upper, |i, rn| {
+            let (approx, err) = bracket(i, idots.get(i).copied().unwrap_or(0), rn);
+            approx - err
+        })
+    }
+
+    /// The exact winner among the rows whose lower bound `lower(i, ‖x_i‖²)` is not above
+    /// `upper` (the smallest upper bound of any row, so the true nearest row is among them):
+    /// exact f64 distances for those rows only, ties to the lowest index. Returns (index, exact
+    /// evaluations).
+    fn rerank(
+        &self,
+        h: &[f32],
+        upper: f64,
+        lower: impl Fn(usize, f64) -> f64,
+    ) -> Option<(usize, usize)> {
         let mut best: Option<(usize, f64)> = None;
         let mut evals = 0usize;
-        for (i, ((&dot, &rn), x)) in idots
+        for (i, (&rn, x)) in self
+            .row_norms
             .iter()
-            .zip(&self.row_norms)
-            .zip(self.rows.chunks_exact(d))
+            .zip(self.rows.chunks_exact(self.d.max(1)))
             .enumerate()
         {
-            let (approx, err) = bracket(i, dot, rn);
-            if approx - err > upper {
+            if lower(i, rn) > upper {
                 continue;
             }
             evals += 1;
@@ -462,26 +478,11 @@ impl NnIndex {
             let err = gamma * (rn + h2) + tiny;
             upper = upper.min(approx + err);
         }
-        let mut best: Option<(usize, f64)> = None;
-        let mut evals = 0usize;
-        for (i, ((&dot, &rn), x)) in dots
-            .iter()
-            .zip(&self.row_norms)
-            .zip(self.rows.chunks_exact(d))
-            .enumerate()
-        {
+        self.rerank(h, upper, |i, rn| {
+            let dot = dots.get(i).copied().unwrap_or(0.0);
             let approx = rn + h2 - 2.0 * f64::from(dot);
-            let err = gamma * (rn + h2) + tiny;
-            if approx - err > upper {
-                continue;
-            }
-            evals += 1;
-            let dist = sq_dist(h, x);
-            if best.is_none_or(|(_, b)| dist < b) {
-                best = Some((i, dist));
-            }
-        }
-        best.map(|(i, _)| (i, evals))
+            approx - (gamma * (rn + h2) + tiny)
+        })
     }
 
     /// [`NnIndex::search`] for `m` queries at once: `queries` holds m rows of length d at
