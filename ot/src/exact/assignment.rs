@@ -18,6 +18,23 @@ const LANES: usize = 8;
 
 /// Combines per-lane (minimum, first index) pairs: the smallest value, the first index on ties.
 #[inline(always)]
+/// Augments along the shortest path found from free row `f` to the free column `end`: every
+/// column on it takes its predecessor row (`pred`), which gives up its old column (`x` row →
+/// column, `y` column → row), until `f` is reached.
+pub(crate) fn flip_path(pred: &[usize], x: &mut [usize], y: &mut [usize], end: usize, f: usize) {
+    let mut j = end;
+    loop {
+        let i = pred[j];
+        y[j] = i;
+        let prev = x[i];
+        x[i] = j;
+        if i == f {
+            break;
+        }
+        j = prev;
+    }
+}
+
 fn combine(best: [f64; LANES], arg: [usize; LANES]) -> (f64, usize) {
     let (mut m, mut a) = (f64::INFINITY, NONE);
     for k in 0..LANES {
@@ -296,17 +313,7 @@ fn augment(cost: &[f64], n: usize, start: Start) -> Assignment {
         for &(j, dj) in &done {
             v[j] += dj - mind;
         }
-        let mut j = end;
-        loop {
-            let i = pred[j];
-            y[j] = i;
-            let prev = x[i];
-            x[i] = j;
-            if i == f {
-                break;
-            }
-            j = prev;
-        }
+        flip_path(&pred, &mut x, &mut y, end, f);
     }
     let u: Vec<f64> = (0..n)
         .map(|i| at(cost, n, i, x[i]) - v.get(x[i]).copied().unwrap_or(0.0))

@@ -13,7 +13,7 @@
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
 
-use super::assignment::{Assignment, Start, start};
+use super::assignment::{Assignment, Start, flip_path, start};
 
 const NONE: usize = usize::MAX;
 /// Candidates per row at first.
@@ -118,17 +118,7 @@ fn solve_subgraph(
         for &j in &done {
             v[j] += dist[j] - mind;
         }
-        let mut j = end;
-        loop {
-            let i = pred[j];
-            y[j] = i;
-            let prev = x[i];
-            x[i] = j;
-            if i == f {
-                break;
-            }
-            j = prev;
-        }
+        flip_path(&pred, &mut x, &mut y, end, f);
     }
     Some((x, v))
 }
