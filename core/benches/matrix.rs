@@ -26,7 +26,8 @@ use steermap::{Dtype, Prepared};
 
 mod matrix_common;
 use matrix_common::{
-    CALLS, D, N, TOKENS, VARIANTS, artifact, default_fixture, fixture, load, synthetic, time_us,
+    CALLS, D, N, TOKENS, VARIANTS, artifact, default_fixture, fixture, load, storages, synthetic,
+    time_us,
 };
 
 /// Source rows, queries (at least CALLS × TOKENS × VARIANTS, cycled) and d of a distribution.
@@ -133,15 +134,7 @@ fn main() {
         "| distribution | storage | n x d | 1 token us new (old) | 10 tok us/call new (old) | 10 tok us/token new | 8x10 us/token new (old) | load |"
     );
     println!("|---|---|---|---:|---:|---:|---:|---:|");
-    let storages: &[(Dtype, &str)] = if quick {
-        &[(Dtype::F32, "F32")]
-    } else {
-        &[
-            (Dtype::F32, "F32"),
-            (Dtype::F16, "F16"),
-            (Dtype::BF16, "BF16"),
-        ]
-    };
+    let storages = storages(quick);
     let tokens10: Vec<usize> = (0..TOKENS).collect();
     for dist in ["near", "structured", "isotropic", "real"] {
         let (source, queries, d) = match data(dist) {

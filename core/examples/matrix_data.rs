@@ -26,7 +26,7 @@ use steermap::{Artifact, Dtype, Prepared};
 #[path = "../benches/matrix_common/mod.rs"]
 mod matrix_common;
 use matrix_common::{
-    ALPHA, CALLS, D, TOKENS, artifact, default_fixture, fixture, load, synthetic, time_us,
+    ALPHA, CALLS, D, TOKENS, artifact, default_fixture, fixture, load, storages, synthetic, time_us,
 };
 
 fn bytes(source: &[f32], d: usize, dtype: Dtype, tokens: &[usize]) -> Vec<u8> {
@@ -46,15 +46,7 @@ struct Dist {
 
 fn write(dir: &Path, quick: bool, fixture_path: &Path) {
     std::fs::create_dir_all(dir).unwrap();
-    let storages: &'static [(Dtype, &'static str)] = if quick {
-        &[(Dtype::F32, "F32")]
-    } else {
-        &[
-            (Dtype::F32, "F32"),
-            (Dtype::F16, "F16"),
-            (Dtype::BF16, "BF16"),
-        ]
-    };
+    let storages = storages(quick);
     let tokens10: Vec<usize> = (0..TOKENS).collect();
     let mut cases = Vec::new();
     let mut data: Vec<Dist> = ["near", "structured", "isotropic"]

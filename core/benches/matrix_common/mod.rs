@@ -102,6 +102,19 @@ pub fn fixture(path: &Path) -> Result<(Vec<f32>, Vec<f32>, usize), String> {
     Ok((source, queries, d))
 }
 
+/// The storages of `source`/`image` measured: F32 only with `quick`, else F32, F16, BF16.
+pub fn storages(quick: bool) -> &'static [(Dtype, &'static str)] {
+    if quick {
+        &[(Dtype::F32, "F32")]
+    } else {
+        &[
+            (Dtype::F32, "F32"),
+            (Dtype::F16, "F16"),
+            (Dtype::BF16, "BF16"),
+        ]
+    }
+}
+
 /// One step, gate always firing (w = 0, b = 1), image = 0.9 · source + 0.1, tokens `tokens`
 /// with majority aggregation, `source`/`image` stored as `dtype`.
 pub fn artifact(source: &[f32], d: usize, dtype: Dtype, tokens: &[usize]) -> Artifact {
