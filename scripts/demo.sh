@@ -15,8 +15,9 @@
 # Other flags go to examples/paper_demo/run.py (--help).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-# the demo needs no browser: skip Chromium unless the caller asks for it
-STEERMAP_SKIP_BROWSER="${STEERMAP_SKIP_BROWSER:-1}" bash scripts/setup.sh
+# only what the demo runs: the wheel, the exporter with LeRobot, the CLI and the wasm build (no
+# browser, no viewer, not the whole workspace; scripts/test.sh sets up the rest)
+STEERMAP_SETUP_FOR="${STEERMAP_SETUP_FOR:-demo}" bash scripts/setup.sh
 out="out/paper-demo"
 if [ $# -gt 0 ] && [ "${1#--}" = "$1" ]; then out="$1"; shift; fi
 mode="--quick"

@@ -11,6 +11,8 @@
 #   STEERMAP_PYTHON       the Python >= 3.12 to create .venv with (default: found on PATH or via pyenv)
 #   STEERMAP_NO_LEROBOT=1 skip the (large, ~5.6 GB) LeRobot/torch/MuJoCo install
 #   STEERMAP_SKIP_BROWSER=1 skip installing chromium
+#   STEERMAP_SETUP_FOR=demo only what scripts/demo.sh runs: the CLI instead of the whole Rust
+#                         workspace, no viewer, no browser (scripts/test.sh sets up everything)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export STEERMAP_CACHE="${STEERMAP_CACHE:-$HOME/.cache/steermap}"
@@ -49,14 +51,23 @@ bash scripts/build-python-wheel.sh >/dev/null
 # pip is quick when everything is already satisfied; the pip cache makes a fresh install fast.
 .venv/bin/python -m pip install -q -e "python-export[$extras]"
 
-step "Rust workspace (release)"
-cargo build --release --workspace --quiet
+for_demo=0
+if [ "${STEERMAP_SETUP_FOR:-all}" = demo ]; then for_demo=1; fi
+if [ "$for_demo" = 1 ]; then
+  step "Rust CLI (release; the demo validates every artifact with it)"
+  cargo build --release -p steermap-cli --quiet
+else
+  step "Rust workspace (release)"
+  cargo build --release --workspace --quiet
+fi
 
 step "WebAssembly build"
 bash scripts/build-wasm.sh
 
-step "Viewer (target/viewer/index.html, one self-contained file on the wasm build)"
-bash scripts/build-viewer.sh
+if [ "$for_demo" = 0 ]; then
+  step "Viewer (target/viewer/index.html, one self-contained file on the wasm build)"
+  bash scripts/build-viewer.sh
+fi
 
 if ! command -v cc >/dev/null 2>&1 || ! command -v c++ >/dev/null 2>&1; then
   step "C and C++ compilers (Debian build-essential) for the C ABI tests"
@@ -67,7 +78,7 @@ if ! command -v cc >/dev/null 2>&1 || ! command -v c++ >/dev/null 2>&1; then
   fi
 fi
 
-if [ "${STEERMAP_SKIP_BROWSER:-0}" != 1 ] && ! command -v chromium >/dev/null 2>&1; then
+if [ "$for_demo" = 0 ] && [ "${STEERMAP_SKIP_BROWSER:-0}" != 1 ] && ! command -v chromium >/dev/null 2>&1; then
   step "Chromium (Debian package) for the browser conformance run"
   if [ "$(id -u)" = 0 ]; then
     apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
