@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .envs import HELD_OUT, TASKS, DemoEnv, seed_of
+from .envs import HELD_OUT, OBSERVATIONS, TASKS, DemoEnv, seed_of
 
 CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
 #: the shipped policies, one per training seed (:mod:`.train` regenerates them); the full run
@@ -16,6 +16,17 @@ CHECKPOINT = CHECKPOINTS / "seed0"
 
 def checkpoint_of(seed: int, root: Path | None = None) -> Path:
     return Path(root or CHECKPOINTS) / f"seed{seed}"
+
+
+def observation_of(path: str | Path) -> str:
+    """The checkpoint's observation mode (``"privileged"`` or ``"image-only"``), from the state
+    size in its ``config.json``."""
+    cfg = json.loads((Path(path) / "config.json").read_text())
+    dim = cfg["input_features"]["observation.state"]["shape"][0]
+    for name, d in OBSERVATIONS.items():
+        if d == dim:
+            return name
+    raise ValueError(f"{path}: state of {dim} values is neither observation {OBSERVATIONS}")
 
 
 def load_policy(path: str | Path = CHECKPOINT):
@@ -49,18 +60,23 @@ def load_policy(path: str | Path = CHECKPOINT):
     return policy, pre, post
 
 
-def held_out_runs(n_per_task: int = len(HELD_OUT), tasks=TASKS, first: int = 0):
+def held_out_runs(n_per_task: int = len(HELD_OUT), tasks=TASKS, first: int = 0, privileged: bool = True):
     """[(env, seed)] over the held-out init states (:data:`.envs.HELD_OUT`), task by task."""
-    return [(DemoEnv(t), seed_of(t, HELD_OUT[(first + i) % len(HELD_OUT)])) for t in tasks for i in range(n_per_task)]
+    return [
+        (DemoEnv(t, privileged=privileged), seed_of(t, HELD_OUT[(first + i) % len(HELD_OUT)]))
+        for t in tasks
+        for i in range(n_per_task)
+    ]
 
 
 def success_rate(path=CHECKPOINT, n_per_task: int = len(HELD_OUT), progress: bool = True) -> dict:
     from steermap_export.lerobot.evaluate import run_condition
 
     policy, pre, post = load_policy(path)
+    privileged = observation_of(path) == "privileged"  # the observation the checkpoint was trained on
     out = {}
     for t in TASKS:
-        runs = held_out_runs(n_per_task, tasks=(t,))
+        runs = held_out_runs(n_per_task, tasks=(t,), privileged=privileged)
         eps = run_condition(policy, runs, preprocessor=pre, postprocessor=post, progress=progress, desc=f"eval {t}")
         for env, _ in runs:
             env.close()

@@ -9,6 +9,11 @@ scratch at lr 1e-3 (``--steps 3000``, the default), then 400 steps at lr 5e-4 fr
 (``--finetune 400@5e-4``), batch 32; seed 0 ran the same two stages, its first stage on the
 previous demonstrations (see its ``training.json``).
 
+``--observation image-only`` trains the variant without privileged object positions (state =
+the env's own 8-value proprioception, :class:`.envs.DemoEnv` ``privileged=False``) with a
+trainable vision encoder of 8-pixel patches (16 image tokens instead of 4); it ships to
+``checkpoints/image-only-seed<N>`` unless ``--ship`` says otherwise (``results/image-only.md``).
+
 The three shipped policies share one set of demonstrations (``--demo_seed``, default 0) and
 differ in the training seed (initialisation, batch order, flow noise).
 
@@ -39,9 +44,12 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 CHECKPOINTS = HERE / "checkpoints"
+#: the image-only variant's vision patch size: the cube is ~3 pixels wide in the 64x64 image, so
+#: 8x8 patches (16 image tokens after SmolVLM's 2x2 pixel shuffle) instead of the default 16
+IMAGE_ONLY_PATCH = 8
 
 
-def policy_args(vlm_dir: Path) -> list[str]:
+def policy_args(vlm_dir: Path, freeze_vision_encoder: bool = True) -> list[str]:
     """The tiny SmolVLA's architecture (a fresh policy; ``--init`` takes it from the checkpoint)."""
     return [
         "--policy.type=smolvla",
@@ -56,7 +64,7 @@ def policy_args(vlm_dir: Path) -> list[str]:
         "--policy.max_action_dim=8",
         "--policy.tokenizer_max_length=24",
         "--policy.train_expert_only=false",
-        "--policy.freeze_vision_encoder=true",
+        f"--policy.freeze_vision_encoder={str(freeze_vision_encoder).lower()}",
     ]
 
 
@@ -70,8 +78,9 @@ def train_args(
     lr: float,
     init=None,
     save_freq: int | None = None,
+    freeze_vision_encoder: bool = True,
 ) -> list[str]:
-    arch = [f"--policy.path={init}"] if init else policy_args(vlm_dir)
+    arch = [f"--policy.path={init}"] if init else policy_args(vlm_dir, freeze_vision_encoder)
     return [
         "--dataset.repo_id=local/paper_demo_demos",
         f"--dataset.root={dataset_root}",
@@ -138,6 +147,7 @@ def run_stage(
     save_freq: int,
     resume: bool,
     stock_loader: bool = False,
+    freeze_vision_encoder: bool = True,
 ) -> dict:
     """One ``lerobot_train`` run into ``out`` (fresh, or resumed from ``out``'s last checkpoint);
     returns {steps, lr, init, seconds, sessions}. A finished stage is not rerun under ``resume``."""
@@ -164,7 +174,7 @@ def run_stage(
         else:
             if out.exists():
                 shutil.rmtree(out)
-            args = train_args(demos, vlm, out, steps, batch_size, seed, lr, cwd, save_freq)
+            args = train_args(demos, vlm, out, steps, batch_size, seed, lr, cwd, save_freq, freeze_vision_encoder)
         entry = "lerobot.scripts.lerobot_train" if stock_loader else "paper_demo.fast_loading"
         cmd = [sys.executable, "-m", entry, *args]
         print("[train] " + " ".join(cmd), flush=True)
@@ -215,7 +225,14 @@ def parse_finetune(text: str | None) -> tuple[int, float] | None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--work", default="outputs/paper_demo_train")
-    p.add_argument("--ship", default=None, help="default: checkpoints/seed<SEED>")
+    p.add_argument("--ship", default=None, help="default: checkpoints/seed<SEED> (image-only: image-only-seed<SEED>)")
+    p.add_argument(
+        "--observation",
+        choices=("privileged", "image-only"),
+        default="privileged",
+        help="privileged: object positions in the state, frozen vision encoder (the shipped seeds);"
+        " image-only: proprioception + camera, trainable vision encoder",
+    )
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--batch_size", type=int, default=32)
     p.add_argument("--lr", type=float, default=1e-3)
@@ -241,18 +258,24 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     from steermap_export.lerobot.tiny import write_tiny_vlm_dir
 
+    from .envs import is_privileged
     from .training_data import collect
 
+    privileged = is_privileged(a.observation)
     work = Path(a.work).resolve()
     work.mkdir(parents=True, exist_ok=True)
-    vlm = write_tiny_vlm_dir(work / "vlm")
+    vlm = (
+        write_tiny_vlm_dir(work / "vlm")
+        if privileged
+        else write_tiny_vlm_dir(work / "vlm", patch_size=IMAGE_ONLY_PATCH)
+    )
     demos = work / "demos"
     demo_json = work / "demos.json"
     t0 = time.time()
     if not a.skip_demos and not (a.resume and demo_json.exists()):
         if demos.exists():
             shutil.rmtree(demos)
-        ds, ok = collect(demos, repeats=a.repeats, seed=a.demo_seed)
+        ds, ok = collect(demos, repeats=a.repeats, seed=a.demo_seed, privileged=privileged)
         print(
             f"[train] demos: {ds.num_episodes} episodes, {ds.num_frames} frames, scripted success {ok:.0%}"
             f" ({time.time() - t0:.0f} s)",
@@ -267,6 +290,7 @@ def main(argv=None) -> int:
                     "repeats": a.repeats,
                     "demo_seed": a.demo_seed,
                     "seconds": round(time.time() - t0),
+                    **({} if privileged else {"observation": a.observation}),
                 },
                 indent=2,
             )
@@ -274,8 +298,11 @@ def main(argv=None) -> int:
     demo_info = json.loads(demo_json.read_text()) if demo_json.exists() else None
     out = work / f"run-seed{a.seed}"
     init = Path(a.init).resolve() if a.init else None
+    freeze = privileged  # the image-only policy must learn to see
     stages = [
-        run_stage(demos, vlm, out, a.steps, a.batch_size, a.seed, a.lr, init, a.save_freq, a.resume, a.stock_loader)
+        run_stage(
+            demos, vlm, out, a.steps, a.batch_size, a.seed, a.lr, init, a.save_freq, a.resume, a.stock_loader, freeze
+        )
     ]
     if finetune:
         ft = work / f"run-seed{a.seed}-finetune"
@@ -293,13 +320,15 @@ def main(argv=None) -> int:
                 a.save_freq,
                 a.resume,
                 a.stock_loader,
+                freeze,
             )
         )
         stages[-1]["init"] = "the first stage's result"
         out = ft
     train_s = None if any(s["seconds"] is None for s in stages) else sum(s["seconds"] for s in stages)
     pretrained = out / "checkpoints" / "last" / "pretrained_model"
-    dest = ship(pretrained, vlm, Path(a.ship) if a.ship else CHECKPOINTS / f"seed{a.seed}")
+    name = f"seed{a.seed}" if privileged else f"image-only-seed{a.seed}"
+    dest = ship(pretrained, vlm, Path(a.ship) if a.ship else CHECKPOINTS / name)
     steps = sum(s["steps"] for s in stages)
     print(f"[train] lerobot-train: {steps} steps in {train_s} s; shipped to {dest}", flush=True)
     from .policy import success_rate
@@ -320,6 +349,9 @@ def main(argv=None) -> int:
         "eval_init_states": f"the first {a.eval_episodes} held-out init states per task (40.., never in a demo)",
         "held_out_success": sr,
     }
+    if not privileged:
+        info["observation"] = a.observation
+        info["vision"] = f"trainable SmolVLM vision encoder, patch {IMAGE_ONLY_PATCH}"
     (dest / "training.json").write_text(json.dumps(info, indent=2))
     print(f"[train] held-out success: {json.dumps(sr)}", flush=True)
     return 0
