@@ -6,8 +6,9 @@ paper's parameters, reg 1e-4, rank min(n, m); switch to the native ``"lowrank"``
 :data:`EXACT_SOLVER` the second DiMaS row's.
 
 Kinds: ``paper`` (the paper's method), ``variant`` (the paper's method with another solver),
-``baseline`` (the paper's linear baselines, here in the flow-matching expert at layer -2, full
-strength as in the paper's appendix), ``control`` (tests what an effect is made of) and ``null``
+``baseline`` (the paper's linear baselines at full strength as in the paper's appendix: in the
+flow-matching expert at layer -2, and the mean-difference also where the paper puts it, in the
+VLM at every layer, ``vlm-mean-difference``), ``control`` (tests what an effect is made of) and ``null``
 (should do nothing specific: an effect of a null is what any perturbation of that size does).
 """
 
@@ -48,8 +49,16 @@ ROWS = (
     Row("mean-difference", "baseline", BASELINE_ALPHA, "FM mean-difference (layer -2, full shift)"),
     Row("random-direction", "null", BASELINE_ALPHA, "NULL: random direction, mean-difference's norm and gate"),
     Row("regression", "baseline", BASELINE_ALPHA, "FM regression (layer -2, full shift)"),
+    Row(
+        "vlm-mean-difference",
+        "baseline",
+        BASELINE_ALPHA,
+        "VLM mean-difference (every VLM layer, token-averaged, gated, full shift: the paper's placement)",
+    ),
 )
 ROW = {r.name: r for r in ROWS}
+#: the rows applied in the VLM (one artifact per VLM layer, all applied together in the prefix pass)
+VLM_ROWS = ("vlm-mean-difference",)
 
 #: the paper's prompt baseline, one instruction suffix per (feature, direction)
 PROMPTS = {
@@ -69,3 +78,8 @@ SETTINGS = {
 def artifact_name(feature: str, row: str, direction: str, setting: int = 2) -> str:
     tag = "" if setting == 2 else f"-setting{setting}"
     return f"{feature}-{row}-{direction}{tag}.steer.safetensors"
+
+
+def vlm_artifact_name(feature: str, row: str, direction: str, layer: int) -> str:
+    """One artifact per VLM layer of a VLM row (``speed-vlm-mean-difference-decrease.vlm2.steer.safetensors``)."""
+    return f"{feature}-{row}-{direction}.vlm{int(layer)}.steer.safetensors"

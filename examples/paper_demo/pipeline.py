@@ -7,7 +7,10 @@ Per policy seed (``checkpoints/seed<N>``, trained by :mod:`.train`; nothing is r
 3. fit every row of :data:`.conditions.ROWS` for speed and z-displacement, both directions:
    DiMaS with the paper's low-rank Sinkhorn (primary), DiMaS with exact OT, the target-mean
    control, DiMaS on shuffled labels (null), FM mean-difference, a random direction with its
-   norm (null), FM regression (``artifacts/``); Setting 3: DiMaS fitted on lift rollouts only;
+   norm (null), FM regression (``artifacts/``), and the paper's VLM mean-difference (one artifact
+   per VLM layer, fitted on the VLM's token-averaged prefix states of the same rollouts, captured
+   by a second deterministic pass over the same runs: ``vlm-rollouts.npz``); Setting 3: DiMaS
+   fitted on lift rollouts only;
 4. validate every artifact with the Rust CLI (``steermap validate --deep``) and the wasm build;
 5. held-out rollouts: the baseline, every artifact (native runtime in the loop, every call
    checked against the Python reference, per-episode ||dh||), the prompt baselines, and the
@@ -37,14 +40,18 @@ from .conditions import (
     ROW,
     ROWS,
     SETTINGS,
+    VLM_ROWS,
 )
 from .envs import HELD_OUT, N_TRAIN_INIT
 from .stages import (
     fit_rows,
     held_out_runs,
+    load_vlm_capture,
     log,
     record_baseline,
+    record_vlm,
     steered_condition,
+    steered_vlm_condition,
     steermap_cli,
     task_rows,
     validate_native,
@@ -81,8 +88,9 @@ def episode_record(
 
     a = ep.actions
     z = episode_z_displacement(a)
-    g = ep.gate_rate(layer) if layer is not None else float("nan")
     p = pert or {}
+    # the VLM rows' gate is per (prefix pass, layer), reported in pert; the FM rows' per (frame, step)
+    g = p["gate_fire_rate"] if "gate_fire_rate" in p else (ep.gate_rate(layer) if layer is not None else float("nan"))
     return {
         "policy_seed": seed,
         "setting": setting,
@@ -242,6 +250,25 @@ def run_seed(
     success_only = sres["fit_success_only"]
     log(f"   {sres['fit_episodes']} episodes, success {100 * sres['fit_success_rate']:.0f} %")
 
+    vlm = None
+    if any(r in VLM_ROWS for r in rows):
+        vpath = sdir / "vlm-rollouts.npz"
+        if "vlm_fit" in prog and vpath.exists():
+            log(f"[seed {seed}] 2/5 VLM capture of the fitting rollouts: recorded by an earlier session ({vpath})")
+            vlm = load_vlm_capture(vpath)
+        else:
+            log(f"[seed {seed}] 2/5 VLM capture: the same {n_fit} runs per task again, every VLM layer's token mean")
+            t = time.time()
+            vlm = record_vlm(policy, pre, post, vpath, n_fit)
+            prog["vlm_fit"] = {
+                "frames": len(vlm["means"]),
+                "vlm_layers": int(vlm["means"].shape[1]),
+                "prefix_lengths": [int(x) for x in vlm["prefix_lengths"]],
+                "seconds": round(time.time() - t, 1),
+            }
+            _save_progress(sdir, prog)
+        sres["vlm_capture"] = prog["vlm_fit"]
+
     log(f"[seed {seed}] 3/5 fitting {len(rows)} rows x {len(FEATURES)} features x 2 directions")
     data = load_step_data(sdir / "rollouts", layer=LAYER)
     t = time.time()
@@ -249,8 +276,9 @@ def run_seed(
 
     def group_done(setting):
         def mark(group):
-            prog.setdefault("fitted", []).append([setting, *group])
-            _save_progress(sdir, prog)
+            if [setting, *group] not in prog.setdefault("fitted", []):
+                prog["fitted"].append([setting, *group])
+                _save_progress(sdir, prog)
 
         return mark
 
@@ -261,7 +289,7 @@ def run_seed(
     arts = {
         (2, *k): v
         for k, v in fit_rows(
-            data, art_dir, seed, success_only, rows, 2, max_tail, dimas_solver, done_in(2), group_done(2)
+            data, art_dir, seed, success_only, rows, 2, max_tail, dimas_solver, done_in(2), group_done(2), vlm
         ).items()
     }
     if 3 in settings:
@@ -276,8 +304,10 @@ def run_seed(
     _save_progress(sdir, prog)
     sres["fit_seconds"] = prog["fit_seconds"]
 
-    log(f"[seed {seed}] 4/5 validating {len(arts)} artifacts (Rust CLI --deep, wasm in Node)")
-    paths = list(arts.values())
+    # a VLM row is one artifact per VLM layer, applied together; its agreement is kept under one name
+    paths = [p for v in arts.values() for p in (v if isinstance(v, list) else [v])]
+    agreement_names = [vlm_group_name(v) if isinstance(v, list) else v.name for v in arts.values()]
+    log(f"[seed {seed}] 4/5 validating {len(paths)} artifacts (Rust CLI --deep, wasm in Node)")
     sres["validate_native"] = validate_native(cli, paths)
     sres["validate_wasm"] = validate_wasm(paths)
     log(
@@ -315,14 +345,17 @@ def run_seed(
                 continue
             sub = [rr[i] for i in todo]
 
-            def record(i, ep, pert, agree, layer, sub=sub, spec=spec, kw=kw, name=path.name):
+            is_vlm = isinstance(path, list)
+            name = vlm_group_name(path) if is_vlm else path.name
+
+            def record(i, ep, pert, agree, layer, sub=sub, spec=spec, kw=kw, name=name):
                 ledger.add(
                     rec_of(ep, sub[i], kind=spec.kind, alpha=spec.alpha, layer=layer, pert=pert, **kw),
                     artifact=name,
                     agreement=agree,
                 )
 
-            steered_condition(
+            (steered_vlm_condition if is_vlm else steered_condition)(
                 policy,
                 pre,
                 post,
@@ -348,7 +381,7 @@ def run_seed(
     finally:
         for env, *_ in runs:
             env.close()
-        sres["agreement"] = {p.name: ledger.agreement_of(p.name) for p in paths}
+        sres["agreement"] = {n: ledger.agreement_of(n) for n in agreement_names}
     agreement = sres["agreement"]
     n_calls = sum(x["calls"] for x in agreement.values())
     log(
@@ -357,6 +390,13 @@ def run_seed(
         f"{all(x['agree'] for x in agreement.values())}"
     )
     return ledger.records[first:]
+
+
+def vlm_group_name(paths: list[Path]) -> str:
+    """The name a VLM row's per-layer artifacts go by in ``agreement.jsonl`` and ``results.json``:
+    ``speed-vlm-mean-difference-decrease.vlm0-3`` for layers 0..3."""
+    stem = paths[0].name.split(".vlm")[0]
+    return f"{stem}.vlm0-{len(paths) - 1}"
 
 
 RUN_CONFIG_KEYS = ("seeds", "n_fit", "n_eval", "rows", "settings", "prompts", "max_tail", "dimas_solver", "quick")
@@ -408,6 +448,13 @@ def run(
     if resume and cfg_path.exists():
         old = json.loads(cfg_path.read_text())
         diff = {k: (old.get(k), config[k]) for k in RUN_CONFIG_KEYS if old.get(k) != config[k]}
+        if set(diff) == {"rows"} and set(old.get("rows") or ()) < set(config["rows"]):
+            # rows added to a run in progress (e.g. the VLM baseline): every unit of the old rows
+            # is still in its ledger and every artifact is reused; only the new rows run
+            added = [r for r in config["rows"] if r not in old["rows"]]
+            log(f"--resume: adding the rows {added} to the run in {out}")
+            cfg_path.write_text(json.dumps(config, indent=2))
+            diff = {}
         if diff:
             raise SystemExit(f"--resume: {out} was started with another configuration (was, now): {diff}")
         log(f"resuming the run in {out}")

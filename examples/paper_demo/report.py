@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .conditions import DIMAS_SOLVER, EXACT_SOLVER, ROWS
+from .conditions import DIMAS_SOLVER, EXACT_SOLVER, ROW, ROWS
 from .stats import markdown
 
 __all__ = ["DIFFERENCES", "plot_changes", "write_report"]
@@ -42,8 +42,12 @@ DIFFERENCES = (
     (
         "placement",
         "DiMaS in the action expert; mean-difference in the VLM at every layer (token-averaged); regression in both",
-        "everything in the action expert at layer -2 (of 4), tokens 0..4 (the executed "
-        "actions); the paper's VLM-side mean-difference is NOT run",
+        "DiMaS, its controls and nulls, FM mean-difference and FM regression in the action expert at layer -2 "
+        "(of 4), tokens 0..4 (the executed actions); `vlm-mean-difference` where the paper puts it: every VLM "
+        "layer (all 4 of the truncated tiny VLM; a shift at the last one cannot reach the actions), "
+        "token-averaged over every prefix position, gated per layer, full shift, once per chunk in the prefix "
+        "pass (its mean ||dh|| is in the VLM's 128-d space, the FM rows' in the expert's 96-d space); "
+        "VLM regression is not run",
     ),
     ("alpha", "0.5 for DiMaS; baselines at full strength", "the same (0.5; 1.0)"),
     ("chunk", "50 actions (SmolVLA, 1 executed) / 10 (pi0.5)", "10 actions, 5 executed, 10 flow steps"),
@@ -167,7 +171,9 @@ def write_report(res: dict, out: Path) -> Path:
             else ""
         ),
         "",
-        "Rows: " + "; ".join(f"`{r.name}` = {r.label} (alpha {r.alpha:g})" for r in ROWS) + ".",
+        "Rows: "
+        + "; ".join(f"`{r.name}` = {r.label} (alpha {r.alpha:g})" for r in ROWS if r.name in res.get("rows", ROW))
+        + ".",
         "",
         "## What the numbers say",
         "",

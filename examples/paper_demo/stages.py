@@ -20,6 +20,7 @@ from steermap_export.fit import (
     SplitConfig,
     StorageConfig,
     TailConfig,
+    TargetBinding,
     fit_artifact,
     write_artifact,
 )
@@ -33,7 +34,9 @@ from .conditions import (
     FEATURES,
     MAX_TAIL_SAMPLES,
     ROWS,
+    VLM_ROWS,
     artifact_name,
+    vlm_artifact_name,
 )
 from .envs import HELD_OUT, TASKS, DemoEnv, seed_of
 
@@ -52,7 +55,11 @@ __all__ = [
     "baseline_config",
     "dimas_config",
     "fit_rows",
+    "load_vlm_capture",
+    "record_vlm",
+    "steered_vlm_condition",
     "task_rows",
+    "vlm_step_data",
     "held_out_runs",
     "log",
     "record_baseline",
@@ -229,6 +236,73 @@ def task_rows(data, task: str):
     )
 
 
+def record_vlm(policy, pre, post, path: Path, n_per_task: int) -> dict:
+    """The VLM side of the fitting rollouts: the same runs as :func:`record_baseline` (same init
+    states, env seeds and flow noise, so the same frames and actions), with the token mean of
+    every VLM layer's output in each chunk's prefix pass captured per frame
+    (:func:`steermap_export.lerobot.vlm.record_vlm_means`). Saved to ``path`` (``.npz``, written
+    atomically); not a steermap artifact, only the fitting input of the VLM rows."""
+    from steermap_export.lerobot.vlm import record_vlm_means
+
+    runs = [(DemoEnv(t), seed_of(t, i)) for t in TASKS for i in range(n_per_task)]
+    try:
+        cap = record_vlm_means(policy, runs, preprocessor=pre, postprocessor=post)
+    finally:
+        for env, _ in runs:
+            env.close()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, **cap)
+    tmp.replace(path)
+    return cap
+
+
+def load_vlm_capture(path: Path) -> dict:
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def vlm_step_data(data, vlm: dict, layer: int):
+    """The fitting input of VLM layer ``layer``: ``data`` (the recorded fitting rollouts: their
+    actions, episodes and success, hence the same tails as the FM rows) with its hidden states
+    replaced by that layer's per-frame token mean from :func:`record_vlm` (one "step": the prefix
+    pass). Refuses a capture whose frames are not the rollouts' frames."""
+    import dataclasses
+
+    means = vlm["means"]
+    n = data.num_rows
+    if len(means) != n or not np.array_equal(np.asarray(data.episode_index), vlm["episode"]):
+        raise SystemExit(
+            f"the VLM capture ({len(means)} frames) does not pair with the fitting rollouts ({n} frames); "
+            "delete it and its progress.json entry (vlm_fit) to record it again"
+        )
+    if data.frame_index is not None and not np.array_equal(np.asarray(data.frame_index), vlm["frame"]):
+        raise SystemExit("the VLM capture's frame order differs from the fitting rollouts'")
+    diff = float(np.abs(np.asarray(data.action, np.float64) - vlm["action"]).max())
+    if diff > 1e-5:
+        raise SystemExit(f"the VLM capture's actions differ from the fitting rollouts' (max |diff| {diff:.3g})")
+    meta = dict(data.meta)
+    meta.update({"hook": None, "layer": None, "tokens": None})
+    return dataclasses.replace(data, hidden=[np.ascontiguousarray(means[:, layer, :])], meta=meta, _validated=False)
+
+
+def vlm_config(feature: str, direction: str, seed: int, success_only: bool, layer: int):
+    """The paper's VLM mean-difference at one layer: the tails of the FM rows (same feature,
+    direction, tau, training rows), the gate fitted and evaluated on the token mean (the call's
+    one-row block, :mod:`steermap_export.lerobot.vlm`), the shift added to every prefix token by
+    the hook, full strength."""
+    import dataclasses
+
+    from steermap_export.lerobot.vlm import vlm_hook_path
+
+    cfg = baseline_config(feature, "mean-difference", direction, seed, success_only)
+    return dataclasses.replace(
+        cfg,
+        target=TargetBinding(hook=vlm_hook_path(layer), layer=layer, tokens=(0,), aggregation="token-mean"),
+        data_description=f"VLM layer {layer}: token mean of the prefix pass per frame (fitting rollouts)",
+    )
+
+
 def fit_rows(
     data,
     art_dir: Path,
@@ -240,66 +314,115 @@ def fit_rows(
     dimas_solver: str = DIMAS_SOLVER,
     done=(),
     on_done=None,
+    vlm: dict | None = None,
 ) -> dict:
     """Every row of :data:`.conditions.ROWS` (or ``rows``), both features and directions:
-    {(feature, row, direction): path}. Controls are built from the fitted artifacts.
+    {(feature, row, direction): path} (a VLM row: the list of its per-layer artifacts). Controls
+    are built from the fitted artifacts.
 
-    A resumable run passes the (feature, direction) groups whose files an earlier session wrote
-    in full as ``done`` (they are not refitted: fitting is deterministic) and records each newly
-    written group with ``on_done((feature, direction))``."""
+    Fitting is deterministic, so every artifact file already in ``art_dir`` (written atomically by
+    an earlier session) is reused as it is, row by row: a run resumed with a row added fits only
+    that row. ``done`` lists the (feature, direction) groups an earlier session finished (only
+    logged now); ``on_done((feature, direction))`` records each group when all its files exist.
+    ``vlm``: the capture of :func:`record_vlm` (needed by the VLM rows)."""
     from steermap_export.fit.baselines import random_direction_control, shuffle_feature_labels, target_mean_control
+    from steermap_export.reference import read_file
 
     art_dir.mkdir(parents=True, exist_ok=True)
     names = [r.name for r in ROWS] if rows is None else list(rows)
-    shuffled = shuffle_feature_labels(data, seed) if "dimas-shuffled" in names else None
+    unknown = [r for r in names if r not in {x.name for x in ROWS}]
+    if unknown:
+        raise ValueError(f"unknown rows {unknown}")
+    if any(r in VLM_ROWS for r in names) and vlm is None:
+        raise ValueError("the VLM rows need the VLM capture (record_vlm)")
+    shuffled = None
     out = {}
     for feature in FEATURES:
         for direction in DIRECTIONS:
-            if (feature, direction) in done and all(
-                (art_dir / artifact_name(feature, row, direction, setting)).exists() for row in names
-            ):
-                for row in names:
-                    out[(feature, row, direction)] = art_dir / artifact_name(feature, row, direction, setting)
-                log(f"reused the {feature} {direction} artifacts of an earlier session")
-                continue
-            fitted = {}
-            for row in names:
+            fitted = {}  # row -> artifact (fitted here or read back), for the controls built on it
+            reused = []
+
+            def path_of(row, feature=feature, direction=direction):
+                return art_dir / artifact_name(feature, row, direction, setting)
+
+            def artifact(row, feature=feature, direction=direction, fitted=fitted):
+                """The row's artifact: read back if its file exists, else built (and written if asked for)."""
+                nonlocal shuffled
+                if row in fitted:
+                    return fitted[row]
+                p = path_of(row)
+                if p.exists():
+                    fitted[row] = read_file(p)
+                    return fitted[row]
                 t = time.time()
-                if row == "dimas" or (row == "target-mean" and "dimas" not in fitted):
-                    fitted["dimas"] = art = fit_artifact(
+                if row == "dimas":
+                    art = fit_artifact(
                         data, dimas_config(feature, direction, dimas_solver, seed, success_only, max_tail)
                     )
-                if row == "dimas":
-                    pass
                 elif row == "dimas-exact":
                     art = fit_artifact(
                         data, dimas_config(feature, direction, EXACT_SOLVER, seed, success_only, max_tail)
                     )
                 elif row == "target-mean":
-                    art = target_mean_control(fitted["dimas"])
+                    art = target_mean_control(artifact("dimas"))
                 elif row == "dimas-shuffled":
+                    if shuffled is None:
+                        shuffled = shuffle_feature_labels(data, seed)
                     art = fit_artifact(
                         shuffled, dimas_config(feature, direction, dimas_solver, seed, success_only, max_tail)
                     )
-                elif row in ("mean-difference", "random-direction"):
-                    if "mean-difference" not in fitted:
-                        fitted["mean-difference"] = fit_artifact(
-                            data, baseline_config(feature, "mean-difference", direction, seed, success_only)
-                        )
-                    art = fitted["mean-difference"]
-                    if row == "random-direction":
-                        art = random_direction_control(art, seed)
+                elif row == "mean-difference":
+                    art = fit_artifact(data, baseline_config(feature, "mean-difference", direction, seed, success_only))
+                elif row == "random-direction":
+                    art = random_direction_control(artifact("mean-difference"), seed)
                 elif row == "regression":
                     art = fit_artifact(data, baseline_config(feature, "regression", direction, seed, success_only))
                 else:
                     raise ValueError(f"unknown row {row!r}")
-                path = art_dir / artifact_name(feature, row, direction, setting)
-                write_artifact(path, art)
-                out[(feature, row, direction)] = path
-                log(f"fitted {path.name} in {time.time() - t:.1f} s")
+                if row in names:
+                    art = write_artifact(p, art)
+                    log(f"fitted {p.name} in {time.time() - t:.1f} s")
+                fitted[row] = art
+                return art
+
+            for row in names:
+                if row in VLM_ROWS:
+                    out[(feature, row, direction)] = _fit_vlm_row(
+                        data, vlm, art_dir, feature, row, direction, seed, success_only, reused
+                    )
+                    continue
+                p = path_of(row)
+                if p.exists():
+                    reused.append(p.name)
+                else:
+                    artifact(row)
+                out[(feature, row, direction)] = p
+            if reused:
+                log(
+                    f"reused {len(reused)} {feature} {direction} artifact(s) of an earlier session"
+                    + (" (group finished then)" if (feature, direction) in done else "")
+                )
             if on_done is not None:
                 on_done((feature, direction))
     return out
+
+
+def _fit_vlm_row(data, vlm, art_dir, feature, row, direction, seed, success_only, reused) -> list[Path]:
+    """One mean-difference artifact per VLM layer (applied together: :func:`steered_vlm_condition`)."""
+    if row != "vlm-mean-difference":
+        raise ValueError(f"unknown VLM row {row!r}")
+    paths = []
+    for layer in range(vlm["means"].shape[1]):
+        p = art_dir / vlm_artifact_name(feature, row, direction, layer)
+        if p.exists():
+            reused.append(p.name)
+        else:
+            t = time.time()
+            cfg = vlm_config(feature, direction, seed, success_only, layer)
+            write_artifact(p, fit_artifact(vlm_step_data(data, vlm, layer), cfg))
+            log(f"fitted {p.name} in {time.time() - t:.1f} s")
+        paths.append(p)
+    return paths
 
 
 def validate_native(cli: Path, paths: list[Path]) -> dict:
@@ -368,3 +491,52 @@ def steered_condition(policy, pre, post, runs, path: Path, alpha: float, desc: s
         if on_episode is not None:
             on_episode(i, eps[-1], pert[-1], agree[-1], plan.layer)
     return eps, pert, agree, plan.layer
+
+
+def steered_vlm_condition(policy, pre, post, runs, paths: list[Path], alpha: float, desc: str, on_episode=None):
+    """Rollouts steered at every VLM layer at once (one artifact per layer, applied in the prefix
+    pass of every chunk: :class:`steermap_export.lerobot.vlm.VLMHooks`) by the native runtime,
+    each call checked against the reference, as :func:`steered_condition`.
+
+    The perturbation of an episode is measured over (prefix pass, layer, prefix token): mean_dh is
+    the mean ||dh|| over them, i.e. the per-layer shift norm ||delta_l|| where layer l's gate fired
+    and 0 where it did not, averaged over the layers (in the VLM's d_V-dimensional space, not
+    the expert's); steered_fraction (also the gate firing rate) is the fraction of (pass, layer)
+    where the gate fired."""
+    from tqdm.auto import tqdm
+
+    from steermap_export.lerobot.evaluate import run_condition
+    from steermap_export.lerobot.steering import BACKENDS
+    from steermap_export.lerobot.vlm import VLMHooks, check_vlm_artifact_fits
+
+    if "native" not in BACKENDS:
+        raise SystemExit("the steermap wheel is not installed: scripts/build-python-wheel.sh (or scripts/setup.sh)")
+    backends = {}
+    for p in paths:
+        be = CheckedBackend(BACKENDS["native"](str(p)), BACKENDS["reference"](str(p)))
+        layer = check_vlm_artifact_fits(policy, be.manifest)
+        if layer in backends:
+            raise ValueError(f"two artifacts for VLM layer {layer}")
+        backends[layer] = be
+    eps, pert, agree = [], [], []
+    for i, run in enumerate(tqdm(runs, desc=desc)):
+        ag = Agreement()
+        with VLMHooks(policy, capture=False, keep_history=False) as vh:
+            for layer, be in backends.items():
+                be.agreement = ag
+                vh.steer(layer, be.apply, alpha)
+            eps += run_condition(policy, [run[:2]], preprocessor=pre, postprocessor=post, progress=False)
+        n = ag.rows
+        frac = ag.rows_steered / n if n else float("nan")
+        pert.append(
+            {
+                "mean_dh": ag.dh_sum / n if n else float("nan"),
+                "mean_h": ag.h_sum / n if n else float("nan"),
+                "steered_fraction": frac,
+                "gate_fire_rate": frac,
+            }
+        )
+        agree.append(ag.summary())
+        if on_episode is not None:
+            on_episode(i, eps[-1], pert[-1], agree[-1], None)
+    return eps, pert, agree

@@ -73,8 +73,12 @@ def test_every_row_fits_and_validates_natively_and_in_wasm(run):
     out, res = run
     s = res["seeds"]["0"]
     arts = sorted((out / "seed0" / "artifacts").glob("*.steer.safetensors"))
-    # every row x feature x direction in Setting 2, DiMaS x feature x direction in Setting 3
-    assert len(arts) == len(conditions.ROWS) * 4 + 4
+    # every row x feature x direction in Setting 2 (a VLM row: one per VLM layer), DiMaS x feature
+    # x direction in Setting 3
+    n_vlm = s["vlm_capture"]["vlm_layers"]
+    assert n_vlm == 4  # the tiny demo VLM's every layer
+    n_fm = len(conditions.ROWS) - len(conditions.VLM_ROWS)
+    assert len(arts) == n_fm * 4 + len(conditions.VLM_ROWS) * 4 * n_vlm + 4
     for p in arts:
         man = read_file(p).manifest
         assert s["validate_native"][p.name]["ok"], s["validate_native"][p.name]
@@ -90,6 +94,11 @@ def test_every_row_fits_and_validates_natively_and_in_wasm(run):
         if row.startswith("random-direction"):
             assert control == "random-direction" and man["method"] == "mean-difference"
         if row.startswith(("mean-difference", "regression", "random-direction")):
+            assert man["alpha"] == conditions.BASELINE_ALPHA
+        if ".vlm" in p.name:
+            assert "vlm-mean-difference" in p.name and man["method"] == "mean-difference"
+            assert man["target"]["hook"].endswith(f"text_model.layers.{p.name.split('.vlm')[1].split('.')[0]}")
+            assert man["target"]["num_steps"] == 1 and man["gate"]["aggregation"] == "token-mean"
             assert man["alpha"] == conditions.BASELINE_ALPHA
 
 
@@ -123,6 +132,8 @@ def test_csv_has_every_episode_and_stats_recomputes_the_table(run):
         if r["kind"] not in ("prompt",):
             assert r["mean_dh"] >= 0 and math.isfinite(r["mean_dh"]), r
     # a steered row moves the residual; the same gate and alpha move it less toward one point
+    vlm = [r for r in tab if r["row"] == "vlm-mean-difference"]
+    assert len(vlm) == 2 * 3 and all(0 <= r["gate_fire_rate"] <= 1 for r in vlm)
     md = {(r["feature"], r["direction"]): r["mean_dh"] for r in tab if r["row"] == "mean-difference"}
     rd = {(r["feature"], r["direction"]): r["mean_dh"] for r in tab if r["row"] == "random-direction"}
     for k in md:

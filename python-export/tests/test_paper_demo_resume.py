@@ -4,12 +4,17 @@ uninterrupted run, without re-recording or refitting what the first session fini
 
 A tiny configuration: one policy seed, 2 fitting rollouts and 1 held-out init state per task,
 the mean-difference row only, Setting 2, the prompt rows.
+
+A run can also be resumed with rows added (as the VLM baseline was added to a run in progress):
+the old rows' episodes and artifacts are kept, only the new rows run, and the result has the
+same episodes as a run started with every row.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 
 import pytest
 
@@ -87,3 +92,54 @@ def test_resume_refuses_another_configuration(runs):
     root = runs[0]
     with pytest.raises(SystemExit, match="another configuration"):
         pipeline.run(root / "part", **{**CONFIG, "n_eval": 2}, resume=True)
+
+
+#: the run above, resumed with the VLM row added
+GROWN = {**CONFIG, "rows": ["mean-difference", "vlm-mean-difference"]}
+N_NEW = 2 * 2 * 2  # 2 features x 2 directions x 2 held-out runs of the added row
+
+
+@pytest.fixture(scope="module")
+def grown(runs):
+    root = runs[0]
+    shutil.copytree(root / "full", root / "grow")
+    sdir = root / "grow" / "seed0"
+    arts = {p.name: p.stat().st_mtime_ns for p in (sdir / "artifacts").iterdir()}
+    rollouts = {str(p): p.stat().st_mtime_ns for p in (sdir / "rollouts").rglob("*") if p.is_file()}
+    resumed = pipeline.run(root / "grow", **GROWN, resume=True)
+    fresh = pipeline.run(root / "both", **GROWN)
+    return root, arts, rollouts, resumed, fresh
+
+
+def test_a_run_resumed_with_a_row_added_runs_only_that_row(grown):
+    root, arts, rollouts, resumed, _ = grown
+    sdir = root / "grow" / "seed0"
+    assert json.loads((root / "grow" / "run-config.json").read_text())["rows"] == GROWN["rows"]
+    old = (root / "full" / "episodes.csv").read_text()
+    new = (root / "grow" / "episodes.csv").read_text()
+    assert new.startswith(old)  # the old episodes are kept as they were
+    assert resumed["sessions"][-1]["new_episodes"] == N_NEW
+    assert {line.split(",")[4] for line in new[len(old) :].splitlines()} == {"vlm-mean-difference"}
+    now = {p.name: p.stat().st_mtime_ns for p in (sdir / "artifacts").iterdir()}
+    assert {k: now[k] for k in arts} == arts  # the old rows' artifacts are not refitted
+    assert len(set(now) - set(arts)) == 2 * 2 * 4  # the new row: one artifact per VLM layer
+    assert {str(p): p.stat().st_mtime_ns for p in (sdir / "rollouts").rglob("*") if p.is_file()} == rollouts
+    assert json.loads((sdir / "progress.json").read_text())["vlm_fit"]["vlm_layers"] == 4
+
+
+def test_the_grown_run_has_the_episodes_of_a_run_with_every_row(grown):
+    root, _, _, resumed, fresh = grown
+    a = (root / "grow" / "episodes.csv").read_text().splitlines()
+    b = (root / "both" / "episodes.csv").read_text().splitlines()
+    assert a[0] == b[0] and sorted(a[1:]) == sorted(b[1:])  # the same episodes, in another order
+    assert (root / "grow" / "table.json").read_text() == (root / "both" / "table.json").read_text()
+    assert resumed["seeds"]["0"]["agreement"] == fresh["seeds"]["0"]["agreement"]
+
+
+def test_resume_refuses_rows_removed_or_replaced(grown):
+    root = grown[0]
+    for rows in (["mean-difference"], ["regression", "vlm-mean-difference"]):
+        with pytest.raises(SystemExit, match="another configuration"):
+            pipeline.run(root / "grow", **{**CONFIG, "rows": rows}, resume=True)
+    with pytest.raises(SystemExit, match="another configuration"):  # a row added and something else changed
+        pipeline.run(root / "grow", **{**GROWN, "rows": [*GROWN["rows"], "regression"], "n_eval": 2}, resume=True)
