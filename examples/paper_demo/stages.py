@@ -498,11 +498,12 @@ def steered_vlm_condition(policy, pre, post, runs, paths: list[Path], alpha: flo
     pass of every chunk: :class:`steermap_export.lerobot.vlm.VLMHooks`) by the native runtime,
     each call checked against the reference, as :func:`steered_condition`.
 
-    The perturbation of an episode is measured over (prefix pass, layer, prefix token): mean_dh is
-    the mean ||dh|| over them, i.e. the per-layer shift norm ||delta_l|| where layer l's gate fired
-    and 0 where it did not, averaged over the layers (in the VLM's d_V-dimensional space, not
-    the expert's); steered_fraction (also the gate firing rate) is the fraction of (pass, layer)
-    where the gate fired."""
+    The perturbation of an episode is measured over (prefix pass, layer), on the call's block, the
+    layer's token mean: mean_dh is the mean ||dh|| over them, i.e. the shift norm ||delta_l||
+    where layer l's gate fired and 0 where it did not, averaged over the layers (every prefix
+    token moves by the same delta_l; in the VLM's d_V-dimensional space, not the expert's);
+    mean_h the mean norm of the token mean; steered_fraction (also the gate firing rate) the
+    fraction of (pass, layer) where the gate fired."""
     from tqdm.auto import tqdm
 
     from steermap_export.lerobot.evaluate import run_condition
