@@ -17,6 +17,8 @@ Modules:
 * :mod:`.dataset_io` - a recorded dataset -> the fitting input (:class:`steermap_export.data.StepData`).
 * :mod:`.evaluate` - baseline vs steered / prompt-steered runs, stats and box plot.
 * :mod:`.cli` - ``steermap-export record`` and ``steermap-export eval``.
+* :mod:`.vlm` - :class:`~.vlm.VLMHooks`, the VLM's per-layer prefix residual (SmolVLA): the
+  token mean captured and the paper's VLM baselines applied at every layer, once per chunk.
 * :mod:`.tiny` - a tiny offline SmolVLA (``--policy.path=tiny:smolvla``, smoke tests, the paper demo's training).
 """
 
