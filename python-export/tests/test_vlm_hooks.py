@@ -189,6 +189,7 @@ def test_vlm_artifact_checks(smolvla):
     bad = [
         {**man["target"], "hook": "model.vlm_with_expert.lm_expert.layers.2"},
         {**man["target"], "hook": vlm_hook_path(4)},
+        {**man["target"], "hook": vlm_hook_path(1) + ".mlp"},
         {**man["target"], "hidden_size": 96},
         {**man["target"], "num_steps": 10},
         {**man["target"], "tokens": [0, 1]},

@@ -102,7 +102,10 @@ def check_vlm_artifact_fits(policy, manifest: dict) -> int:
     hook = str(t.get("hook", ""))
     if not hook.startswith(VLM_LAYERS_PATH + "."):
         raise HookPointError(f"artifact hook {hook!r} is not a VLM layer ({VLM_LAYERS_PATH}.<i>)")
-    i = resolve_vlm_layer(policy, int(hook.rsplit(".", 1)[1]))
+    tail = hook[len(VLM_LAYERS_PATH) + 1 :]
+    if not tail.isdigit():
+        raise HookPointError(f"artifact hook {hook!r} does not end in a layer index")
+    i = resolve_vlm_layer(policy, int(tail))
     if int(t["hidden_size"]) != vlm_hidden_size(policy):
         raise HookPointError(
             f"artifact hidden_size {t['hidden_size']} differs from the VLM's {vlm_hidden_size(policy)}"
