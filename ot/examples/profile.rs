@@ -1,7 +1,7 @@
 //! Times the solvers on raw little-endian f64 sample files (n x d each), phase by phase when
 //! built with `--features profile`:
 //!
-//! cargo run --release -p steermap-ot --features profile --example profile -- XS XT N D [emd|sinkhorn|lowrank|cost]...
+//! cargo run --release -p steermap-ot --features profile --example profile -- XS XT N D [emd|sinkhorn|lowrank|lowrank32|cost]...
 
 use std::time::Instant;
 
@@ -15,6 +15,20 @@ fn load(path: &str) -> Vec<f64> {
         .chunks_exact(8)
         .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
         .collect()
+}
+
+/// CPU seconds of the whole process (all threads), from /proc/self/stat (10 ms ticks).
+fn cpu_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let after = stat.rsplit(')').next().unwrap_or("");
+    let fields: Vec<&str> = after.split_whitespace().collect();
+    let tick = |i: usize| {
+        fields
+            .get(i)
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(0.0)
+    };
+    (tick(11) + tick(12)) / 100.0
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -37,6 +51,32 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let tc = t0.elapsed().as_secs_f64();
         match what.as_str() {
             "cost" => println!("cost {tc:.3} s"),
+            "median" => {
+                // The selection median against numpy's method (partition a full copy), 10 runs
+                // each, process CPU seconds (the machine is shared: wall times are not).
+                let reps = 10;
+                let c0 = cpu_seconds();
+                let mut fast = 0.0;
+                for _ in 0..reps {
+                    fast = steermap_ot::median(&cost, threads)?;
+                }
+                let c1 = cpu_seconds();
+                let mut slow = 0.0;
+                for _ in 0..reps {
+                    let mut copy = cost.clone();
+                    let k = copy.len() / 2;
+                    let (left, upper, _) = copy.select_nth_unstable_by(k, f64::total_cmp);
+                    let lower = left.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                    slow = (lower + *upper) / 2.0;
+                }
+                let c2 = cpu_seconds();
+                println!(
+                    "median: selection {:.4} CPU s, copy + select {:.4} CPU s per call, equal {}",
+                    (c1 - c0) / reps as f64,
+                    (c2 - c1) / reps as f64,
+                    fast == slow
+                );
+            }
             "emd" => {
                 let t1 = Instant::now();
                 let s = emd(&cost, n, n, None, None, &ExactOptions::default())?;
@@ -48,9 +88,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 );
             }
             "sinkhorn" => {
-                let mut sorted = cost.clone();
-                sorted.sort_by(f64::total_cmp);
-                let reg = 0.01 * sorted[sorted.len() / 2];
+                let t1 = Instant::now();
+                let reg = 0.01 * steermap_ot::median(&cost, threads)?;
+                println!("median {:.3} s", t1.elapsed().as_secs_f64());
                 let t1 = Instant::now();
                 let o = SinkhornOptions {
                     threads,
@@ -65,17 +105,22 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                     s.marginal_error
                 );
             }
-            "lowrank" => {
+            "lowrank" | "lowrank32" => {
                 let p = lowrank::LowRankParams {
                     reg: 1e-4,
                     num_iter_max: 5000,
                     threads,
+                    products: if what == "lowrank32" {
+                        lowrank::Products::F32
+                    } else {
+                        lowrank::Products::F64
+                    },
                     ..lowrank::LowRankParams::default()
                 };
                 let t1 = Instant::now();
                 let s = lowrank::lowrank_sinkhorn(&xs, n, &xt, n, d, None, None, &p)?;
                 println!(
-                    "lowrank: {:.3} s, dykstra {} it, err {:.2e}",
+                    "{what}: {:.3} s, dykstra {} it, err {:.2e}",
                     t1.elapsed().as_secs_f64(),
                     s.inner_iterations.iter().sum::<usize>(),
                     s.marginal_error

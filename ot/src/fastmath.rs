@@ -48,10 +48,16 @@ const SQRT_HALF: f64 = std::f64::consts::FRAC_1_SQRT_2;
 #[inline(always)]
 pub(crate) fn ln_normal(x: f64) -> f64 {
     let bits = x.to_bits();
-    // Exponent such that the mantissa lands in [√½, √2).
-    let scaled = bits.wrapping_sub(SQRT_HALF.to_bits()) as i64;
-    let k = scaled >> 52;
-    let m = f64::from_bits(bits.wrapping_sub((k as u64) << 52));
+    // Exponent k such that the mantissa lands in [√½, √2), biased by 1023 so that it comes
+    // from a logical shift, and k as f64 by the 1.5·2^52 trick: unsigned 64-bit operations
+    // only (AVX2 has no 64-bit arithmetic shift nor i64 -> f64 conversion, which kept this
+    // loop scalar).
+    let biased = bits
+        .wrapping_sub(SQRT_HALF.to_bits())
+        .wrapping_add(1023 << 52)
+        >> 52;
+    let k_shifted = biased.wrapping_sub(1023) << 52;
+    let m = f64::from_bits(bits.wrapping_sub(k_shifted));
     let s = (m - 1.0) / (m + 1.0);
     let z = s * s;
     let mut p: f64 = 1.0 / 21.0;
@@ -64,7 +70,7 @@ pub(crate) fn ln_normal(x: f64) -> f64 {
     p = p * z + 1.0 / 7.0;
     p = p * z + 1.0 / 5.0;
     p = p * z + 1.0 / 3.0;
-    let kf = k as f64;
+    let kf = f64::from_bits(SHIFT.to_bits().wrapping_sub(1023).wrapping_add(biased)) - SHIFT;
     // ln x = k ln2 + 2 s + 2 s z p, the large terms added last.
     let tail = 2.0 * s * z * p;
     kf * LN2_HI + (2.0 * s + (tail + kf * LN2_LO))
@@ -117,5 +123,37 @@ mod tests {
         assert!(worst < 1e-15, "worst relative error {worst}");
         assert_eq!(ln_normal(1.0), 0.0);
         assert!(ln_ok(1.0) && !ln_ok(0.0) && !ln_ok(-1.0) && !ln_ok(f64::NAN) && !ln_ok(1e-310));
+    }
+
+    /// The exponent by unsigned operations equals the signed shift and `as f64` it replaced.
+    #[test]
+    fn ln_exponent_equals_the_signed_computation() {
+        let mut x = f64::MIN_POSITIVE;
+        while x < f64::MAX / 2.0 {
+            for t in [
+                x,
+                f64::from_bits(x.to_bits() + 12345),
+                x * 0.7,
+                x * 1.41,
+            ] {
+                if !ln_ok(t) {
+                    continue;
+                }
+                let k = (t.to_bits().wrapping_sub(SQRT_HALF.to_bits()) as i64) >> 52;
+                let m = f64::from_bits(t.to_bits().wrapping_sub((k as u64) << 52));
+                assert!((SQRT_HALF..std::f64::consts::SQRT_2).contains(&m), "{t}");
+                let s = (m - 1.0) / (m + 1.0);
+                let z = s * s;
+                let mut p: f64 = 1.0 / 21.0;
+                for c in [19.0, 17.0, 15.0, 13.0, 11.0, 9.0, 7.0, 5.0, 3.0] {
+                    p = p * z + 1.0 / c;
+                }
+                let kf = k as f64;
+                let want = kf * LN2_HI + (2.0 * s + (2.0 * s * z * p + kf * LN2_LO));
+                assert_eq!(ln_normal(t).to_bits(), want.to_bits(), "{t}");
+            }
+            x *= 3.1;
+        }
+        assert_eq!(ln_normal(f64::MAX), f64::MAX.ln());
     }
 }

@@ -15,9 +15,11 @@ pub mod lowrank;
 mod par;
 pub mod prof;
 pub mod sinkhorn;
+pub mod stats;
 
 pub use barycentric::{barycentric_dense, barycentric_sparse};
 pub use cost::{Mat, sqeuclidean_cost};
 pub use error::{OtError, Result};
 pub use exact::{Algorithm, ExactOptions, ExactSolution, SparsePlan, emd};
 pub use sinkhorn::{SinkhornOptions, SinkhornSolution, sinkhorn};
+pub use stats::median;

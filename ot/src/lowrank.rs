@@ -26,7 +26,10 @@ mod rng;
 use faer::MatRef;
 
 use crate::{OtError, Result};
-use kernels::{DykstraSide, dykstra_step, gradient_pass, kernel_pass, matmul_par, scale_pass};
+use kernels::{
+    DykstraSide, GemmScalar, convert, dykstra_step, gradient_pass, kernel_pass, matmul_par,
+    scale_pass,
+};
 
 /// POT's fixed number of outer (mirror-descent) iterations.
 pub const OUTER_ITERATIONS: usize = 100;
@@ -62,6 +65,19 @@ pub enum GammaInit {
     Theory,
 }
 
+/// Precision of the four factor products of each outer step (`M2^T R`, `M1^T Q`,
+/// `M1 (M2^T R)`, `M2 (M1^T Q)`), the solver's dominant cost (2 n (d + 2) r FLOP each).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Products {
+    /// float64, as POT with float64 inputs.
+    #[default]
+    F64,
+    /// float32 operands and accumulation (about twice the GEMM rate); the products are widened
+    /// back to float64 and everything else (gradient, kernels, Dykstra, the returned factors)
+    /// stays float64. Not POT's arithmetic: images differ from POT's by the products' rounding.
+    F32,
+}
+
 /// Parameters, in POT's meaning (POT's names in brackets).
 #[derive(Debug, Clone, PartialEq)]
 pub struct LowRankParams {
@@ -83,6 +99,8 @@ pub struct LowRankParams {
     pub stop_thr: f64,
     /// Worker threads (0: all available). Results do not depend on it.
     pub threads: usize,
+    /// Precision of the factor products (not a POT parameter).
+    pub products: Products,
 }
 
 impl Default for LowRankParams {
@@ -99,6 +117,7 @@ impl Default for LowRankParams {
             num_iter_max: 2000,
             stop_thr: 1e-7,
             threads: 0,
+            products: Products::F64,
         }
     }
 }
@@ -333,11 +352,11 @@ fn frobenius(m: &[f64]) -> f64 {
 /// `dst (column-major rank x width) = factor^T M`, i.e. POT's `M.T @ factor` transposed, with
 /// `factor` row-major (n x rank) and `m_cols` the cost factor M stored column-major (n x width),
 /// so that both operands are read contiguously.
-fn factor_t_times(
-    dst: &mut [f64],
-    factor: &[f64],
+fn factor_t_times<T: GemmScalar>(
+    dst: &mut [T],
+    factor: &[T],
     rank: usize,
-    m_cols: &[f64],
+    m_cols: &[T],
     width: usize,
     threads: usize,
 ) {
@@ -361,11 +380,83 @@ fn column_major(m: &[f64], width: usize) -> Vec<f64> {
 
 /// `dst (row-major n x rank) = M W` where `w` is column-major (rank x width), i.e.
 /// `M (M'^T factor)`: POT's `M1 @ (M2.T @ R)`.
-fn m_times(dst: &mut [f64], w: &[f64], rank: usize, m: &[f64], width: usize, threads: usize) {
+fn m_times<T: GemmScalar>(
+    dst: &mut [T],
+    w: &[T],
+    rank: usize,
+    m: &[T],
+    width: usize,
+    threads: usize,
+) {
     let n = m.len() / width;
     let wv = MatRef::from_column_major_slice(w, rank, width);
     let mv = MatRef::from_column_major_slice(m, width, n);
     matmul_par(dst, wv, mv, threads);
+}
+
+/// The float32 copies and buffers of [`Products::F32`]: the cost factors (made once), the
+/// plan factors (rounded each step) and the four products (widened to f64 after each step).
+struct SingleProducts {
+    m1: Vec<f32>,
+    m2: Vec<f32>,
+    m1_cols: Vec<f32>,
+    m2_cols: Vec<f32>,
+    q: Vec<f32>,
+    r: Vec<f32>,
+    cq: Vec<f32>,
+    cr: Vec<f32>,
+    grad_q: Vec<f32>,
+    grad_r: Vec<f32>,
+    rank: usize,
+    width: usize,
+}
+
+impl SingleProducts {
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        m1: &[f64],
+        m2: &[f64],
+        m1_cols: &[f64],
+        m2_cols: &[f64],
+        n: usize,
+        m: usize,
+        rank: usize,
+        width: usize,
+    ) -> Self {
+        let single = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+        SingleProducts {
+            m1: single(m1),
+            m2: single(m2),
+            m1_cols: single(m1_cols),
+            m2_cols: single(m2_cols),
+            q: vec![0.0; n * rank],
+            r: vec![0.0; m * rank],
+            cq: vec![0.0; rank * width],
+            cr: vec![0.0; rank * width],
+            grad_q: vec![0.0; n * rank],
+            grad_r: vec![0.0; m * rank],
+            rank,
+            width,
+        }
+    }
+
+    /// `[cq, cr, grad_q, grad_r]` (f64) of the f64 factors `q`, `r`, by float32 products.
+    fn products(&mut self, q: &[f64], r: &[f64], out: [&mut [f64]; 4], threads: usize) {
+        let (rank, width) = (self.rank, self.width);
+        let narrow = |x: f64| x as f32;
+        convert(&mut self.q, q, narrow, threads);
+        convert(&mut self.r, r, narrow, threads);
+        factor_t_times(&mut self.cr, &self.r, rank, &self.m2_cols, width, threads);
+        factor_t_times(&mut self.cq, &self.q, rank, &self.m1_cols, width, threads);
+        m_times(&mut self.grad_q, &self.cr, rank, &self.m1, width, threads);
+        m_times(&mut self.grad_r, &self.cq, rank, &self.m2, width, threads);
+        let [cq, cr, grad_q, grad_r] = out;
+        let widen = f64::from;
+        convert(cq, &self.cq, widen, threads);
+        convert(cr, &self.cr, widen, threads);
+        convert(grad_q, &self.grad_q, widen, threads);
+        convert(grad_r, &self.grad_r, widen, threads);
+    }
 }
 
 fn thread_count(threads: usize) -> usize {
@@ -532,6 +623,8 @@ pub fn lowrank_sinkhorn(
         1.0 / (2.0 * l)
     };
 
+    let mut single = (params.products == Products::F32)
+        .then(|| SingleProducts::new(&m1, &m2, &m1_cols, &m2_cols, n, m, rank, width));
     let mut cr = vec![0.0; rank * width]; // (M2^T R)^T, column-major rank x width
     let mut cq = vec![0.0; rank * width]; // (M1^T Q)^T
     let mut grad_q = vec![0.0; n * rank]; // M1 M2^T R, then scaled by 1/g
@@ -552,10 +645,20 @@ pub fn lowrank_sinkhorn(
     let outer = OUTER_ITERATIONS;
     for step in 0..outer {
         let span = crate::prof::span("lowrank: 4 gemms");
-        factor_t_times(&mut cr, &r, rank, &m2_cols, width, threads);
-        factor_t_times(&mut cq, &q, rank, &m1_cols, width, threads);
-        m_times(&mut grad_q, &cr, rank, &m1, width, threads);
-        m_times(&mut grad_r, &cq, rank, &m2, width, threads);
+        match single.as_mut() {
+            None => {
+                factor_t_times(&mut cr, &r, rank, &m2_cols, width, threads);
+                factor_t_times(&mut cq, &q, rank, &m1_cols, width, threads);
+                m_times(&mut grad_q, &cr, rank, &m1, width, threads);
+                m_times(&mut grad_r, &cq, rank, &m2, width, threads);
+            }
+            Some(s) => s.products(
+                &q,
+                &r,
+                [&mut cq, &mut cr, &mut grad_q, &mut grad_r],
+                threads,
+            ),
+        }
         drop(span);
         let span = crate::prof::span("lowrank: gradient+kernel");
         // omega = diag(Q^T M1 M2^T R) = sum_l CQ[l, k] CR[l, k].
@@ -569,8 +672,10 @@ pub fn lowrank_sinkhorn(
         for (ig, gk) in inv_g.iter_mut().zip(&g) {
             *ig = 1.0 / gk;
         }
+        let gspan = crate::prof::span("lowrank: gradient passes");
         let max_q = gradient_pass(&mut grad_q, &mut q, &inv_g, params.reg, threads);
         let max_r = gradient_pass(&mut grad_r, &mut r, &inv_g, params.reg, threads);
+        drop(gspan);
         let gamma = match params.gamma_init {
             GammaInit::Theory => theory_gamma,
             GammaInit::Rescale => {
@@ -587,8 +692,10 @@ pub fn lowrank_sinkhorn(
                 "step size gamma = {gamma} at outer step {step}"
             )));
         }
+        let kspan = crate::prof::span("lowrank: kernel passes");
         kernel_pass(&grad_q, &mut q, gamma, params.reg, threads);
         kernel_pass(&grad_r, &mut r, gamma, params.reg, threads);
+        drop(kspan);
         let shift = gamma * params.reg - 1.0;
         for ((e, o), gk) in eps3.iter_mut().zip(&omega).zip(&g) {
             *e = ((gamma * o) / (gk * gk) - shift * gk.ln()).exp();

@@ -418,28 +418,44 @@ pub fn sinkhorn(
     }
     // The plan diag(u) K diag(v), in place of K; the scalings go into the returned potentials.
     let _span = crate::prof::span("sinkhorn: plan + check");
+    // Scaling, row errors and column sums in one parallel pass (per-block column slots added
+    // in block order, so the result does not depend on the thread count).
     let mut plan = kernel;
-    par::for_each_chunk(&mut plan, ROW_BLOCK * m, threads, |blk, chunk| {
+    let blocks = n.div_ceil(ROW_BLOCK);
+    partial.clear();
+    partial.resize(blocks * m, 0.0);
+    let mut row_err = vec![0.0f64; blocks];
+    let items: Vec<_> = plan
+        .chunks_mut(ROW_BLOCK * m)
+        .zip(partial.chunks_mut(m))
+        .zip(row_err.iter_mut())
+        .enumerate()
+        .collect();
+    par::for_each_item(items, threads, |(blk, ((chunk, cols), rerr))| {
         for (r, row) in chunk.chunks_exact_mut(m).enumerate() {
-            let ui = u.get(blk * ROW_BLOCK + r).copied().unwrap_or(0.0);
-            for (p, &vj) in row.iter_mut().zip(&v) {
+            let i = blk * ROW_BLOCK + r;
+            let ui = u.get(i).copied().unwrap_or(0.0);
+            let mut sum = 0.0;
+            for ((p, &vj), c) in row.iter_mut().zip(&v).zip(cols.iter_mut()) {
                 *p *= ui * vj;
+                sum += *p;
+                *c += *p;
             }
+            *rerr += (sum - mg.a.get(i).copied().unwrap_or(0.0)).abs();
         }
     });
     absorb(&mut f, &mut u, eps);
     absorb(&mut g, &mut v, eps);
     let mut col = vec![0.0f64; m];
-    let mut err = 0.0;
-    for (row, &ai) in plan.chunks_exact(m).zip(&mg.a) {
-        err += (row.iter().sum::<f64>() - ai).abs();
-        col.iter_mut().zip(row).for_each(|(c, &p)| *c += p);
+    for part in partial.chunks_exact(m) {
+        col.iter_mut().zip(part).for_each(|(c, &p)| *c += p);
     }
-    err += col
-        .iter()
-        .zip(&mg.b)
-        .map(|(c, b)| (c - b).abs())
-        .sum::<f64>();
+    let err = row_err.iter().sum::<f64>()
+        + col
+            .iter()
+            .zip(&mg.b)
+            .map(|(c, b)| (c - b).abs())
+            .sum::<f64>();
     if !err.is_finite() {
         return Err(OtError::SolverFailed(
             "sinkhorn produced a non-finite plan".into(),

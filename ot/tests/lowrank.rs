@@ -5,7 +5,7 @@
 
 use steermap_ot::OtError;
 use steermap_ot::lowrank::{
-    GammaInit, Init, LowRankParams, LowRankResult, OUTER_ITERATIONS, barycentric_images,
+    GammaInit, Init, LowRankParams, LowRankResult, OUTER_ITERATIONS, Products, barycentric_images,
     lowrank_sinkhorn,
 };
 
@@ -128,6 +128,37 @@ fn deterministic_and_independent_of_the_thread_count() {
         },
     );
     assert_ne!(one.q, other_seed.q);
+}
+
+#[test]
+fn float32_products_stay_close_and_are_thread_independent() {
+    let (n, m, d) = (150, 130, 6);
+    let xt = cloud(m, d, 2, 0.7);
+    for (reg, rank) in [(1e-4, None), (1e-3, Some(40))] {
+        let f32_params = |threads| LowRankParams {
+            products: Products::F32,
+            threads,
+            ..params(reg, rank)
+        };
+        let exact = solve(n, m, d, &params(reg, rank));
+        let one = solve(n, m, d, &f32_params(1));
+        let three = solve(n, m, d, &f32_params(3));
+        assert_eq!(one, three, "thread count changed the float32 result");
+        assert_ne!(one.q, exact.q, "float32 products changed nothing");
+        assert!(one.converged && one.marginal_error < 1e-6);
+        let images = |r: &LowRankResult| barycentric_images(&r.q, &r.r, &r.g, &xt, d, 1).unwrap();
+        let (y, y64) = (images(&one), images(&exact));
+        let diff: f64 = y
+            .chunks_exact(d)
+            .zip(y64.chunks_exact(d))
+            .map(|(a, b)| {
+                let num: f64 = a.iter().zip(b).map(|(x, z)| (x - z).powi(2)).sum();
+                (num / b.iter().map(|z| z * z).sum::<f64>()).sqrt()
+            })
+            .sum::<f64>()
+            / n as f64;
+        assert!(diff < 0.05, "float32 images differ by {diff} (reg {reg})");
+    }
 }
 
 #[test]

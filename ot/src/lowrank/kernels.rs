@@ -37,12 +37,17 @@ where
     });
 }
 
+/// Element types of the factor products (f64, or f32 for [`Products::F32`](super::Products)).
+pub(crate) trait GemmScalar: faer::traits::ComplexField + Copy + Send + Sync {}
+impl GemmScalar for f64 {}
+impl GemmScalar for f32 {}
+
 /// `dst = lhs * rhs`, `dst` a column-major `lhs.nrows() x rhs.ncols()` buffer. Columns of `dst`
 /// are computed in fixed blocks (faer, sequential per block) spread over `threads`.
-pub(crate) fn matmul_par(
-    dst: &mut [f64],
-    lhs: MatRef<'_, f64>,
-    rhs: MatRef<'_, f64>,
+pub(crate) fn matmul_par<T: GemmScalar>(
+    dst: &mut [T],
+    lhs: MatRef<'_, T>,
+    rhs: MatRef<'_, T>,
     threads: usize,
 ) {
     let rows = lhs.nrows();
@@ -51,22 +56,51 @@ pub(crate) fn matmul_par(
     if rows == 0 || cols == 0 {
         return;
     }
-    let items: Vec<(usize, &mut [f64])> = dst
-        .chunks_mut(rows * GEMM_BLOCK)
+    #[cfg(feature = "profile")]
+    let gemm_block = std::env::var("STEERMAP_OT_GEMM_BLOCK")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(GEMM_BLOCK);
+    #[cfg(not(feature = "profile"))]
+    let gemm_block = GEMM_BLOCK;
+    let items: Vec<(usize, &mut [T])> = dst
+        .chunks_mut(rows * gemm_block)
         .enumerate()
-        .map(|(block, chunk)| (block * GEMM_BLOCK, chunk))
+        .map(|(block, chunk)| (block * gemm_block, chunk))
         .collect();
     for_each_par(items, threads, |(start, chunk)| {
         let width = chunk.len() / rows;
-        let out: MatMut<'_, f64> = MatMut::from_column_major_slice_mut(chunk, rows, width);
+        let out: MatMut<'_, T> = MatMut::from_column_major_slice_mut(chunk, rows, width);
         matmul(
             out,
             Accum::Replace,
             lhs,
             rhs.subcols(start, width),
-            1.0,
+            T::one_impl(),
             Par::Seq,
         );
+    });
+}
+
+/// `dst[i] = src[i]` converted (f64 -> f32 rounds to nearest, f32 -> f64 is exact), in
+/// parallel blocks.
+pub(crate) fn convert<S: Copy + Sync, D: Copy + Send>(
+    dst: &mut [D],
+    src: &[S],
+    cast: impl Fn(S) -> D + Sync,
+    threads: usize,
+) {
+    let block = POINT_BLOCK * 1024;
+    let threads = if src.len() < PARALLEL_MIN_ELEMENTS {
+        1
+    } else {
+        threads
+    };
+    let items: Vec<_> = dst.chunks_mut(block).zip(src.chunks(block)).collect();
+    for_each_par(items, threads, |(d, s)| {
+        for (x, &y) in d.iter_mut().zip(s) {
+            *x = cast(y);
+        }
     });
 }
 
@@ -243,6 +277,7 @@ pub(crate) fn gradient_pass(
         *mx = if fast {
             arch().dispatch(|| gradient_block(gb, fb, inv_g, reg, ln_normal))
         } else {
+            let _span = crate::prof::span("lowrank: gradient block, libm ln");
             gradient_block(gb, fb, inv_g, reg, ln_exact)
         };
     });
@@ -260,18 +295,35 @@ fn gradient_block(
     ln: impl Fn(f64) -> f64,
 ) -> f64 {
     let rank = inv_g.len();
-    let mut m = 0.0f64;
+    // The update first (elementwise, vectorises), then the maximum in eight lanes with a
+    // separate NaN flag: a maximum does not depend on the order, so the value is the serial
+    // loop's, but the loop-carried `if x > m` no longer keeps the `ln` loop scalar.
+    let mut lanes = [0.0f64; 8];
+    let mut nan = false;
     for (grow, frow) in gb.chunks_exact_mut(rank).zip(fb.chunks_exact_mut(rank)) {
         for ((gr, fr), ig) in grow.iter_mut().zip(frow.iter_mut()).zip(inv_g) {
-            let a = *gr * ig;
-            let lf = ln(*fr);
-            let x = (a + reg * lf).abs();
-            m = if x > m || x.is_nan() { x } else { m };
-            *gr = a;
-            *fr = lf;
+            *gr *= ig;
+            *fr = ln(*fr);
+        }
+        let (gc, fc) = (grow.chunks_exact(8), frow.chunks_exact(8));
+        let (gt, ft) = (gc.remainder(), fc.remainder());
+        for (g8, f8) in gc.zip(fc) {
+            for l in 0..8 {
+                let x = (g8[l] + reg * f8[l]).abs();
+                nan |= x.is_nan();
+                lanes[l] = if x > lanes[l] { x } else { lanes[l] };
+            }
+        }
+        for (g, f) in gt.iter().zip(ft) {
+            let x = (g + reg * f).abs();
+            nan |= x.is_nan();
+            lanes[0] = if x > lanes[0] { x } else { lanes[0] };
         }
     }
-    m
+    if nan {
+        return f64::NAN;
+    }
+    lanes.iter().copied().fold(0.0, f64::max)
 }
 
 /// Kernel pass of one side: `factor <- exp(-gamma grad - (gamma reg - 1) factor)`, with `factor`
@@ -287,6 +339,7 @@ pub(crate) fn kernel_pass(grad: &[f64], factor: &mut [f64], gamma: f64, reg: f64
             (-gamma * g - shift * f).abs() > 700.0 || (-gamma * g - shift * f).is_nan()
         });
         if big {
+            let _span = crate::prof::span("lowrank: kernel block, libm exp");
             for (g, f) in gb.iter().zip(fb.iter_mut()) {
                 *f = (-gamma * g - shift * *f).exp();
             }
