@@ -12,7 +12,7 @@ use pyo3::types::PyDict;
 
 use steermap_ot::{
     Algorithm, ExactOptions, Mat, OtError, SinkhornOptions, SparsePlan, barycentric_dense,
-    barycentric_sparse, emd, sinkhorn, sqeuclidean_cost,
+    barycentric_sparse, emd, median, sinkhorn, sqeuclidean_cost,
 };
 
 use super::steermap_error;
@@ -63,6 +63,15 @@ fn ot_sqeuclidean_cost<'py>(
         .detach(|| sqeuclidean_cost(Mat::new(s, n, d)?, Mat::new(t, m, dt)?, threads))
         .map_err(|e| ot_err(py, &e))?;
     to_2d(py, cost, n, m)
+}
+
+/// `ot_median(values, threads)`: `numpy.median` of a 1-D float64 array, by selection.
+#[pyfunction]
+fn ot_median(py: Python<'_>, values: PyReadonlyArray1<'_, f64>, threads: usize) -> PyResult<f64> {
+    let v = values
+        .as_slice()
+        .map_err(|_| PyValueError::new_err("values must be C-contiguous float64"))?;
+    py.detach(|| median(v, threads)).map_err(|e| ot_err(py, &e))
 }
 
 /// `ot_emd(cost, a, b, algorithm, max_iter)` -> (rows, cols, values, info).
@@ -219,6 +228,7 @@ fn ot_barycentric_dense<'py>(
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(ot_sqeuclidean_cost, m)?)?;
+    m.add_function(wrap_pyfunction!(ot_median, m)?)?;
     m.add_function(wrap_pyfunction!(ot_emd, m)?)?;
     m.add_function(wrap_pyfunction!(ot_sinkhorn, m)?)?;
     m.add_function(wrap_pyfunction!(ot_barycentric_sparse, m)?)?;

@@ -14,7 +14,9 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use steermap_ot::OtError;
-use steermap_ot::lowrank::{GammaInit, Init, LowRankParams, barycentric_images, lowrank_sinkhorn};
+use steermap_ot::lowrank::{
+    GammaInit, Init, LowRankParams, Products, barycentric_images, lowrank_sinkhorn,
+};
 
 fn ot_err(py: Python<'_>, e: &OtError) -> PyErr {
     crate::steermap_error(py, e.code(), &e.to_string())
@@ -47,13 +49,14 @@ fn to_matrix<'py>(
 
 /// The native low-rank Sinkhorn; see `steermap.ot.lowrank_sinkhorn` for the meaning of the
 /// parameters. `init` is "random" (native generator, seeded by `seed`), "deterministic", or
-/// "given" with `q0`, `r0`, `g0`. Returns a dict: `Q`, `R`, `g`, `rank`, `inner_iterations`
+/// "given" with `q0`, `r0`, `g0`; `products` "float64" or "float32" (the factor products).
+/// Returns a dict: `Q`, `R`, `g`, `rank`, `inner_iterations`
 /// (per outer step), `converged`, `dykstra_error`, `marginal_error`, `value`, `value_linear`.
 #[pyfunction]
 #[pyo3(signature = (
     x_s, x_t, a=None, b=None, *, reg, rank=None, alpha=1e-10, rescale_cost=true, init="random",
     seed=49, q0=None, r0=None, g0=None, gamma_init="rescale", num_iter_max=2000, stop_thr=1e-7,
-    threads=0
+    threads=0, products="float64"
 ))]
 #[allow(clippy::too_many_arguments)]
 fn ot_lowrank_sinkhorn<'py>(
@@ -75,6 +78,7 @@ fn ot_lowrank_sinkhorn<'py>(
     num_iter_max: usize,
     stop_thr: f64,
     threads: usize,
+    products: &str,
 ) -> PyResult<Bound<'py, PyDict>> {
     let (xs, n, d) = matrix(&x_s);
     let (xt, m, dt) = matrix(&x_t);
@@ -116,6 +120,15 @@ fn ot_lowrank_sinkhorn<'py>(
             )));
         }
     };
+    let products = match products {
+        "float64" => Products::F64,
+        "float32" => Products::F32,
+        other => {
+            return Err(PyValueError::new_err(format!(
+                "products must be 'float64' or 'float32', got {other:?}"
+            )));
+        }
+    };
     let params = LowRankParams {
         reg,
         rank,
@@ -126,6 +139,7 @@ fn ot_lowrank_sinkhorn<'py>(
         num_iter_max,
         stop_thr,
         threads,
+        products,
     };
     let res = py
         .detach(|| lowrank_sinkhorn(&xs, n, &xt, m, d, a.as_deref(), b.as_deref(), &params))

@@ -124,3 +124,37 @@ def test_wrong_argument_types():
         sot.emd_with_cost(np.ones((2, 2)), algorithm="auction")
     with pytest.raises((TypeError, ValueError)):
         sot.emd([["x"]], np.zeros((1, 1)))
+
+
+@pytest.mark.parametrize(
+    "values",
+    [
+        np.arange(7.0),  # odd count
+        np.arange(8.0)[::-1],  # even count
+        np.array([3.0]),
+        np.array([2.0, 1.0]),
+        np.random.default_rng(0).normal(size=1001),
+        np.random.default_rng(1).normal(size=(300, 400)),  # even, above the selection threshold
+        np.random.default_rng(2).normal(size=(301, 401)) * 1e3,  # odd
+        np.floor(np.random.default_rng(3).uniform(0, 4, size=(500, 300))),  # ties at the middle
+        np.full((250, 400), 7.25),
+        np.sort(np.random.default_rng(4).uniform(size=200_001)),
+    ],
+)
+def test_median_equals_numpy_exactly(values):
+    want = np.median(values)
+    for threads in (1, 2, 3):
+        got = sot.median(values, threads=threads)
+        assert got == want and type(got) is float
+
+
+def test_median_of_a_cost_matrix_and_nan():
+    xs, xt = clouds(350, 300, 20, 5)
+    M = sot.sqeuclidean_cost(xs, xt)
+    assert sot.median(M) == np.median(M)
+    assert sot.median(M[:, :299]) == np.median(M[:, :299])  # a non-contiguous view
+    M[100, 7] = np.nan
+    assert np.isnan(sot.median(M))
+    with pytest.raises(steermap.SteermapError) as e:
+        sot.median(np.zeros(0))
+    assert e.value.code == "invalid_argument"

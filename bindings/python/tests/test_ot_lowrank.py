@@ -179,6 +179,34 @@ def test_barycentric_images_without_the_dense_plan(data):
     np.testing.assert_allclose(lowrank_barycentric(Q, R, g, xt), (P @ xt) / P.sum(1)[:, None], rtol=1e-10)
 
 
+@pytest.mark.parametrize("setting", sorted(SETTINGS))
+def test_float32_products_images_within_5_percent_of_pot(setting, data):
+    """``products="float32"``: images still within 5 % of POT's float64 solver."""
+    xs, xt = data
+    params = dict(PAPER, **SETTINGS[setting])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        y_pot = lowrank_barycentric(*ot.lowrank.lowrank_sinkhorn(xs, xt, **params), xt)
+        Q, R, g, log = lowrank_sinkhorn(xs, xt, log=True, products="float32", **params)
+        y64 = lowrank_barycentric(*lowrank_sinkhorn(xs, xt, **params), xt)
+    y = lowrank_barycentric(Q, R, g, xt)
+    diff = rel_row_diff(y, y_pot)
+    print(f"{setting}: float32 products, image diff vs POT {diff:.2e} (float64: {rel_row_diff(y64, y_pot):.2e})")
+    assert diff < 0.05
+    assert not np.array_equal(y, y64)  # the option really changes the arithmetic
+    assert log["marginal_error"] < 1e-5 and Q.dtype == np.float64
+
+
+def test_float32_products_thread_count_does_not_change_the_result(data):
+    xs, xt = data
+    one = lowrank_sinkhorn(xs, xt, reg=1e-3, rank=10, numItermax=500, threads=1, products="float32")
+    two = lowrank_sinkhorn(xs, xt, reg=1e-3, rank=10, numItermax=500, threads=3, products="float32")
+    for x, y in zip(one, two):
+        np.testing.assert_array_equal(x, y)
+    with pytest.raises(ValueError):
+        lowrank_sinkhorn(xs, xt, products="float16")
+
+
 def test_bad_input():
     xs, xt = clouds(12, 10, 3)
     with pytest.raises(steermap.SteermapError) as e:

@@ -296,8 +296,8 @@ def _native_call(fn, *args, **kw):
         raise ExportError(code, f"native solver: {e}") from e
 
 
-def _reg_from_scale(M, p):
-    scale = {"median": np.median, "mean": np.mean, "max": np.max, "absolute": lambda _m: 1.0}[p["scale"]](M)
+def _reg_from_scale(M, p, median=np.median):
+    scale = {"median": median, "mean": np.mean, "max": np.max, "absolute": lambda _m: 1.0}[p["scale"]](M)
     reg = float(p["eps_rel"]) * float(scale)
     if not reg > 0:
         raise ExportError("solver_failed", f"sinkhorn regularisation {reg} is not positive (all costs zero?)")
@@ -328,7 +328,9 @@ def _solve_native_emd(Xr, Xc, p):
 def _solve_native_sinkhorn(Xr, Xc, p):
     native = _native_ot()
     M = _native_call(native.sqeuclidean_cost, Xr, Xc)
-    reg = _reg_from_scale(M, p)
+    # numpy.median's value, by a parallel selection instead of partitioning a copy of M
+    median = getattr(native, "median", np.median)
+    reg = _reg_from_scale(M, p, median=lambda m: _native_call(median, m))
     res = _native_call(
         native.sinkhorn_with_cost,
         M,

@@ -73,6 +73,10 @@ class Steerer:
     ) -> list[int] | list[list[int]]:
         """``apply`` on the selected rows only ((len(T), d) or (batch, len(T), d)), in place."""
 
+# Exact median (steermap_ot::stats); public API: steermap.ot.median.
+def ot_median(values: npt.NDArray[np.float64], threads: int) -> float:
+    """``numpy.median`` of a 1-D C-contiguous float64 array, by a parallel selection."""
+
 # Low-rank Sinkhorn (steermap_ot::lowrank); public API: steermap.ot.lowrank_sinkhorn.
 def ot_lowrank_sinkhorn(
     x_s: npt.NDArray[np.float64],
@@ -93,6 +97,7 @@ def ot_lowrank_sinkhorn(
     num_iter_max: int = 2000,
     stop_thr: float = 1e-7,
     threads: int = 0,
+    products: str = "float64",
 ) -> dict[str, Any]:
     """POT's low-rank Sinkhorn natively; ``init`` "random" (native SplitMix64 generator),
     "deterministic" or "given" (``q0``, ``r0``, ``g0``). Returns ``Q``, ``R``, ``g``, ``rank``,

@@ -103,6 +103,7 @@ def lowrank_sinkhorn(
     warn=True,
     log=False,
     threads=0,
+    products="float64",
 ):
     """Low-rank entropic OT between ``X_s`` and ``X_t`` (squared-Euclidean cost), as POT's
     ``ot.lowrank.lowrank_sinkhorn``; the plan is ``Q @ diag(1/g) @ R.T`` (never formed).
@@ -113,7 +114,14 @@ def lowrank_sinkhorn(
     ``numItermax``), ``dykstra_error``, ``marginal_error`` (``|P1 - a|_1 + |P^T 1 - b|_1``) and
     ``rank``. ``warn`` warns, as POT does, when a Dykstra call hit ``numItermax``. ``threads``
     (0: all cores) does not change the result.
+
+    ``products`` (not a POT parameter): ``"float64"`` (POT's arithmetic) or ``"float32"``: the
+    four factor products of each outer step (the dominant cost) in float32, about twice as fast,
+    everything else in float64; images then differ from POT's by the products' rounding
+    (docs/ot.md gives the measured differences).
     """
+    if products not in ("float64", "float32"):
+        raise ValueError(f"products must be 'float64' or 'float32', got {products!r}")
     X_s = _cloud(X_s, "X_s")
     X_t = _cloud(X_t, "X_t")
     ns, nt = len(X_s), len(X_t)
@@ -137,6 +145,7 @@ def lowrank_sinkhorn(
         num_iter_max=int(numItermax),
         stop_thr=float(stopThr),
         threads=int(threads),
+        products=products,
     )
     if init == "random":
         if a.shape != (ns,) or b.shape != (nt,):

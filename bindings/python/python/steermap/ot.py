@@ -3,6 +3,7 @@
     from steermap import ot
 
     C = ot.sqeuclidean_cost(xs, xt)                  # (n, m) float64, by GEMM
+    ot.median(C)                                     # == numpy.median(C), by selection
     res = ot.emd(xs, xt)                             # exact OT, sparse plan
     res.rows, res.cols, res.values, res.cost, res.info
     sk = ot.sinkhorn(xs, xt, reg=0.5)                # log-domain Sinkhorn, dense plan
@@ -46,6 +47,7 @@ __all__ = [
     "fit_linear_svm_gate",
     "lowrank_barycentric",
     "lowrank_sinkhorn",
+    "median",
     "sinkhorn",
     "sinkhorn_with_cost",
     "sqeuclidean_cost",
@@ -89,6 +91,17 @@ def _weights(name: str, w) -> np.ndarray | None:
 def sqeuclidean_cost(xs, xt, *, threads: int = 0) -> np.ndarray:
     """``C_ij = |xs_i - xt_j|^2`` as ``|xs_i|^2 + |xt_j|^2 - 2 xs_i . xt_j`` (GEMM), clamped at 0."""
     return _native.ot_sqeuclidean_cost(_matrix("xs", xs), _matrix("xt", xt), int(threads))
+
+
+def median(x, *, threads: int = 0) -> float:
+    """``numpy.median(x)`` (all entries, any shape), bit for bit, by a parallel selection.
+
+    One pass brackets the median between two order statistics of a strided sample and selects
+    it among the few entries inside, instead of numpy's partition of a full copy. Any NaN gives
+    NaN; an empty array is an ``invalid_argument`` error.
+    """
+    arr = np.ascontiguousarray(x, dtype=np.float64).reshape(-1)
+    return float(_native.ot_median(arr, int(threads)))
 
 
 def emd_with_cost(M, a=None, b=None, *, algorithm: str = "auto", max_iter: int = 100_000_000) -> EmdResult:

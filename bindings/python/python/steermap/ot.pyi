@@ -11,6 +11,7 @@ __all__ = [
     "emd",
     "emd_with_cost",
     "fit_linear_svm_gate",
+    "median",
     "sinkhorn",
     "sinkhorn_with_cost",
     "sqeuclidean_cost",
@@ -29,6 +30,7 @@ class SinkhornResult(NamedTuple):
     info: dict[str, Any]
 
 def sqeuclidean_cost(xs: ArrayLike, xt: ArrayLike, *, threads: int = 0) -> np.ndarray: ...
+def median(x: ArrayLike, *, threads: int = 0) -> float: ...
 def emd_with_cost(
     M: ArrayLike,
     a: ArrayLike | None = None,
