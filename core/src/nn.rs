@@ -63,6 +63,10 @@ const PROJECT_BLOCK: usize = 512;
 /// memory once per block instead of once per query.
 pub const QUERY_BLOCK: usize = 128;
 
+/// Queries per blocked coarse integer pass of [`NnIndex::search_many`] (each row's codes are
+/// read once for them; the codes of this many queries stay in L1).
+pub const QUANT_BLOCK: usize = 16;
+
 /// Exact squared Euclidean distance used for every nearest-neighbour decision.
 #[inline]
 pub fn sq_dist(a: &[f32], b: &[f32]) -> f64 {
@@ -172,10 +176,22 @@ pub struct NnScratch {
     block_q: Vec<f32>,
     /// Which query of the current chunk each gathered row is.
     block_ids: Vec<usize>,
-    /// The i16 query codes of the integer prefilter (padded dimension).
-    hq: Vec<i16>,
-    /// n integer dot products of the prefilter.
+    /// [`QUANT_BLOCK`] coarse (i8) query codes of the integer prefilter (chunks each).
+    hc: Vec<quant::CoarseChunk>,
+    /// The coarse codes interleaved in blocks of [`quant::BLOCK`] queries.
+    hb: Vec<[quant::CoarseChunk; quant::BLOCK]>,
+    /// [`QUANT_BLOCK`] fine (i16) query codes (chunks each).
+    hf: Vec<quant::FineChunk>,
+    /// The codings of the [`QUANT_BLOCK`] queries.
+    coded: Vec<quant::Coded>,
+    /// Which query each coded slot is.
+    coded_ids: Vec<usize>,
+    /// [`QUANT_BLOCK`] × n coarse integer dot products (query-major).
     idots: Vec<i32>,
+    /// n coarse lower bounds of the integer prefilter.
+    qlower: Vec<f64>,
+    /// The rows the coarse bracket keeps, with their fine lower bounds.
+    cand: Vec<(usize, f64)>,
     last: SearchStats,
 }
 
@@ -201,9 +217,23 @@ impl NnScratch {
         grow(&mut self.block_dots, QUERY_BLOCK * n);
         grow(&mut self.block_q, QUERY_BLOCK * d);
         grow(&mut self.block_ids, QUERY_BLOCK);
-        grow(&mut self.hq, quant::padded(d));
-        grow(&mut self.idots, n);
+        grow(&mut self.hc, QUANT_BLOCK * quant::chunks(d));
+        grow(&mut self.hf, QUANT_BLOCK * quant::chunks(d));
+        grow(&mut self.hb, QUANT_BLOCK / quant::BLOCK * quant::chunks(d));
+        grow(&mut self.coded, QUANT_BLOCK);
+        grow(&mut self.coded_ids, QUANT_BLOCK);
+        grow(&mut self.idots, QUANT_BLOCK * n);
+        grow(&mut self.cand, n);
+        grow(&mut self.qlower, n);
     }
+}
+
+/// Working memory of one decision of the integer prefilter (parts of [`NnScratch`]).
+struct QuantWork<'a> {
+    /// n coarse lower bounds.
+    lower: &'a mut [f64],
+    /// The rows the coarse bracket keeps, with their fine lower bounds.
+    cand: &'a mut [(usize, f64)],
 }
 
 #[derive(Debug, Clone)]
@@ -375,60 +405,228 @@ impl NnIndex {
         Some(i)
     }
 
-    /// Integer dot products `q_x·q_h` for every row, then the proven bracket of every distance
-    /// (see [`quant`]); exact distances only for rows whose lower bound is not above the
-    /// smallest upper bound. Returns (index, exact evaluations).
+    /// The integer prefilter for one query: its codes, the coarse dots over every row, then
+    /// [`NnIndex::quant_finish`]. Returns (index, exact evaluations).
     fn quant_filter(&self, h: &[f32], scratch: &mut NnScratch) -> Option<(usize, usize)> {
         let q = self.quant.as_ref()?;
-        let (n, d) = (self.n, self.d);
-        let hq = scratch.hq.get_mut(..q.padded_dim())?;
-        let code = q.code_query(h, hq)?;
-        let idots = scratch.idots.get_mut(..n)?;
-        q.dots(hq, idots);
-        let h2 = code.sq_norm;
-        // Every f64 rounding (norms, scales, products, the combination, and the exact distance
-        // sq_dist itself) is below γ(‖x‖² + ‖h‖²).
-        let gamma = 8.0 * (d as f64 + 16.0) * f64::EPSILON;
-        let tiny = 1e-300;
-        let bracket = |i: usize, dot: i32, rn: f64| {
-            let (s, ex, an) = q.row(i);
-            let approx = rn + h2 - 2.0 * (s * code.scale) * f64::from(dot);
-            let err = 2.0 * (an * code.err + ex * code.norm) + gamma * (rn + h2) + tiny;
-            (approx, err)
-        };
-        let mut upper = f64::INFINITY;
-        for (i, (&dot, &rn)) in idots.iter().zip(&self.row_norms).enumerate() {
-            let (approx, err) = bracket(i, dot, rn);
-            upper = upper.min(approx + err);
-        }
-        let idots = &*idots;
-        self.rerank(h, upper, |i, rn| {
-            let (approx, err) = bracket(i, idots.get(i).copied().unwrap_or(0), rn);
-            approx - err
-        })
+        let c = q.chunks();
+        let hc = scratch.hc.get_mut(..c)?;
+        let hf = scratch.hf.get_mut(..c)?;
+        let code = q.code_query(h, hc, hf)?;
+        let idots = scratch.idots.get_mut(..self.n)?;
+        q.coarse_dots(hc, 1, &mut scratch.hb, idots);
+        self.quant_finish(
+            q,
+            h,
+            &code,
+            hf,
+            idots,
+            QuantWork {
+                lower: &mut scratch.qlower,
+                cand: &mut scratch.cand,
+            },
+        )
     }
 
-    /// The exact winner among the rows whose lower bound `lower(i, ‖x_i‖²)` is not above
-    /// `upper` (the smallest upper bound of any row, so the true nearest row is among them):
-    /// exact f64 distances for those rows only, ties to the lowest index. Returns (index, exact
-    /// evaluations).
+    /// The exact decision from the coarse dots of one query (see [`quant`]): the coarse bracket
+    /// of every row, the fine bracket for the rows it cannot exclude, the exact distance for
+    /// the rows the fine bracket cannot exclude. Returns (index, exact evaluations).
+    fn quant_finish(
+        &self,
+        q: &quant::Quant,
+        h: &[f32],
+        code: &quant::Coded,
+        hf: &[quant::FineChunk],
+        idots: &[i32],
+        work: QuantWork<'_>,
+    ) -> Option<(usize, usize)> {
+        // Under pulp's runtime-detected SIMD level (the exact distances vectorise; lane-wise,
+        // so the bits do not depend on it).
+        faer::traits::pulp::Arch::new()
+            .dispatch(|| self.quant_finish_impl(q, h, code, hf, idots, work))
+    }
+
+    #[inline(always)]
+    fn quant_finish_impl(
+        &self,
+        q: &quant::Quant,
+        h: &[f32],
+        code: &quant::Coded,
+        hf: &[quant::FineChunk],
+        idots: &[i32],
+        work: QuantWork<'_>,
+    ) -> Option<(usize, usize)> {
+        let QuantWork { lower, cand } = work;
+        // Every f64 rounding (norms, scales, products, the combination, and the exact distance
+        // sq_dist itself) is below γ(‖x‖² + ‖h‖²).
+        let gamma = 8.0 * (self.d as f64 + 16.0) * f64::EPSILON;
+        let tiny = 1e-300;
+        let h2 = code.fine.sq_norm;
+        let bracket = |i: usize, dot: i64, rn: f64, qc: &quant::QueryCode| {
+            let (s, ex, an) = q.row(i);
+            let approx = rn + h2 - 2.0 * (s * qc.scale) * (dot as f64);
+            let err = 2.0 * (an * qc.err + ex * qc.norm) + gamma * (rn + h2) + tiny;
+            (approx, err)
+        };
+        // The coarse bracket of every row, lane-wise (vectorised): lower bounds into `lower`,
+        // the smallest upper bound into `upper` (the same terms as `bracket`, associated for
+        // the lanes; the margin γ covers either order).
+        let qc = &code.coarse;
+        let (ks, ka, ke, bias) = (
+            2.0 * qc.scale,
+            2.0 * qc.err,
+            2.0 * qc.norm,
+            code.bias as f64,
+        );
+        let c0 = gamma * h2 + tiny;
+        let one = |dot: i32, rn: f64, s: f64, a: f64, e: f64| {
+            let approx = (rn + h2) - (ks * s) * (f64::from(dot) - bias);
+            let err = (ka * a + ke * e) + (gamma * rn + c0);
+            (approx - err, approx + err)
+        };
+        let (scale, ex, an) = q.row_arrays();
+        let n = self.n;
+        let (Some(lower), Some(idots), Some(rn), Some(scale), Some(ex), Some(an)) = (
+            lower.get_mut(..n),
+            idots.get(..n),
+            self.row_norms.get(..n),
+            scale.get(..n),
+            ex.get(..n),
+            an.get(..n),
+        ) else {
+            return None;
+        };
+        const L: usize = 4;
+        let mut lane_up = [f64::INFINITY; L];
+        let split = n - n % L;
+        let rows = lower
+            .chunks_exact_mut(L)
+            .zip(idots.chunks_exact(L))
+            .zip(rn.chunks_exact(L).zip(scale.chunks_exact(L)))
+            .zip(ex.chunks_exact(L).zip(an.chunks_exact(L)));
+        for (((lo, dot), (rn, s)), (e, a)) in rows {
+            for l in 0..L {
+                let (lw, up) = one(dot[l], rn[l], s[l], a[l], e[l]);
+                lo[l] = lw;
+                lane_up[l] = if up < lane_up[l] { up } else { lane_up[l] };
+            }
+        }
+        let mut upper = lane_up.iter().fold(f64::INFINITY, |m, &u| m.min(u));
+        for i in split..n {
+            if let (Some(lo), Some(&dot), Some(&r), Some(&sv), Some(&a), Some(&e)) = (
+                lower.get_mut(i),
+                idots.get(i),
+                rn.get(i),
+                scale.get(i),
+                an.get(i),
+                ex.get(i),
+            ) {
+                let (lw, up) = one(dot, r, sv, a, e);
+                *lo = lw;
+                upper = upper.min(up);
+            }
+        }
+        // The rows the coarse bracket keeps, with their fine brackets (in increasing index).
+        let mut kept = 0usize;
+        let mut upper_fine = upper;
+        for (i, (&lw, &r)) in lower.iter().zip(rn).enumerate() {
+            if lw > upper {
+                continue;
+            }
+            let (approx, err) = bracket(i, q.fine_dot(i, hf), r, &code.fine);
+            upper_fine = upper_fine.min(approx + err);
+            if let Some(slot) = cand.get_mut(kept) {
+                *slot = (i, approx - err);
+                kept += 1;
+            }
+        }
+        self.rerank(h, upper_fine, cand.get(..kept)?.iter().copied())
+    }
+
+    /// Decides the `m` queries coded in `scratch` (slots 0..m, see [`NnIndex::search_many`]):
+    /// one coarse integer pass over the codes for all of them, then each query's brackets and
+    /// exact re-ranking.
+    fn quant_block(
+        &self,
+        queries: &[f32],
+        stride: usize,
+        select: &[usize],
+        m: usize,
+        out: &mut [Option<usize>],
+        scratch: &mut NnScratch,
+    ) {
+        let Some(q) = self.quant.as_ref() else { return };
+        let (n, d, c) = (self.n, self.d, q.chunks());
+        let (Some(hc), Some(idots)) = (scratch.hc.get(..m * c), scratch.idots.get_mut(..m * n))
+        else {
+            return;
+        };
+        q.coarse_dots(hc, m, &mut scratch.hb, idots);
+        for g in 0..m {
+            let (Some(&j), Some(code), Some(hf), Some(dots)) = (
+                scratch.coded_ids.get(g),
+                scratch.coded.get(g),
+                scratch.hf.get(g * c..(g + 1) * c),
+                scratch.idots.get(g * n..(g + 1) * n),
+            ) else {
+                continue;
+            };
+            let qi = select.get(j).copied().unwrap_or(j);
+            let Some(h) = queries.get(qi * stride..qi * stride + d) else {
+                continue;
+            };
+            let found = match self.quant_finish(
+                q,
+                h,
+                code,
+                hf,
+                dots,
+                QuantWork {
+                    lower: &mut scratch.qlower,
+                    cand: &mut scratch.cand,
+                },
+            ) {
+                Some((i, evals)) => {
+                    scratch.last = SearchStats {
+                        exact_evaluations: evals,
+                        strategy: Strategy::QuantFilter,
+                    };
+                    Some(i)
+                }
+                None => {
+                    scratch.last = SearchStats {
+                        exact_evaluations: n,
+                        strategy: Strategy::BruteForce,
+                    };
+                    brute_force(&self.rows, d, h)
+                }
+            };
+            if let Some(o) = out.get_mut(j) {
+                *o = found;
+            }
+        }
+    }
+
+    /// The exact winner among the candidate rows `(i, lower bound)` (in increasing index) whose
+    /// lower bound is not above `upper` (the smallest upper bound of any row, so the true
+    /// nearest row is among them): exact f64 distances for those rows only, ties to the lowest
+    /// index. Returns (index, exact evaluations).
     fn rerank(
         &self,
         h: &[f32],
         upper: f64,
-        lower: impl Fn(usize, f64) -> f64,
+        cands: impl Iterator<Item = (usize, f64)>,
     ) -> Option<(usize, usize)> {
+        let d = self.d.max(1);
         let mut best: Option<(usize, f64)> = None;
         let mut evals = 0usize;
-        for (i, (&rn, x)) in self
-            .row_norms
-            .iter()
-            .zip(self.rows.chunks_exact(self.d.max(1)))
-            .enumerate()
-        {
-            if lower(i, rn) > upper {
+        for (i, lower) in cands {
+            if lower > upper {
                 continue;
             }
+            let Some(x) = self.rows.get(i * d..(i + 1) * d) else {
+                continue;
+            };
             evals += 1;
             let dist = sq_dist(h, x);
             if best.is_none_or(|(_, b)| dist < b) {
@@ -478,11 +676,11 @@ impl NnIndex {
             let err = gamma * (rn + h2) + tiny;
             upper = upper.min(approx + err);
         }
-        self.rerank(h, upper, |i, rn| {
-            let dot = dots.get(i).copied().unwrap_or(0.0);
+        let lower = dots.iter().zip(&self.row_norms).map(|(&dot, &rn)| {
             let approx = rn + h2 - 2.0 * f64::from(dot);
             approx - (gamma * (rn + h2) + tiny)
-        })
+        });
+        self.rerank(h, upper, lower.enumerate())
     }
 
     /// [`NnIndex::search`] for `m` queries at once: `queries` holds m rows of length d at
@@ -517,6 +715,7 @@ impl NnIndex {
             matches!(self.strategy, Strategy::Auto | Strategy::QuantFilter) && self.quant.is_some();
         let mut start = 0usize;
         let mut misses = 0usize;
+        let mut coded = 0usize;
         while start < out.len() {
             let end = (start + QUERY_BLOCK).min(out.len());
             // Pass 1: per-query PCA bound (Auto) or brute force; collect the rest for the GEMM.
@@ -552,14 +751,30 @@ impl NnIndex {
                             misses += 1;
                         }
                     }
-                    if use_quant {
-                        // The integer prefilter reads a quarter of the bytes of one f32 pass per
-                        // query, which is faster than a share of the blocked f32 GEMM.
-                        if let Some(i) = self.quant_search(h, scratch) {
-                            if let Some(o) = out.get_mut(j) {
-                                *o = Some(i);
+                    if let Some(q) = self.quant.as_ref().filter(|_| use_quant) {
+                        // The integer prefilter, QUANT_BLOCK queries per pass over the codes:
+                        // code this query now, decide the block when it is full.
+                        let c = q.chunks();
+                        let slot = (
+                            scratch.hc.get_mut(coded * c..(coded + 1) * c),
+                            scratch.hf.get_mut(coded * c..(coded + 1) * c),
+                        );
+                        if let (Some(hc), Some(hf)) = slot {
+                            if let Some(code) = q.code_query(h, hc, hf) {
+                                if let (Some(cs), Some(id)) = (
+                                    scratch.coded.get_mut(coded),
+                                    scratch.coded_ids.get_mut(coded),
+                                ) {
+                                    *cs = code;
+                                    *id = j;
+                                    coded += 1;
+                                }
+                                if coded == QUANT_BLOCK {
+                                    self.quant_block(queries, stride, select, coded, out, scratch);
+                                    coded = 0;
+                                }
+                                continue;
                             }
-                            continue;
                         }
                     } else if self.gemm_safe(h).is_some() {
                         if let (Some(dst), Some(id)) = (
@@ -577,6 +792,10 @@ impl NnIndex {
                 if let Some(o) = out.get_mut(j) {
                     *o = found;
                 }
+            }
+            if coded > 0 {
+                self.quant_block(queries, stride, select, coded, out, scratch);
+                coded = 0;
             }
             // Pass 2: one GEMM for the gathered queries, then the exact band per query.
             if gathered > 0 {
@@ -845,7 +1064,8 @@ impl Pruner {
 
     /// Pruned search; `None` when the query's scale is unsafe for the f32 bounds or more than
     /// `max_evals` rows would need an exact distance (the caller then uses the GEMV filter).
-    /// Returns (index, exact evaluations).
+    /// Returns (index, exact evaluations). (Running it under pulp's AVX2 dispatch, like the
+    /// prefilter's passes, measured about 1 µs slower per near-source query: not done.)
     fn search(
         &self,
         rows: &[f32],

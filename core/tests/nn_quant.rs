@@ -128,6 +128,35 @@ fn integer_lattice_exact_ties() {
     check(&vec![1.25f32; 100 * d], d, &vec![0.0f32; 3 * d]);
 }
 
+/// Near ties below the coarse query resolution (1/63 of the largest coordinate) but above or
+/// below the fine one: the coarse bracket keeps many rows, the fine bracket and the exact
+/// distance decide. Also a query whose coarse codes are all zero but one (an outlier
+/// coordinate), and more queries than one coarse block (full blocks and a remainder).
+#[test]
+fn cascade_near_ties() {
+    let mut rng = Rng::new(21);
+    for d in [7, 64, 257] {
+        let base = rng.normal_vec(d);
+        for eps in [1e-2f32, 1e-4, 1e-7] {
+            let n = 150;
+            let rows: Vec<f32> = (0..n * d)
+                .map(|t| base[t % d] + eps * rng.normal())
+                .collect();
+            let mut queries: Vec<f32> = (0..37 * d)
+                .map(|t| base[t % d] + eps * rng.normal())
+                .collect();
+            // Exact midpoints of two rows and a row itself.
+            let (r0, r1) = (&rows[..d], &rows[d..2 * d]);
+            queries.extend(r0.iter().zip(r1).map(|(a, b)| 0.5 * a + 0.5 * b));
+            queries.extend_from_slice(&rows[5 * d..6 * d]);
+            let mut outlier = base.iter().map(|v| v * 1e-3).collect::<Vec<f32>>();
+            outlier[d / 2] = 1e3;
+            queries.extend(outlier);
+            check(&rows, d, &queries);
+        }
+    }
+}
+
 /// The prefilter is not vacuous: on isotropic data it decides the query and re-ranks few rows.
 #[test]
 fn prefilter_prunes_isotropic_queries() {
@@ -157,7 +186,7 @@ proptest! {
     /// Random data at a random scale, few code levels (dense ties) or Gaussian.
     #[test]
     fn quant_is_brute_force(
-        seed in 0u64..10_000, n in 33usize..160, d in 1usize..80, m in 1usize..20,
+        seed in 0u64..10_000, n in 33usize..160, d in 1usize..80, m in 1usize..40,
         exp in -38i32..37, levels in 0u32..6
     ) {
         let mut rng = Rng::new(seed);
