@@ -14,6 +14,19 @@ goes on::
     python -m paper_demo.image_only plot --csv paper_demo/results/image-only-curve.csv \\
         --png paper_demo/results/image-only-curve.png
 
+``fixed-image`` is the control of whether a policy uses its camera at all: the same held-out
+episodes with every observed image replaced by one fixed frame (the first frame of the task's
+training init state 0), the state left as observed::
+
+    python -m paper_demo.image_only fixed-image --checkpoint paper_demo/checkpoints/seed0 \
+        --csv paper_demo/results/image-only-fixed-image.csv
+
+``train-states`` runs a checkpoint on the first init states of the *training* split (those of the
+demonstrations) instead, to tell a generalisation gap from underfitting::
+
+    python -m paper_demo.image_only train-states --checkpoint ../out/image-only/work/run-seed0/checkpoints/003000/pretrained_model \
+        --csv paper_demo/results/image-only-train-states.csv
+
 ``--offset`` adds to the step of a later stage (a ``--finetune`` run counts its steps from 0).
 ``--log`` (the run's ``lerobot_train`` output) gives each checkpoint's wall time since the run's
 first log line, from LeRobot's "Checkpoint policy after step N" lines.
@@ -29,6 +42,7 @@ import time
 from datetime import datetime
 from pathlib import Path
 
+IMAGE_KEY = "observation.images.image"
 FIELDS = ("policy", "seed", "step", "train_wall_s", "lift", "place", "all", "n_per_task", "eval_s", "checkpoint")
 _LOG_TIME = re.compile(r"INFO (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d) ")
 _CHECKPOINT = re.compile(r"INFO (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d) \S+ Checkpoint policy after step (\d+)")
@@ -114,6 +128,68 @@ def evaluate(
     return new
 
 
+def training_states_success(path: Path, n_per_task: int) -> dict:
+    """Success on the training split's init states 0..n_per_task-1 (each in two demonstrations)."""
+    from steermap_export.lerobot.evaluate import run_condition
+
+    from .envs import N_TRAIN_INIT, DemoEnv, seed_of
+    from .policy import load_policy, observation_of
+
+    if not 0 < n_per_task <= N_TRAIN_INIT:
+        raise SystemExit(f"--episodes must be in 1..{N_TRAIN_INIT} (the training init states)")
+    policy, pre, post = load_policy(path)
+    privileged = observation_of(path) == "privileged"
+    out = {}
+    for task in ("lift", "place"):
+        runs = [(DemoEnv(task, privileged=privileged), seed_of(task, i)) for i in range(n_per_task)]
+        eps = run_condition(policy, runs, preprocessor=pre, postprocessor=post, progress=False)
+        for e, _ in runs:
+            e.close()
+        out[task] = sum(e.success for e in eps) / len(eps)
+    out["all"] = (out["lift"] + out["place"]) / 2
+    return out
+
+
+def fixed_image_success(path: Path, n_per_task: int) -> dict:
+    """Held-out success with every image replaced by a fixed frame (see the module docstring)."""
+    import torch
+    from lerobot.envs.utils import preprocess_observation
+
+    from steermap_export.lerobot.evaluate import run_condition
+
+    from .envs import DemoEnv, seed_of
+    from .policy import held_out_runs, load_policy, observation_of
+
+    policy, pre, post = load_policy(path)
+    privileged = observation_of(path) == "privileged"
+    out = {}
+    for task in ("lift", "place"):
+        env = DemoEnv(task, privileged=privileged)
+        try:
+            obs, _ = env.reset(seed=seed_of(task, 0))
+        finally:
+            env.close()
+        frame = preprocess_observation(
+            {"pixels": {"image": obs["pixels"]["image"][None]}, "agent_pos": obs["agent_pos"][None]}
+        )[IMAGE_KEY]
+
+        def fixed(o, frame=frame):
+            o = dict(o)
+            o[IMAGE_KEY] = frame.clone().to(dtype=o[IMAGE_KEY].dtype)
+            return o
+
+        runs = held_out_runs(n_per_task, tasks=(task,), privileged=privileged)
+        with torch.inference_mode():
+            eps = run_condition(
+                policy, runs, preprocessor=pre, postprocessor=post, env_preprocessor=fixed, progress=False
+            )
+        for e, _ in runs:
+            e.close()
+        out[task] = sum(e.success for e in eps) / len(eps)
+    out["all"] = (out["lift"] + out["place"]) / 2
+    return out
+
+
 def plot(csv_path: Path, png: Path, threshold: float = 0.8) -> Path:
     import matplotlib
 
@@ -153,6 +229,14 @@ def main(argv=None) -> int:
     e.add_argument("--offset", type=int, default=0, help="steps before this run (a finetune stage)")
     e.add_argument("--log", default=None, help="the run's lerobot_train log (wall time per checkpoint)")
     e.add_argument("--steps", default=None, help="only these total steps, comma-separated")
+    fx = sub.add_parser("fixed-image", help="held-out success with one fixed image (does the policy look?)")
+    fx.add_argument("--checkpoint", required=True)
+    fx.add_argument("--csv", required=True)
+    fx.add_argument("--episodes", type=int, default=20, help="held-out init states per task")
+    tr = sub.add_parser("train-states", help="success on the training init states (generalisation gap)")
+    tr.add_argument("--checkpoint", required=True)
+    tr.add_argument("--csv", required=True)
+    tr.add_argument("--episodes", type=int, default=20, help="training init states per task (0..N-1)")
     q = sub.add_parser("plot", help="draw the CSV's curves")
     q.add_argument("--csv", required=True)
     q.add_argument("--png", required=True)
@@ -164,6 +248,25 @@ def main(argv=None) -> int:
     import torch
 
     torch.set_num_threads(1)
+    if a.cmd in ("fixed-image", "train-states"):
+        from .policy import observation_of
+
+        path, t = Path(a.checkpoint), time.time()
+        if a.cmd == "fixed-image":
+            sr, what = fixed_image_success(path, a.episodes), {"image": "fixed frame"}
+        else:
+            sr, what = training_states_success(path, a.episodes), {"init_states": f"training 0..{a.episodes - 1}"}
+        row = {"checkpoint": os.path.relpath(path), "observation": observation_of(path), **what}
+        row.update({k: sr[k] for k in ("lift", "place", "all")}, n_per_task=a.episodes, eval_s=round(time.time() - t))
+        csv_path = Path(a.csv)
+        new_file = not csv_path.exists()
+        with csv_path.open("a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(row))
+            if new_file:
+                w.writeheader()
+            w.writerow(row)
+        print(f"[image_only] {path} ({a.cmd}): {sr}", flush=True)
+        return 0
     steps = {int(s) for s in a.steps.split(",")} if a.steps else None
     evaluate(Path(a.run), a.policy, a.seed, Path(a.csv), a.episodes, a.offset, Path(a.log) if a.log else None, steps)
     return 0
