@@ -130,12 +130,7 @@ mod tests {
     fn ln_exponent_equals_the_signed_computation() {
         let mut x = f64::MIN_POSITIVE;
         while x < f64::MAX / 2.0 {
-            for t in [
-                x,
-                f64::from_bits(x.to_bits() + 12345),
-                x * 0.7,
-                x * 1.41,
-            ] {
+            for t in [x, f64::from_bits(x.to_bits() + 12345), x * 0.7, x * 1.41] {
                 if !ln_ok(t) {
                     continue;
                 }
