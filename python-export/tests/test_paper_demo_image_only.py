@@ -156,3 +156,30 @@ def test_image_only_dataset_has_no_object_positions(tmp_path):
         env.close()
     first = ds[0]["observation.state"].numpy()
     np.testing.assert_array_equal(first, obs["agent_pos"])  # the recorded state is the env's own
+
+
+def test_curve_tools(tmp_path):
+    """``image_only``: checkpoint wall times from a ``lerobot_train`` log; the curve plot."""
+    require("matplotlib")
+    from paper_demo import image_only
+
+    log = tmp_path / "train.log"
+    log.write_text(
+        "INFO 2026-12-20 21:57:20 ot_train.py:272 {'batch_size': 32,\n"
+        "Training: 10%| 50/500 INFO 2026-12-20 21:58:11 ot_train.py:641 step:100 loss:1.0\n"
+        "INFO 2026-12-20 22:03:14 ot_train.py:687 Checkpoint policy after step 500\n"
+        "INFO 2026-12-20 22:50:00 ot_train.py:687 Checkpoint policy after step 200\n"
+    )
+    assert image_only.checkpoint_times(log) == {500: 354.0, 200: 3160.0}
+    (tmp_path / "run" / "checkpoints" / "000500" / "pretrained_model").mkdir(parents=True)
+    assert image_only.checkpoints(tmp_path / "run") == []  # no weights: not a checkpoint
+    (tmp_path / "run" / "checkpoints" / "000500" / "pretrained_model" / "model.safetensors").write_bytes(b"")
+    assert [s for s, _ in image_only.checkpoints(tmp_path / "run")] == [500]
+    csv_path = tmp_path / "curve.csv"
+    csv_path.write_text(
+        ",".join(image_only.FIELDS)
+        + "\nimage-only,0,500,354,0.1,0.0,0.05,20,1,x\nimage-only,0,1000,700,0.3,0.1,0.2,20,1,y\n"
+        + "privileged,1,500,,1.0,0.9,0.95,20,1,z\n"
+    )
+    png = image_only.plot(csv_path, tmp_path / "curve.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
