@@ -202,7 +202,9 @@ def plot(csv_path: Path, png: Path, threshold: float = 0.8) -> Path:
         for (policy, seed), style in zip(sorted({(r["policy"], r["seed"]) for r in rows}), ("o-", "s--", "^-.", "d:")):
             pts = sorted((int(r["step"]), float(r[task])) for r in rows if (r["policy"], r["seed"]) == (policy, seed))
             n = {r["n_per_task"] for r in rows if (r["policy"], r["seed"]) == (policy, seed)}
-            ax.plot(*zip(*pts), style, label=f"{policy} (seed {seed}, {'/'.join(sorted(n))} episodes)")
+            ax.plot(
+                *zip(*pts), style, label=f"{policy} (seed {seed}, {'/'.join(sorted(n))} held-out episodes per task)"
+            )
         ax.axhline(threshold, color="grey", lw=0.8, ls=":")
         ax.set_title(f"{task}: held-out success")
         ax.set_xlabel("training step (batch 32)")
