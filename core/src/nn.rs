@@ -266,6 +266,9 @@ const COARSE_K: usize = 8;
 /// When more than n / COARSE_FRACTION rows pass the coarse bound, the full bound is evaluated
 /// for every row instead.
 const COARSE_FRACTION: usize = 8;
+/// When more than n − n / COARSE_GIVE_UP rows pass the coarse bound, the PCA bound gives up
+/// without the full bound (the integer prefilter decides).
+const COARSE_GIVE_UP: usize = 4;
 
 impl NnIndex {
     /// Prepares the index; `rows` is n × d row-major (shared, not copied).
@@ -1064,9 +1067,24 @@ impl Pruner {
 
     /// Pruned search; `None` when the query's scale is unsafe for the f32 bounds or more than
     /// `max_evals` rows would need an exact distance (the caller then uses the GEMV filter).
-    /// Returns (index, exact evaluations). (Running it under pulp's AVX2 dispatch, like the
-    /// prefilter's passes, measured about 1 µs slower per near-source query: not done.)
+    /// Returns (index, exact evaluations). The passes over n run under pulp's runtime-detected
+    /// SIMD level (the build targets baseline x86-64 = SSE2); lane-wise loops, so the bits do
+    /// not depend on it.
     fn search(
+        &self,
+        rows: &[f32],
+        d: usize,
+        h: &[f32],
+        max_evals: usize,
+        coarse_first: bool,
+        scratch: &mut NnScratch,
+    ) -> Option<(usize, usize)> {
+        faer::traits::pulp::Arch::new()
+            .dispatch(|| self.search_impl(rows, d, h, max_evals, coarse_first, scratch))
+    }
+
+    #[inline(always)]
+    fn search_impl(
         &self,
         rows: &[f32],
         d: usize,
@@ -1139,18 +1157,32 @@ impl Pruner {
             let dr = rho_h - self.resid.get(i).copied().unwrap_or(0.0);
             acc.iter().sum::<f32>() + dr * dr
         };
-        let (mut best_i, mut best_l) = (0usize, f32::INFINITY);
-        for (i, &l) in bounds.iter().enumerate() {
-            if l < best_l {
-                best_l = l;
-                best_i = i;
+        // The smallest bound (lane-wise, vectorisable), then its first index.
+        let mut lane_min = [f32::INFINITY; LANES];
+        let lanes = bounds.chunks_exact(LANES);
+        let tail_min = lanes
+            .remainder()
+            .iter()
+            .fold(f32::INFINITY, |m, &l| if l < m { l } else { m });
+        for chunk in lanes {
+            for (m, &l) in lane_min.iter_mut().zip(chunk) {
+                *m = if l < *m { l } else { *m };
             }
         }
+        let best_l = lane_min
+            .iter()
+            .fold(tail_min, |m, &l| if l < m { l } else { m });
+        let mut best_i = bounds.iter().position(|&l| l == best_l).unwrap_or(0);
         let slack = self.slack_coef * scale2 + 1e-37;
         let mut best_d = sq_dist(h, rows.get(best_i * d..(best_i + 1) * d)?);
         let mut thr = (best_d * (1.0 + 1e-4) + slack) as f32;
         // Too many rows pass the coarse bound: the full bound for every row instead.
         let coarse_pass = bounds.iter().filter(|&&l| l <= thr).count();
+        // Nearly every row passes the coarse bound (isotropic data): the full bound would not
+        // prune enough either, so give up before its n × kp pass (speed only).
+        if coarse_first && coarse_pass > n - n / COARSE_GIVE_UP {
+            return None;
+        }
         let refined = !coarse_first || coarse_pass > n / COARSE_FRACTION;
         if refined {
             for (i, l) in bounds.iter_mut().enumerate() {
