@@ -13,9 +13,12 @@ and lives in the git checkout (it runs the checkout's Rust CLI and wasm build).
 * :mod:`.stats` - the table, recomputed from ``episodes.csv`` (paired t, Holm);
 * :mod:`.report` - ``report.md``, the differences from the paper and the plot;
 * :mod:`.tail_check` - the scripted expert alone: do the feature tails see the behaviour?
-* :mod:`.envs` - the demo's tasks (lift, place), init states and observation (privileged state);
+* :mod:`.envs` - the demo's tasks (lift, place), init states and observation (privileged state, or
+  image + proprioception only);
 * :mod:`.training_data` - scripted demonstrations with varied horizontal/vertical speed and height;
 * :mod:`.train` - (re)trains a policy seed with LeRobot's own training;
 * :mod:`.policy` - loads a checkpoint offline, held-out success rate;
+* :mod:`.image_only` - the image-only variant's learning curve and the fixed-image control
+  (does a policy use its camera?);
 * ``checkpoints/seed<N>/``, ``results/`` - the shipped policies and the committed results.
 """
