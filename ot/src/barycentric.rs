@@ -84,7 +84,7 @@ pub fn barycentric_dense(plan: Mat<'_>, targets: Mat<'_>, threads: usize) -> Res
         return Err(empty_row(i));
     }
     let mut out = vec![0.0f64; len];
-    par::for_each_chunk(
+    par::for_each_chunk_off_thread(
         &mut out,
         ROW_BLOCK * d,
         par::thread_count(threads),

@@ -95,7 +95,7 @@ pub fn sqeuclidean_cost(xs: Mat<'_>, xt: Mat<'_>, threads: usize) -> Result<Vec<
     let (ns, nt) = (sq(xs), sq(xt));
     let mut cost = vec![0.0f64; len];
     let xt_t = xt.faer().transpose();
-    par::for_each_chunk(
+    par::for_each_chunk_off_thread(
         &mut cost,
         ROW_BLOCK * m,
         par::thread_count(threads),

@@ -188,7 +188,7 @@ impl Gram {
         check_finite(x.data)?;
         let mut k32 = vec![0.0f32; n * n];
         let xf = x.faer();
-        par::for_each_chunk(
+        par::for_each_chunk_off_thread(
             &mut k32,
             ROW_BLOCK * n.max(1),
             par::thread_count(threads),

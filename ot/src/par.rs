@@ -52,6 +52,24 @@ where
     });
 }
 
+/// [`for_each_chunk`] for work that runs faer matrix products: never on the calling thread.
+/// faer's AVX-512 kernels (private-gemm-x86) return without `vzeroupper`, and on the thread
+/// that ran them later non-VEX SSE code runs several times slower (measured: the low-rank
+/// gradient pass ~4x at n = 600 on one thread). With one thread the chunks run on one scoped
+/// worker, which takes that state with it when it ends; the results are the same either way.
+pub fn for_each_chunk_off_thread<T: Send, F>(data: &mut [T], block: usize, threads: usize, work: F)
+where
+    F: Fn(usize, &mut [T]) + Sync,
+{
+    if threads <= 1 {
+        std::thread::scope(|scope| {
+            scope.spawn(|| for_each_chunk(data, block, 1, &work));
+        });
+    } else {
+        for_each_chunk(data, block, threads, work);
+    }
+}
+
 /// Calls `work(item)` for every item, handed out to `threads` threads through a shared queue.
 /// Each item is processed by exactly one call, so results written through the items do not
 /// depend on the thread count.

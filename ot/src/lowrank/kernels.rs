@@ -68,7 +68,7 @@ pub(crate) fn matmul_par<T: GemmScalar>(
         .enumerate()
         .map(|(block, chunk)| (block * gemm_block, chunk))
         .collect();
-    for_each_par(items, threads, |(start, chunk)| {
+    let work = |(start, chunk): (usize, &mut [T])| {
         let width = chunk.len() / rows;
         let out: MatMut<'_, T> = MatMut::from_column_major_slice_mut(chunk, rows, width);
         matmul(
@@ -79,7 +79,16 @@ pub(crate) fn matmul_par<T: GemmScalar>(
             T::one_impl(),
             Par::Seq,
         );
-    });
+    };
+    if threads <= 1 {
+        // Off the calling thread, as `par::for_each_chunk_off_thread` (faer's AVX-512 kernels
+        // leave the upper vector state dirty: the single-thread gradient pass ran ~4x slower).
+        std::thread::scope(|scope| {
+            scope.spawn(|| items.into_iter().for_each(work));
+        });
+    } else {
+        for_each_par(items, threads, work);
+    }
 }
 
 /// `dst[i] = src[i]` converted (f64 -> f32 rounds to nearest, f32 -> f64 is exact), in
