@@ -151,6 +151,8 @@ class Plan:
         return self.matmul(np.ones((self.shape[1], 1)))[:, 0]
 
     def col_mass(self) -> np.ndarray:
+        if self.kind == "dense":  # no transposed copy of an n x m plan
+            return np.asarray(self.dense, dtype=np.float64).sum(axis=0)
         return self.transpose().row_mass()
 
     def barycentric(self, targets) -> np.ndarray:
