@@ -541,22 +541,25 @@ fn lr_dykstra(
         }
         std::mem::swap(&mut u1, &mut u1_new);
         std::mem::swap(&mut u2, &mut u2_new);
-        for k in 0..rank {
-            let gk = (g_tilde[k] * q3_1[k]).max(params.alpha);
-            q3_1[k] = (g_tilde[k] * q3_1[k]) / gk;
-            g_tilde[k] = gk;
-            let prod1 = (v1[k] * q1[k]) * t1[k];
-            let prod2 = (v2[k] * q2[k]) * t2[k];
-            let gk = (g_tilde[k] * q3_2[k] * prod1 * prod2).powf(1.0 / 3.0);
-            let v1k = gk / t1[k];
-            let v2k = gk / t2[k];
-            q1[k] = (v1[k] * q1[k]) / v1k;
-            q2[k] = (v2[k] * q2[k]) / v2k;
-            q3_2[k] = (g_tilde[k] * q3_2[k]) / gk;
-            v1[k] = v1k;
-            v2[k] = v2k;
-            g_tilde[k] = gk;
-        }
+        // under the SIMD dispatch, like the passes: the build's baseline is SSE2
+        crate::fastmath::arch().dispatch(|| {
+            for k in 0..rank {
+                let gk = (g_tilde[k] * q3_1[k]).max(params.alpha);
+                q3_1[k] = (g_tilde[k] * q3_1[k]) / gk;
+                g_tilde[k] = gk;
+                let prod1 = (v1[k] * q1[k]) * t1[k];
+                let prod2 = (v2[k] * q2[k]) * t2[k];
+                let gk = (g_tilde[k] * q3_2[k] * prod1 * prod2).powf(1.0 / 3.0);
+                let v1k = gk / t1[k];
+                let v2k = gk / t2[k];
+                q1[k] = (v1[k] * q1[k]) / v1k;
+                q2[k] = (v2[k] * q2[k]) / v2k;
+                q3_2[k] = (g_tilde[k] * q3_2[k]) / gk;
+                v1[k] = v1k;
+                v2[k] = v2k;
+                g_tilde[k] = gk;
+            }
+        });
         iterations += 1;
     }
     if !err.is_finite() || g_tilde.iter().any(|v| !v.is_finite()) {
@@ -702,8 +705,15 @@ pub fn lowrank_sinkhorn(
         }
         drop(span);
         let _span = crate::prof::span("lowrank: dykstra");
-        let outcome = lr_dykstra(&mut q, &mut r, &eps3, &a, &b, params, threads, &mut g)
-            .map_err(|e| failed(format!("outer step {step}: {e}")))?;
+        // On a fresh thread: the calling thread may carry the dirty upper vector state of
+        // faer's AVX-512 products (no vzeroupper), which slows Dykstra's non-VEX code.
+        let outcome = std::thread::scope(|scope| {
+            scope
+                .spawn(|| lr_dykstra(&mut q, &mut r, &eps3, &a, &b, params, threads, &mut g))
+                .join()
+        })
+        .map_err(|_| failed(format!("outer step {step}: the Dykstra thread failed")))?
+        .map_err(|e| failed(format!("outer step {step}: {e}")))?;
         inner_iterations.push(outcome.iterations);
         converged &= outcome.converged;
         dykstra_error = outcome.error;

@@ -135,6 +135,8 @@ pub(crate) fn dot(x: &[f64], y: &[f64]) -> f64 {
 
 /// Below this many factor entries a pass runs on the calling thread (spawning costs more).
 const PARALLEL_MIN_ELEMENTS: usize = 1 << 16;
+/// Below this many kernel entries (both sides) a Dykstra step runs on one thread.
+const DYKSTRA_PARALLEL_MIN_ELEMENTS: usize = 1 << 23;
 
 /// One side of a fused Dykstra step: the kernel `eps` (n points x r, point-major), the current
 /// `v`, the marginal `p`, the accepted `u` of the last iteration (if any), and outputs.
@@ -213,7 +215,10 @@ pub(crate) fn dykstra_step(
     partial.resize(total_blocks * rank, 0.0);
     let mut errors = vec![0.0f64; total_blocks];
     let elements = (sides[0].p.len() + sides[1].p.len()) * rank;
-    let threads = if elements < PARALLEL_MIN_ELEMENTS {
+    // Dykstra runs tens of thousands of these steps per outer step on real tails: spawning
+    // threads for each costs more than the pass below this size (n = m = rank = 600, 2 threads:
+    // 2x the wall time of 1, measured)
+    let threads = if elements < DYKSTRA_PARALLEL_MIN_ELEMENTS {
         1
     } else {
         threads
@@ -252,12 +257,14 @@ pub(crate) fn dykstra_step(
     });
     let (partial0, partial1) = partial.split_at(blocks[0] * rank);
     for (t, part) in ts.into_iter().zip([partial0, partial1]) {
-        t.iter_mut().for_each(|x| *x = 0.0);
-        for acc in part.chunks_exact(rank) {
-            for (tk, a) in t.iter_mut().zip(acc) {
-                *tk += a;
+        arch.dispatch(|| {
+            t.iter_mut().for_each(|x| *x = 0.0);
+            for acc in part.chunks_exact(rank) {
+                for (tk, a) in t.iter_mut().zip(acc) {
+                    *tk += a;
+                }
             }
-        }
+        });
     }
     errors.iter().sum()
 }
