@@ -425,7 +425,11 @@ def run(
     ``max_episodes``: end this session after that many new held-out episodes (``res["complete"]``
     is then false and no table is written); the next ``resume`` goes on from there."""
     os.environ.setdefault("MUJOCO_GL", "egl")
+    import datasets
     import torch
+
+    # LeRobot's dataset writer shows a "Map" bar per recorded episode; the run has its own bars
+    datasets.disable_progress_bars()
 
     torch.set_num_threads(1)
     from .report import write_report

@@ -232,6 +232,9 @@ impl Quant {
         let (Some(hc), Some(out)) = (hc.get(..m * c), out.get_mut(..m * n)) else {
             return;
         };
+        // only the blocked x86-64 kernel uses the working memory
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = hb;
         #[cfg(target_arch = "x86_64")]
         {
             if let Some(simd) = x86::V3::try_new() {
