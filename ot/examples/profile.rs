@@ -17,20 +17,6 @@ fn load(path: &str) -> Vec<f64> {
         .collect()
 }
 
-/// CPU seconds of the whole process (all threads), from /proc/self/stat (10 ms ticks).
-fn cpu_seconds() -> f64 {
-    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
-    let after = stat.rsplit(')').next().unwrap_or("");
-    let fields: Vec<&str> = after.split_whitespace().collect();
-    let tick = |i: usize| {
-        fields
-            .get(i)
-            .and_then(|v| v.parse::<f64>().ok())
-            .unwrap_or(0.0)
-    };
-    (tick(11) + tick(12)) / 100.0
-}
-
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
     if args.len() < 6 {
@@ -55,12 +41,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 // The selection median against numpy's method (partition a full copy), 10 runs
                 // each, process CPU seconds (the machine is shared: wall times are not).
                 let reps = 10;
-                let c0 = cpu_seconds();
+                let c0 = prof::cpu_seconds();
                 let mut fast = 0.0;
                 for _ in 0..reps {
                     fast = steermap_ot::median(&cost, threads)?;
                 }
-                let c1 = cpu_seconds();
+                let c1 = prof::cpu_seconds();
                 let mut slow = 0.0;
                 for _ in 0..reps {
                     let mut copy = cost.clone();
@@ -69,7 +55,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                     let lower = left.iter().copied().fold(f64::NEG_INFINITY, f64::max);
                     slow = (lower + *upper) / 2.0;
                 }
-                let c2 = cpu_seconds();
+                let c2 = prof::cpu_seconds();
                 println!(
                     "median: selection {:.4} CPU s, copy + select {:.4} CPU s per call, equal {}",
                     (c1 - c0) / reps as f64,

@@ -1,28 +1,16 @@
 //! Phase timers for profiling (feature `profile`): `prof::span("name")` returns a guard that adds
 //! the elapsed time to a global table on drop; `prof::report()` prints and clears it. Without the
-//! feature every call compiles to nothing.
+//! feature every call compiles to nothing; `cpu_seconds` is always there (the profile example uses it).
 
 #[cfg(feature = "profile")]
 mod imp {
     use std::sync::Mutex;
     use std::time::{Duration, Instant};
 
+    use super::cpu_seconds;
+
     type Entry = (&'static str, Duration, f64, u64);
     static TABLE: Mutex<Vec<Entry>> = Mutex::new(Vec::new());
-
-    /// CPU seconds of the whole process (all threads), from /proc/self/stat (10 ms ticks).
-    fn cpu_seconds() -> f64 {
-        let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
-        let after = stat.rsplit(')').next().unwrap_or("");
-        let fields: Vec<&str> = after.split_whitespace().collect();
-        let tick = |i: usize| {
-            fields
-                .get(i)
-                .and_then(|v| v.parse::<f64>().ok())
-                .unwrap_or(0.0)
-        };
-        (tick(11) + tick(12)) / 100.0
-    }
 
     #[derive(Debug)]
     pub struct Span(&'static str, Instant, f64);
@@ -84,3 +72,18 @@ mod imp {
 }
 
 pub use imp::{Span, report, span};
+
+/// CPU seconds of the whole process (all threads), from /proc/self/stat (10 ms ticks; 0 where
+/// that file does not exist).
+pub fn cpu_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let after = stat.rsplit(')').next().unwrap_or("");
+    let fields: Vec<&str> = after.split_whitespace().collect();
+    let tick = |i: usize| {
+        fields
+            .get(i)
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(0.0)
+    };
+    (tick(11) + tick(12)) / 100.0
+}
