@@ -391,11 +391,34 @@ impl NnIndex {
     }
 
     fn brute(&self, h: &[f32], scratch: &mut NnScratch) -> Option<usize> {
-        scratch.last = SearchStats {
-            exact_evaluations: self.n,
-            strategy: Strategy::BruteForce,
-        };
-        brute_force(&self.rows, self.d, h)
+        self.settle(None, Strategy::BruteForce, h, &mut scratch.last)
+    }
+
+    /// The answer `found` (index, exact evaluations) of `strategy`, recorded in `last`; brute
+    /// force (recorded as such) where the strategy could not decide.
+    fn settle(
+        &self,
+        found: Option<(usize, usize)>,
+        strategy: Strategy,
+        h: &[f32],
+        last: &mut SearchStats,
+    ) -> Option<usize> {
+        match found {
+            Some((i, evals)) => {
+                *last = SearchStats {
+                    exact_evaluations: evals,
+                    strategy,
+                };
+                Some(i)
+            }
+            None => {
+                *last = SearchStats {
+                    exact_evaluations: self.n,
+                    strategy: Strategy::BruteForce,
+                };
+                brute_force(&self.rows, self.d, h)
+            }
+        }
     }
 
     /// The integer prefilter with its statistics; `None` without a prefilter (tiny n or d).
@@ -578,7 +601,7 @@ impl NnIndex {
             let Some(h) = queries.get(qi * stride..qi * stride + d) else {
                 continue;
             };
-            let found = match self.quant_finish(
+            let decided = self.quant_finish(
                 q,
                 h,
                 code,
@@ -588,22 +611,8 @@ impl NnIndex {
                     lower: &mut scratch.qlower,
                     cand: &mut scratch.cand,
                 },
-            ) {
-                Some((i, evals)) => {
-                    scratch.last = SearchStats {
-                        exact_evaluations: evals,
-                        strategy: Strategy::QuantFilter,
-                    };
-                    Some(i)
-                }
-                None => {
-                    scratch.last = SearchStats {
-                        exact_evaluations: n,
-                        strategy: Strategy::BruteForce,
-                    };
-                    brute_force(&self.rows, d, h)
-                }
-            };
+            );
+            let found = self.settle(decided, Strategy::QuantFilter, h, &mut scratch.last);
             if let Some(o) = out.get_mut(j) {
                 *o = found;
             }
@@ -828,22 +837,7 @@ impl NnIndex {
                         Some(h2) => self.filter_dots(h, h2, dots),
                         None => None,
                     };
-                    let found = match found {
-                        Some((i, evals)) => {
-                            scratch.last = SearchStats {
-                                exact_evaluations: evals,
-                                strategy: Strategy::GemvFilter,
-                            };
-                            Some(i)
-                        }
-                        None => {
-                            scratch.last = SearchStats {
-                                exact_evaluations: n,
-                                strategy: Strategy::BruteForce,
-                            };
-                            brute_force(&self.rows, d, h)
-                        }
-                    };
+                    let found = self.settle(found, Strategy::GemvFilter, h, &mut scratch.last);
                     if let Some(o) = out.get_mut(j) {
                         *o = found;
                     }
