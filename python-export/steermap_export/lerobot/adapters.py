@@ -35,6 +35,29 @@ class UnknownPolicyError(ValueError):
     pass
 
 
+#: what :func:`wrap_attribute` replaced: (object, attribute, was in its __dict__, old value)
+Wrapped = list[tuple[Any, str, bool, Any]]
+
+
+def wrap_attribute(wrapped: Wrapped, obj, name: str, make) -> None:
+    """Sets ``obj.name`` (an instance attribute, so the class and other instances are untouched)
+    to ``make(current value)`` and records how to undo it in ``wrapped``."""
+    had = name in obj.__dict__
+    current = getattr(obj, name)
+    wrapped.append((obj, name, had, obj.__dict__.get(name)))
+    obj.__dict__[name] = make(current)
+
+
+def restore_attributes(wrapped: Wrapped) -> None:
+    """Undoes every :func:`wrap_attribute` in ``wrapped``, last first, and empties it."""
+    for obj, name, had, orig in reversed(wrapped):
+        if had:
+            obj.__dict__[name] = orig
+        else:
+            obj.__dict__.pop(name, None)
+    wrapped.clear()
+
+
 class HookPointError(ValueError):
     pass
 

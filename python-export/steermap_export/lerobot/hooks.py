@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .adapters import PolicyAdapter, get_adapter
+from .adapters import PolicyAdapter, Wrapped, get_adapter, restore_attributes, wrap_attribute
 
 #: ``apply(step, block (n_tokens, d) float32, n_tokens, alpha) -> (new block, steered positions)``
 ApplyFn = Callable[[int, np.ndarray, int, float], "tuple[np.ndarray, list[int]]"]
@@ -69,7 +69,7 @@ class ExpertHooks:
         self._counter = 0
         self._chunk: _ChunkState | None = None
         self._handles: list[Any] = []
-        self._wrapped: list[tuple[Any, str, bool, Any]] = []
+        self._wrapped: Wrapped = []
         self._layers_hooked: set[int] = set()
         self.active = False
 
@@ -112,20 +112,12 @@ class ExpertHooks:
             h.remove()
         self._handles.clear()
         self._layers_hooked.clear()
-        for obj, name, had, orig in reversed(self._wrapped):
-            if had:
-                obj.__dict__[name] = orig
-            else:
-                obj.__dict__.pop(name, None)
-        self._wrapped.clear()
+        restore_attributes(self._wrapped)
         self.active = False
         self.step = None
 
     def _wrap(self, obj, name: str, make) -> None:
-        had = name in obj.__dict__
-        orig = getattr(obj, name)
-        self._wrapped.append((obj, name, had, obj.__dict__.get(name)))
-        obj.__dict__[name] = make(orig)
+        wrap_attribute(self._wrapped, obj, name, make)
 
     def _hook_missing_layers(self) -> None:
         for i in sorted(self.capture_layers | set(self.steering)):

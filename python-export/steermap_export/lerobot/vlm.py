@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .adapters import HookPointError
+from .adapters import HookPointError, Wrapped, restore_attributes, wrap_attribute
 
 __all__ = [
     "VLMBinding",
@@ -149,7 +149,7 @@ class VLMHooks:
         self._in_sample = False
         self._in_denoise = False
         self._handles: list[Any] = []
-        self._wrapped: list[tuple[Any, str, bool, Any]] = []
+        self._wrapped: Wrapped = []
         self.active = False
 
     def steer(self, layer: int, apply: ApplyFn, alpha: float) -> VLMHooks:
@@ -169,18 +169,11 @@ class VLMHooks:
         for h in self._handles:
             h.remove()
         self._handles.clear()
-        for obj, name, had, orig in reversed(self._wrapped):
-            if had:
-                obj.__dict__[name] = orig
-            else:
-                obj.__dict__.pop(name, None)
-        self._wrapped.clear()
+        restore_attributes(self._wrapped)
         self.active = False
 
     def _wrap(self, obj, name: str, make) -> None:
-        had = name in obj.__dict__
-        self._wrapped.append((obj, name, had, obj.__dict__.get(name)))
-        obj.__dict__[name] = make(getattr(obj, name))
+        wrap_attribute(self._wrapped, obj, name, make)
 
     def _wrap_sample(self, orig):
         def sample_actions(*args, **kwargs):
