@@ -354,6 +354,19 @@ fn in_place_arg(hidden: JsValue) -> Result<Float32Array, JsValue> {
     })
 }
 
+/// Steers the Float32Array `hidden` through `apply` on a copy of its values, written back only
+/// when `apply` succeeds: on error `hidden` is unchanged.
+fn steer_in_place(
+    hidden: JsValue,
+    apply: impl FnOnce(&mut [f32]) -> Result<Vec<u32>, steermap::Error>,
+) -> Result<Vec<u32>, JsValue> {
+    let array = in_place_arg(hidden)?;
+    let mut values = array.to_vec();
+    let steered = apply(&mut values).map_err(|e| js_error(&e))?;
+    array.copy_from(&values);
+    Ok(steered)
+}
+
 fn to_u32(v: &[usize]) -> Vec<u32> {
     // Token indices are < max_token_index (§7, ≤ 2^32 for any sane configuration).
     v.iter()
@@ -426,15 +439,13 @@ impl Steerer {
         #[wasm_bindgen(js_name = nTokens)] n_tokens: f64,
         alpha: Option<f64>,
     ) -> Result<Vec<u32>, JsValue> {
-        let array = in_place_arg(hidden)?;
-        let mut values = array.to_vec();
         let alpha = alpha.map_or_else(|| self.inner.default_alpha(), alpha_arg);
-        let steered = self
-            .inner
-            .apply(index_arg(step), &mut values, index_arg(n_tokens), alpha)
-            .map_err(|e| js_error(&e))?;
-        array.copy_from(&values);
-        Ok(to_u32(steered))
+        let inner = &mut self.inner;
+        steer_in_place(hidden, |values| {
+            inner
+                .apply(index_arg(step), values, index_arg(n_tokens), alpha)
+                .map(to_u32)
+        })
     }
 
     /// `nCalls` blocks of `nTokens × hiddenSize` values (the blocks of `nCalls` calls, one after
@@ -451,21 +462,19 @@ impl Steerer {
         #[wasm_bindgen(js_name = nTokens)] n_tokens: f64,
         alpha: Option<f64>,
     ) -> Result<Vec<u32>, JsValue> {
-        let array = in_place_arg(hidden)?;
-        let mut values = array.to_vec();
         let alpha = alpha.map_or_else(|| self.inner.default_alpha(), alpha_arg);
-        let steered = self
-            .inner
-            .apply_batch(
-                index_arg(step),
-                &mut values,
-                index_arg(n_calls),
-                index_arg(n_tokens),
-                alpha,
-            )
-            .map_err(|e| js_error(&e))?;
-        array.copy_from(&values);
-        Ok(to_u32(steered))
+        let inner = &mut self.inner;
+        steer_in_place(hidden, |values| {
+            inner
+                .apply_batch(
+                    index_arg(step),
+                    values,
+                    index_arg(n_calls),
+                    index_arg(n_tokens),
+                    alpha,
+                )
+                .map(to_u32)
+        })
     }
 
     /// The §6.2 gate of step `step` on a block, without steering: one `GateScore` per selected
