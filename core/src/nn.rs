@@ -468,8 +468,14 @@ impl NnIndex {
     ) -> Option<(usize, usize)> {
         // Under pulp's runtime-detected SIMD level (the exact distances vectorise; lane-wise,
         // so the bits do not depend on it).
-        faer::traits::pulp::Arch::new()
-            .dispatch(|| self.quant_finish_impl(q, h, code, hf, idots, work))
+        let mut work = Some(work);
+        simd(
+            #[inline(always)]
+            || {
+                work.take()
+                    .and_then(|work| self.quant_finish_impl(q, h, code, hf, idots, work))
+            },
+        )
     }
 
     #[inline(always)]
@@ -1073,8 +1079,10 @@ impl Pruner {
         coarse_first: bool,
         scratch: &mut NnScratch,
     ) -> Option<(usize, usize)> {
-        faer::traits::pulp::Arch::new()
-            .dispatch(|| self.search_impl(rows, d, h, max_evals, coarse_first, scratch))
+        simd(
+            #[inline(always)]
+            || self.search_impl(rows, d, h, max_evals, coarse_first, &mut *scratch),
+        )
     }
 
     #[inline(always)]
@@ -1212,6 +1220,26 @@ impl Pruner {
         }
         Some((best_i, evals))
     }
+}
+
+/// Runs `f` compiled for the best SIMD level of this CPU (pulp's run-time dispatch; the build
+/// targets baseline x86-64 = SSE2); mark the closure `#[inline(always)]`.
+///
+/// Not `Arch::new().dispatch(f)` directly: pulp calls a closure through `FnOnce::call_once`, a
+/// shim that LLVM does not inline into the target-feature function once the body is large, so
+/// the search compiled for SSE2 anyway. Called through `FnMut`, the closure's own body is what
+/// gets inlined there.
+#[inline(always)]
+fn simd<R>(f: impl FnMut() -> R) -> R {
+    struct ByMut<F>(F);
+    impl<R, F: FnMut() -> R> faer::traits::pulp::WithSimd for ByMut<F> {
+        type Output = R;
+        #[inline(always)]
+        fn with_simd<S: faer::traits::pulp::Simd>(mut self, _simd: S) -> R {
+            (self.0)()
+        }
+    }
+    faer::traits::pulp::Arch::new().dispatch(ByMut(f))
 }
 
 #[cfg(test)]

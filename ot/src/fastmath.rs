@@ -39,6 +39,26 @@ pub(crate) fn arch() -> pulp::Arch {
     *ARCH.get_or_init(pulp::Arch::new)
 }
 
+/// Runs `f` compiled for the best SIMD level of this CPU (pulp's run-time dispatch); mark the
+/// closure `#[inline(always)]`.
+///
+/// Not `arch().dispatch(f)` directly: pulp calls a closure through `FnOnce::call_once`, a shim
+/// that LLVM does not inline into the target-feature function once the body is large, so the
+/// loop compiled for the baseline (SSE2) and ran 1.7x slower (the real-tail Dykstra solve:
+/// 44 s vs 25 s). Called through `FnMut`, the closure's own body is what gets inlined.
+#[inline(always)]
+pub(crate) fn simd<R>(f: impl FnMut() -> R) -> R {
+    struct ByMut<F>(F);
+    impl<R, F: FnMut() -> R> pulp::WithSimd for ByMut<F> {
+        type Output = R;
+        #[inline(always)]
+        fn with_simd<S: pulp::Simd>(mut self, _simd: S) -> R {
+            (self.0)()
+        }
+    }
+    arch().dispatch(ByMut(f))
+}
+
 const SQRT_HALF: f64 = std::f64::consts::FRAC_1_SQRT_2;
 
 /// `ln(x)` for positive normal `x` to ~1 ulp (`x = 2^k m`, `m` in `[√½, √2)`,

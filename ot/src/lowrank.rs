@@ -542,24 +542,27 @@ fn lr_dykstra(
         std::mem::swap(&mut u1, &mut u1_new);
         std::mem::swap(&mut u2, &mut u2_new);
         // under the SIMD dispatch, like the passes: the build's baseline is SSE2
-        crate::fastmath::arch().dispatch(|| {
-            for k in 0..rank {
-                let gk = (g_tilde[k] * q3_1[k]).max(params.alpha);
-                q3_1[k] = (g_tilde[k] * q3_1[k]) / gk;
-                g_tilde[k] = gk;
-                let prod1 = (v1[k] * q1[k]) * t1[k];
-                let prod2 = (v2[k] * q2[k]) * t2[k];
-                let gk = (g_tilde[k] * q3_2[k] * prod1 * prod2).powf(1.0 / 3.0);
-                let v1k = gk / t1[k];
-                let v2k = gk / t2[k];
-                q1[k] = (v1[k] * q1[k]) / v1k;
-                q2[k] = (v2[k] * q2[k]) / v2k;
-                q3_2[k] = (g_tilde[k] * q3_2[k]) / gk;
-                v1[k] = v1k;
-                v2[k] = v2k;
-                g_tilde[k] = gk;
-            }
-        });
+        crate::fastmath::simd(
+            #[inline(always)]
+            || {
+                for k in 0..rank {
+                    let gk = (g_tilde[k] * q3_1[k]).max(params.alpha);
+                    q3_1[k] = (g_tilde[k] * q3_1[k]) / gk;
+                    g_tilde[k] = gk;
+                    let prod1 = (v1[k] * q1[k]) * t1[k];
+                    let prod2 = (v2[k] * q2[k]) * t2[k];
+                    let gk = (g_tilde[k] * q3_2[k] * prod1 * prod2).powf(1.0 / 3.0);
+                    let v1k = gk / t1[k];
+                    let v2k = gk / t2[k];
+                    q1[k] = (v1[k] * q1[k]) / v1k;
+                    q2[k] = (v2[k] * q2[k]) / v2k;
+                    q3_2[k] = (g_tilde[k] * q3_2[k]) / gk;
+                    v1[k] = v1k;
+                    v2[k] = v2k;
+                    g_tilde[k] = gk;
+                }
+            },
+        );
         iterations += 1;
     }
     if !err.is_finite() || g_tilde.iter().any(|v| !v.is_finite()) {

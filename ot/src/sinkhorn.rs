@@ -70,7 +70,7 @@ pub struct SinkhornSolution {
 
 const ROW_BLOCK: usize = 64;
 const COL_BLOCK: usize = 512;
-use crate::fastmath::{arch, exp};
+use crate::fastmath::{exp, simd};
 
 /// Dot product in eight interleaved partial sums (vectorisable; a fixed order, so the same on
 /// every machine with the same instruction set).
@@ -123,7 +123,10 @@ fn build_kernel(
                 continue;
             }
             let crow = cost.get(i * m..(i + 1) * m).unwrap_or(&[]);
-            arch().dispatch(|| exp_row(krow, crow, g, fi, inv));
+            simd(
+                #[inline(always)]
+                || exp_row(krow, crow, g, fi, inv),
+            );
         }
     });
 }
@@ -159,21 +162,24 @@ fn fused_pass(
         let i0 = blk * ROW_BLOCK;
         let rows = kernel.get(i0 * m..(i0 + rb.len()) * m).unwrap_or(&[]);
         let ab = a.get(i0..i0 + rb.len()).unwrap_or(&[]);
-        arch().dispatch(|| {
-            for (((s, ui), &ai), krow) in rb
-                .iter_mut()
-                .zip(ub.iter_mut())
-                .zip(ab)
-                .zip(rows.chunks_exact(m))
-            {
-                *s = dot8(krow, v);
-                *ui = if ai > 0.0 { ai / *s } else { 1.0 };
-                let w = if ai > 0.0 && sum_ok(*s) { *ui } else { 0.0 };
-                for (c, &k) in acc.iter_mut().zip(krow) {
-                    *c += w * k;
+        simd(
+            #[inline(always)]
+            || {
+                for (((s, ui), &ai), krow) in rb
+                    .iter_mut()
+                    .zip(ub.iter_mut())
+                    .zip(ab)
+                    .zip(rows.chunks_exact(m))
+                {
+                    *s = dot8(krow, v);
+                    *ui = if ai > 0.0 { ai / *s } else { 1.0 };
+                    let w = if ai > 0.0 && sum_ok(*s) { *ui } else { 0.0 };
+                    for (c, &k) in acc.iter_mut().zip(krow) {
+                        *c += w * k;
+                    }
                 }
-            }
-        });
+            },
+        );
     });
     cs.iter_mut().for_each(|c| *c = 0.0);
     for acc in partial.chunks_exact(m) {
@@ -190,15 +196,18 @@ fn kernel_t_times(kernel: &[f64], m: usize, u: &[f64], threads: usize, out: &mut
     par::for_each_chunk(out, COL_BLOCK, threads, |blk, chunk| {
         let j0 = blk * COL_BLOCK;
         let w = chunk.len();
-        arch().dispatch(|| {
-            chunk.iter_mut().for_each(|s| *s = 0.0);
-            for (krow, &ui) in kernel.chunks_exact(m).zip(u) {
-                let part = krow.get(j0..j0 + w).unwrap_or(&[]);
-                for (s, &k) in chunk.iter_mut().zip(part) {
-                    *s += ui * k;
+        simd(
+            #[inline(always)]
+            || {
+                chunk.iter_mut().for_each(|s| *s = 0.0);
+                for (krow, &ui) in kernel.chunks_exact(m).zip(u) {
+                    let part = krow.get(j0..j0 + w).unwrap_or(&[]);
+                    for (s, &k) in chunk.iter_mut().zip(part) {
+                        *s += ui * k;
+                    }
                 }
-            }
-        });
+            },
+        );
     });
 }
 

@@ -3,6 +3,8 @@
 //! augmentation for the remaining free rows. Exact on float costs: it keeps column potentials
 //! `v` with reduced costs `c_ij - u_i - v_j >= 0` (up to rounding) and zero on the assignment.
 
+use crate::fastmath::simd;
+
 const NONE: usize = usize::MAX;
 const ARR_PASSES: usize = 2;
 
@@ -174,9 +176,11 @@ pub(crate) fn start(cost: &[f64], n: usize) -> Start {
     let mut y = vec![NONE; n]; // row of each column
     let mut v = vec![f64::INFINITY; n];
     let mut argmin = vec![0usize; n];
-    let arch = pulp::Arch::new();
     // Column reduction, read row by row (the matrix is row-major).
-    arch.dispatch(|| column_minima(cost, n, &mut v, &mut argmin));
+    simd(
+        #[inline(always)]
+        || column_minima(cost, n, &mut v, &mut argmin),
+    );
     let mut matches = vec![0u32; n];
     for j in (0..n).rev() {
         let i = argmin[j];
@@ -271,7 +275,6 @@ fn augment(cost: &[f64], n: usize, start: Start) -> Assignment {
         mut v,
         free,
     } = start;
-    let arch = pulp::Arch::new();
     let mut dist = vec![0.0f64; n];
     let mut pred = vec![0usize; n];
     let mut done: Vec<(usize, f64)> = Vec::with_capacity(n);
@@ -284,7 +287,10 @@ fn augment(cost: &[f64], n: usize, start: Start) -> Assignment {
         done.clear();
         let end;
         let mut mind;
-        let mut next = arch.dispatch(|| min_unfinished(&dist));
+        let mut next = simd(
+            #[inline(always)]
+            || min_unfinished(&dist),
+        );
         loop {
             // The closest unfinished column (first one on ties).
             let j1;
@@ -304,7 +310,10 @@ fn augment(cost: &[f64], n: usize, start: Start) -> Assignment {
             let crow = &cost[i * n..(i + 1) * n];
             let h = crow[j1] - v[j1] - mind;
             // The column just finished is excluded from the minimum by its -inf.
-            next = arch.dispatch(|| relax(&mut dist, &mut pred, crow, &v, h, i));
+            next = simd(
+                #[inline(always)]
+                || relax(&mut dist, &mut pred, crow, &v, h, i),
+            );
         }
         if end == NONE {
             break; // cannot happen on finite costs: every row reaches a free column

@@ -14,16 +14,13 @@
 //! place), as libsvm's cache does for the columns it holds. Values are identical; only the
 //! memory layout differs.
 
+use crate::fastmath::{arch, simd};
+
 const TAU: f64 = 1e-12;
 
 const LOWER: u8 = 0;
 const UPPER: u8 = 1;
 const FREE: u8 = 2;
-
-fn arch() -> pulp::Arch {
-    static ARCH: std::sync::OnceLock<pulp::Arch> = std::sync::OnceLock::new();
-    *ARCH.get_or_init(pulp::Arch::new)
-}
 
 /// Per-variable flags of the hot loops: the label and membership of I_up / I_low.
 const Y_POS: u8 = 1;
@@ -72,7 +69,7 @@ fn low_value(f: u8, gj: f64, qdj: f64, q: f32, gmax: f64, qdi: f64, yi2: f64) ->
 /// `argmax_{t ∈ I_up} −y_t G_t`, the last index among equal maxima (libsvm's `>=` scan).
 #[inline(never)]
 fn select_i(fl: &[u8], g: &[f64]) -> Option<(usize, f64)> {
-    arch().dispatch(
+    simd(
         #[inline(always)]
         || {
             let mut best = [f64::NEG_INFINITY; LANES];

@@ -6,7 +6,7 @@
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 
-use crate::fastmath::{arch, exp, ln_exact, ln_normal, ln_ok};
+use crate::fastmath::{exp, ln_exact, ln_normal, ln_ok, simd};
 
 /// Points (rows of an n x r factor) per block of the elementwise and Dykstra passes.
 pub(crate) const POINT_BLOCK: usize = 64;
@@ -251,20 +251,25 @@ pub(crate) fn dykstra_step(
             items.push((eps_b, v, p_b, prev_b, u_b, acc, err));
         }
     }
-    let arch = pulp::Arch::new();
     for_each_par(items, threads, |(eps_b, v, p_b, prev_b, u_b, acc, err)| {
-        *err = arch.dispatch(|| dykstra_block(eps_b, rank, v, p_b, prev_b, u_b, acc));
+        *err = simd(
+            #[inline(always)]
+            || dykstra_block(eps_b, rank, v, p_b, prev_b, &mut *u_b, &mut *acc),
+        );
     });
     let (partial0, partial1) = partial.split_at(blocks[0] * rank);
     for (t, part) in ts.into_iter().zip([partial0, partial1]) {
-        arch.dispatch(|| {
-            t.iter_mut().for_each(|x| *x = 0.0);
-            for acc in part.chunks_exact(rank) {
-                for (tk, a) in t.iter_mut().zip(acc) {
-                    *tk += a;
+        simd(
+            #[inline(always)]
+            || {
+                t.iter_mut().for_each(|x| *x = 0.0);
+                for acc in part.chunks_exact(rank) {
+                    for (tk, a) in t.iter_mut().zip(acc) {
+                        *tk += a;
+                    }
                 }
-            }
-        });
+            },
+        );
     }
     errors.iter().sum()
 }
@@ -291,7 +296,10 @@ pub(crate) fn gradient_pass(
         // Fast ln when every entry of the block is a positive normal number, libm otherwise.
         let fast = fb.iter().all(|&x| ln_ok(x));
         *mx = if fast {
-            arch().dispatch(|| gradient_block(gb, fb, inv_g, reg, ln_normal))
+            simd(
+                #[inline(always)]
+                || gradient_block(gb, fb, inv_g, reg, ln_normal),
+            )
         } else {
             let _span = crate::prof::span("lowrank: gradient block, libm ln");
             gradient_block(gb, fb, inv_g, reg, ln_exact)
@@ -360,11 +368,14 @@ pub(crate) fn kernel_pass(grad: &[f64], factor: &mut [f64], gamma: f64, reg: f64
                 *f = (-gamma * g - shift * *f).exp();
             }
         } else {
-            arch().dispatch(|| {
-                for (g, f) in gb.iter().zip(fb.iter_mut()) {
-                    *f = exp(-gamma * g - shift * *f);
-                }
-            });
+            simd(
+                #[inline(always)]
+                || {
+                    for (g, f) in gb.iter().zip(fb.iter_mut()) {
+                        *f = exp(-gamma * g - shift * *f);
+                    }
+                },
+            );
         }
     });
 }
