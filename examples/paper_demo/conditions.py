@@ -55,10 +55,16 @@ ROWS = (
         BASELINE_ALPHA,
         "VLM mean-difference (every VLM layer, token-averaged, gated, full shift: the paper's placement)",
     ),
+    Row(
+        "vlm-random-direction",
+        "null",
+        BASELINE_ALPHA,
+        "NULL: random direction in the VLM, vlm-mean-difference's norm and gate at every layer",
+    ),
 )
 ROW = {r.name: r for r in ROWS}
 #: the rows applied in the VLM (one artifact per VLM layer, all applied together in the prefix pass)
-VLM_ROWS = ("vlm-mean-difference",)
+VLM_ROWS = ("vlm-mean-difference", "vlm-random-direction")
 
 #: the paper's prompt baseline, one instruction suffix per (feature, direction)
 PROMPTS = {

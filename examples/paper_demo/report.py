@@ -55,7 +55,7 @@ DIFFERENCES = (
         "controls",
         "none",
         "target-mean blend (control), DiMaS on shuffled labels and a random direction of "
-        "mean-difference's norm (nulls), mean ||dh|| per row",
+        "mean-difference's norm (nulls; in the VLM too, per layer), mean ||dh|| per row",
     ),
     (
         "statistics",

@@ -408,8 +408,13 @@ def fit_rows(
 
 
 def _fit_vlm_row(data, vlm, art_dir, feature, row, direction, seed, success_only, reused) -> list[Path]:
-    """One mean-difference artifact per VLM layer (applied together: :func:`steered_vlm_condition`)."""
-    if row != "vlm-mean-difference":
+    """One artifact per VLM layer (applied together: :func:`steered_vlm_condition`):
+    ``vlm-mean-difference`` fitted, ``vlm-random-direction`` its per-layer null (each layer's
+    shift replaced by a random direction of the same norm, its own random stream, same gate)."""
+    from steermap_export.fit.baselines import random_direction_control
+    from steermap_export.reference import read_file
+
+    if row not in VLM_ROWS:
         raise ValueError(f"unknown VLM row {row!r}")
     paths = []
     for layer in range(vlm["means"].shape[1]):
@@ -418,8 +423,15 @@ def _fit_vlm_row(data, vlm, art_dir, feature, row, direction, seed, success_only
             reused.append(p.name)
         else:
             t = time.time()
-            cfg = vlm_config(feature, direction, seed, success_only, layer)
-            write_artifact(p, fit_artifact(vlm_step_data(data, vlm, layer), cfg))
+            if row == "vlm-mean-difference":
+                cfg = vlm_config(feature, direction, seed, success_only, layer)
+                art = fit_artifact(vlm_step_data(data, vlm, layer), cfg)
+            else:
+                (md,) = _fit_vlm_row(
+                    data, vlm, art_dir, feature, "vlm-mean-difference", direction, seed, success_only, []
+                )[layer : layer + 1]
+                art = random_direction_control(read_file(md), seed=1000 * seed + layer)
+            write_artifact(p, art)
             log(f"fitted {p.name} in {time.time() - t:.1f} s")
         paths.append(p)
     return paths

@@ -96,7 +96,19 @@ def test_every_row_fits_and_validates_natively_and_in_wasm(run):
         if row.startswith(("mean-difference", "regression", "random-direction")):
             assert man["alpha"] == conditions.BASELINE_ALPHA
         if ".vlm" in p.name:
-            assert "vlm-mean-difference" in p.name and man["method"] == "mean-difference"
+            assert ("vlm-mean-difference" in p.name or "vlm-random-direction" in p.name) and man["method"] == (
+                "mean-difference"
+            )
+            if "vlm-random-direction" in p.name:
+                # the null of the layer's mean-difference: its gate, its shift's norm, another direction
+                assert control == "random-direction"
+                md = read_file(p.parent / p.name.replace("vlm-random-direction", "vlm-mean-difference"))
+                null = read_file(p)
+                for k in ("steps.0.gate.weight", "steps.0.gate.bias", "steps.0.gate.platt"):
+                    assert np.array_equal(null.tensors[k], md.tensors[k]), k
+                a, b = (np.asarray(x.tensors["steps.0.shift"], np.float64) for x in (null, md))
+                assert np.linalg.norm(a) == pytest.approx(np.linalg.norm(b), rel=1e-6)
+                assert abs(a @ b) < 0.5 * np.linalg.norm(a) * np.linalg.norm(b)
             assert man["target"]["hook"].endswith(f"text_model.layers.{p.name.split('.vlm')[1].split('.')[0]}")
             assert man["target"]["num_steps"] == 1 and man["gate"]["aggregation"] == "token-mean"
             assert man["alpha"] == conditions.BASELINE_ALPHA
@@ -134,6 +146,7 @@ def test_csv_has_every_episode_and_stats_recomputes_the_table(run):
     # a steered row moves the residual; the same gate and alpha move it less toward one point
     vlm = [r for r in tab if r["row"] == "vlm-mean-difference"]
     assert len(vlm) == 2 * 3 and all(0 <= r["gate_fire_rate"] <= 1 for r in vlm)
+    assert len([r for r in tab if r["row"] == "vlm-random-direction"]) == 2 * 3
     md = {(r["feature"], r["direction"]): r["mean_dh"] for r in tab if r["row"] == "mean-difference"}
     rd = {(r["feature"], r["direction"]): r["mean_dh"] for r in tab if r["row"] == "random-direction"}
     for k in md:
