@@ -15,7 +15,9 @@
 //!
 //! n = 3500, d = 720 (the fixture's own n, d for `real`), one step, gate always firing. Times
 //! are medians of repeated calls (the machine is shared: the load average is printed). Run:
-//! `cargo bench -p steermap --bench matrix` (`STEERMAP_MATRIX_QUICK=1`: F32 only).
+//! `cargo bench -p steermap --bench matrix` (`STEERMAP_MATRIX_QUICK=1`: F32 only;
+//! `STEERMAP_MATRIX_ONLY=isotropic,real`: only those distributions; `STEERMAP_MATRIX_SHAPE=8x10`:
+//! only those shapes, the other cells print NaN).
 #![allow(clippy::unwrap_used, clippy::panic, clippy::expect_used)]
 
 use std::hint::black_box;
@@ -136,7 +138,14 @@ fn main() {
     println!("|---|---|---|---:|---:|---:|---:|---:|");
     let storages = storages(quick);
     let tokens10: Vec<usize> = (0..TOKENS).collect();
+    // STEERMAP_MATRIX_ONLY=isotropic (comma-separated): only those distributions (profiling).
+    let only = std::env::var("STEERMAP_MATRIX_ONLY").unwrap_or_default();
+    // STEERMAP_MATRIX_SHAPE=8x10 (comma-separated among 1tok, 10tok, 8x10): only those cells.
+    let shape_only = std::env::var("STEERMAP_MATRIX_SHAPE").unwrap_or_default();
     for dist in ["near", "structured", "isotropic", "real"] {
+        if !only.is_empty() && !only.split(',').any(|o| o == dist) {
+            continue;
+        }
         let (source, queries, d) = match data(dist) {
             Ok(v) => v,
             Err(why) => {
@@ -148,7 +157,12 @@ fn main() {
         for &(dtype, dname) in storages {
             let alpha = 0.5;
             let mut cells = Vec::new();
-            for (calls, tokens) in [(1usize, &[0usize][..]), (1, &tokens10), (CALLS, &tokens10)] {
+            let shapes = [(1usize, &[0usize][..]), (1, &tokens10), (CALLS, &tokens10)];
+            for (shape, (calls, tokens)) in ["1tok", "10tok", "8x10"].into_iter().zip(shapes) {
+                if !shape_only.is_empty() && !shape_only.split(',').any(|o| o == shape) {
+                    cells.push([f64::NAN; 2]);
+                    continue;
+                }
                 let new = prepared(&source, d, dtype, tokens);
                 let mut old = new.clone();
                 old.set_nn_strategy(Strategy::AutoF32);

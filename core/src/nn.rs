@@ -70,6 +70,13 @@ pub const QUANT_BLOCK: usize = 16;
 /// Exact squared Euclidean distance used for every nearest-neighbour decision.
 #[inline]
 pub fn sq_dist(a: &[f32], b: &[f32]) -> f64 {
+    sq_dist_inline(a, b)
+}
+
+/// [`sq_dist`], always inlined (so that it compiles at the caller's dispatched SIMD level; the
+/// lanes are the same, so are the bits).
+#[inline(always)]
+fn sq_dist_inline(a: &[f32], b: &[f32]) -> f64 {
     let mut acc = [0.0f64; 8];
     let ca = a.chunks_exact(8);
     let cb = b.chunks_exact(8);
@@ -500,76 +507,46 @@ impl NnIndex {
             let err = 2.0 * (an * qc.err + ex * qc.norm) + gamma * (rn + h2) + tiny;
             (approx, err)
         };
-        // The coarse bracket of every row, lane-wise (vectorised): lower bounds into `lower`,
-        // the smallest upper bound into `upper` (the same terms as `bracket`, associated for
-        // the lanes; the margin γ covers either order).
+        // The coarse bracket of every row (AVX f64 lanes where available): lower bounds into
+        // `lower`, the smallest upper bound into `upper` (the same terms as `bracket`,
+        // associated for the lanes; the margin γ covers either order).
         let qc = &code.coarse;
-        let (ks, ka, ke, bias) = (
-            2.0 * qc.scale,
-            2.0 * qc.err,
-            2.0 * qc.norm,
-            code.bias as f64,
-        );
-        let c0 = gamma * h2 + tiny;
-        let one = |dot: i32, rn: f64, s: f64, a: f64, e: f64| {
-            let approx = (rn + h2) - (ks * s) * (f64::from(dot) - bias);
-            let err = (ka * a + ke * e) + (gamma * rn + c0);
-            (approx - err, approx + err)
+        let coefs = quant::BracketCoefs {
+            h2,
+            ks: 2.0 * qc.scale,
+            ka: 2.0 * qc.err,
+            ke: 2.0 * qc.norm,
+            bias: code.bias as f64,
+            gamma,
+            c0: gamma * h2 + tiny,
         };
-        let (scale, ex, an) = q.row_arrays();
         let n = self.n;
-        let (Some(lower), Some(idots), Some(rn), Some(scale), Some(ex), Some(an)) = (
-            lower.get_mut(..n),
-            idots.get(..n),
-            self.row_norms.get(..n),
-            scale.get(..n),
-            ex.get(..n),
-            an.get(..n),
-        ) else {
+        let (Some(lower), Some(idots), Some(rn)) =
+            (lower.get_mut(..n), idots.get(..n), self.row_norms.get(..n))
+        else {
             return None;
         };
-        const L: usize = 4;
-        let mut lane_up = [f64::INFINITY; L];
-        let split = n - n % L;
-        let rows = lower
-            .chunks_exact_mut(L)
-            .zip(idots.chunks_exact(L))
-            .zip(rn.chunks_exact(L).zip(scale.chunks_exact(L)))
-            .zip(ex.chunks_exact(L).zip(an.chunks_exact(L)));
-        for (((lo, dot), (rn, s)), (e, a)) in rows {
-            for l in 0..L {
-                let (lw, up) = one(dot[l], rn[l], s[l], a[l], e[l]);
-                lo[l] = lw;
-                lane_up[l] = if up < lane_up[l] { up } else { lane_up[l] };
-            }
-        }
-        let mut upper = lane_up.iter().fold(f64::INFINITY, |m, &u| m.min(u));
-        for i in split..n {
-            if let (Some(lo), Some(&dot), Some(&r), Some(&sv), Some(&a), Some(&e)) = (
-                lower.get_mut(i),
-                idots.get(i),
-                rn.get(i),
-                scale.get(i),
-                an.get(i),
-                ex.get(i),
-            ) {
-                let (lw, up) = one(dot, r, sv, a, e);
-                *lo = lw;
-                upper = upper.min(up);
-            }
-        }
+        let upper = q.coarse_bracket(idots, rn, &coefs, lower);
         // The rows the coarse bracket keeps, with their fine brackets (in increasing index).
+        // Blocks of 8 rows none of which passes are skipped with one vectorised test.
+        const SKIP: usize = 8;
         let mut kept = 0usize;
         let mut upper_fine = upper;
-        for (i, (&lw, &r)) in lower.iter().zip(rn).enumerate() {
-            if lw > upper {
+        for (b, (lo, rb)) in lower.chunks(SKIP).zip(rn.chunks(SKIP)).enumerate() {
+            if !lo.iter().fold(false, |any, &lw| any | (lw <= upper)) {
                 continue;
             }
-            let (approx, err) = bracket(i, q.fine_dot(i, hf), r, &code.fine);
-            upper_fine = upper_fine.min(approx + err);
-            if let Some(slot) = cand.get_mut(kept) {
-                *slot = (i, approx - err);
-                kept += 1;
+            for (t, (&lw, &r)) in lo.iter().zip(rb).enumerate() {
+                if lw > upper {
+                    continue;
+                }
+                let i = b * SKIP + t;
+                let (approx, err) = bracket(i, q.fine_dot(i, hf), r, &code.fine);
+                upper_fine = upper_fine.min(approx + err);
+                if let Some(slot) = cand.get_mut(kept) {
+                    *slot = (i, approx - err);
+                    kept += 1;
+                }
             }
         }
         self.rerank(h, upper_fine, cand.get(..kept)?.iter().copied())
@@ -629,6 +606,7 @@ impl NnIndex {
     /// lower bound is not above `upper` (the smallest upper bound of any row, so the true
     /// nearest row is among them): exact f64 distances for those rows only, ties to the lowest
     /// index. Returns (index, exact evaluations).
+    #[inline(always)]
     fn rerank(
         &self,
         h: &[f32],
@@ -646,7 +624,7 @@ impl NnIndex {
                 continue;
             };
             evals += 1;
-            let dist = sq_dist(h, x);
+            let dist = sq_dist_inline(h, x);
             if best.is_none_or(|(_, b)| dist < b) {
                 best = Some((i, dist));
             }

@@ -34,29 +34,45 @@ const MAX_QUERY_CODE: usize = 16383;
 pub(super) const BLOCK: usize = 4;
 /// Largest coarse query code magnitude (`vpmaddubsw` pairs cannot saturate, see module docs).
 pub(super) const COARSE_QMAX: i32 = 63;
-/// The bias of the stored row codes (u8 = q_x + 128).
-const BIAS: i32 = 128;
+/// Largest row code magnitude (7 bits: the sum of two `vpmaddubsw` pair sums fits in i16).
+pub(super) const ROW_QMAX: i32 = 63;
+/// The bias of the stored row codes (u8 = q_x + 64, in 1 ..= 127).
+const BIAS: i32 = 64;
 
 /// One 32-code chunk of a row (biased u8), of a coarse query (i8) or of a fine query (i16).
 pub(super) type RowChunk = [u8; PAD];
 /// One 32-code chunk of a coarse query.
 pub(super) type CoarseChunk = [i8; PAD];
+/// One 32-code chunk of a fine (8-bit, signed) row.
+pub(super) type FineRowChunk = [i8; PAD];
 /// One 32-code chunk of a fine query.
 pub(super) type FineChunk = [i16; PAD];
 
-/// The i8 copy of one step's source rows with per-row error bounds.
-#[derive(Debug, Clone)]
-pub(super) struct Quant {
-    /// Chunks per row (padded dimension / [`PAD`]).
-    chunks: usize,
-    /// n × chunks row codes, biased (q_x + 128).
-    codes: Vec<RowChunk>,
+/// The per-row bounds of one coding of the rows.
+#[derive(Debug, Clone, Default)]
+struct RowBounds {
     /// s_x per row.
     scale: Vec<f64>,
     /// Upper bound on ‖x − s_x q_x‖ per row.
     err: Vec<f64>,
     /// Upper bound on ‖s_x q_x‖ per row.
     anorm: Vec<f64>,
+}
+
+/// The integer copies of one step's source rows with per-row error bounds: 7-bit codes for the
+/// coarse pass over every row, 8-bit codes for the fine bracket of the rows it keeps.
+#[derive(Debug, Clone)]
+pub(super) struct Quant {
+    /// Chunks per row (padded dimension / [`PAD`]).
+    chunks: usize,
+    /// n × chunks coarse row codes, |q_x| ≤ [`ROW_QMAX`], biased (q_x + [`BIAS`]).
+    codes: Vec<RowChunk>,
+    /// Bounds of the coarse row coding.
+    coarse: RowBounds,
+    /// n × chunks fine row codes, |q_x| ≤ 127 (signed).
+    fcodes: Vec<FineRowChunk>,
+    /// Bounds of the fine row coding.
+    fine: RowBounds,
     /// Fine query code magnitude Q.
     qmax: f64,
 }
@@ -82,6 +98,36 @@ pub(super) struct Coded {
     pub bias: i64,
 }
 
+/// Per-query constants of the coarse bracket of every row: with dot = Σ (q_x + bias)·q_c,
+/// approx = (‖x‖² + ‖h‖²) − (2 s_h · s_x)(dot − bias) and
+/// err = (2‖e_h‖ · ‖a‖ + 2‖h‖ · ‖e_x‖) + (γ‖x‖² + (γ‖h‖² + tiny)), the bracket is
+/// approx ± err (see the module docs; γ covers every rounding of this order of operations).
+#[derive(Debug, Clone, Copy)]
+pub(super) struct BracketCoefs {
+    /// ‖h‖².
+    pub h2: f64,
+    /// 2 s_h.
+    pub ks: f64,
+    /// 2 ‖e_h‖ bound.
+    pub ka: f64,
+    /// 2 ‖h‖ bound.
+    pub ke: f64,
+    /// The row-bias term [`Coded::bias`].
+    pub bias: f64,
+    /// γ.
+    pub gamma: f64,
+    /// γ‖h‖² + tiny.
+    pub c0: f64,
+}
+
+/// The coarse bracket (lower, upper) of one row.
+#[inline(always)]
+fn bracket_one(k: &BracketCoefs, dot: i32, rn: f64, s: f64, a: f64, e: f64) -> (f64, f64) {
+    let approx = (rn + k.h2) - (k.ks * s) * (f64::from(dot) - k.bias);
+    let err = (k.ka * a + k.ke * e) + (k.gamma * rn + k.c0);
+    (approx - err, approx + err)
+}
+
 /// Chunks of a padded row for dimension d.
 pub(super) fn chunks(d: usize) -> usize {
     d.div_ceil(PAD)
@@ -99,56 +145,71 @@ impl Quant {
         if d == 0 {
             return None;
         }
-        // 127 · Q · dp ≤ 2³¹ − 1 (fine kernel: pairs of products summed in i32 lanes).
+        let (rmax, cmax) = (ROW_QMAX as usize, COARSE_QMAX as usize);
+        // 127 · Q · dp ≤ 2³¹ − 1 (fine kernel: 8-bit rows × i16 query, pairs summed in i32).
         let qmax = MAX_QUERY_CODE.min((i32::MAX as usize) / (127 * dp));
-        // 255 · 63 · dp ≤ 2³¹ − 1 (coarse kernel: biased u8 codes × i8).
-        if qmax < 127 || (i32::MAX as usize) / (255 * COARSE_QMAX as usize) < dp {
+        // (63 + 64) · 63 · dp ≤ 2³¹ − 1 (coarse kernel: biased u8 codes × i8).
+        if qmax < 127 || (i32::MAX as usize) / ((rmax + BIAS as usize) * cmax) < dp {
             return None;
         }
         let c = chunks(d);
         let mut codes = vec![[BIAS as u8; PAD]; n * c];
-        let mut scale = vec![0.0f64; n];
-        let mut err = vec![0.0f64; n];
-        let mut anorm = vec![0.0f64; n];
+        let mut fcodes = vec![[0i8; PAD]; n * c];
+        let bounds = || RowBounds {
+            scale: vec![0.0f64; n],
+            err: vec![0.0f64; n],
+            anorm: vec![0.0f64; n],
+        };
+        let (mut coarse, mut fine) = (bounds(), bounds());
         let u = f64::EPSILON;
-        for (i, (x, row)) in rows
-            .chunks_exact(d)
-            .zip(codes.chunks_exact_mut(c))
-            .enumerate()
-        {
-            let m = x.iter().fold(0.0f64, |m, &v| m.max(f64::from(v).abs()));
-            if !m.is_finite() {
-                return None;
-            }
-            let s = m / 127.0;
-            let (mut e2, mut a2) = (0.0f64, 0.0f64);
-            if s > 0.0 {
-                for (o, &v) in row.iter_mut().flatten().zip(x) {
-                    let q = (f64::from(v) / s).round().clamp(-127.0, 127.0);
-                    *o = (q as i32 + BIAS) as u8;
-                    let a = s * q;
-                    let e = f64::from(v) - a;
-                    e2 += e * e;
-                    a2 += a * a;
-                }
-            }
-            // Rounding of s·q, of the differences and of the sums, bounded generously.
-            let grow = 1.0 + 4.0 * (d as f64 + 4.0) * u;
+        // Rounding of s·q, of the differences and of the sums, bounded generously.
+        let grow = 1.0 + 4.0 * (d as f64 + 4.0) * u;
+        let record = |b: &mut RowBounds, i: usize, s: f64, e2: f64, a2: f64| {
             let a = a2.sqrt() * grow;
             if let (Some(sv), Some(ev), Some(av)) =
-                (scale.get_mut(i), err.get_mut(i), anorm.get_mut(i))
+                (b.scale.get_mut(i), b.err.get_mut(i), b.anorm.get_mut(i))
             {
                 *sv = s;
                 *ev = e2.sqrt() * grow + 2.0 * u * a;
                 *av = a;
             }
+        };
+        let rows = rows
+            .chunks_exact(d)
+            .zip(codes.chunks_exact_mut(c).zip(fcodes.chunks_exact_mut(c)));
+        for (i, (x, (row, frow))) in rows.enumerate() {
+            let m = x.iter().fold(0.0f64, |m, &v| m.max(f64::from(v).abs()));
+            if !m.is_finite() {
+                return None;
+            }
+            let (rq, fq) = (f64::from(ROW_QMAX), 127.0);
+            let (s, sf) = (m / rq, m / fq);
+            let (mut e2, mut a2, mut fe2, mut fa2) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+            if s > 0.0 {
+                let codes = row.iter_mut().flatten().zip(frow.iter_mut().flatten());
+                for ((o, fo), &v) in codes.zip(x) {
+                    let v = f64::from(v);
+                    let q = (v / s).round().clamp(-rq, rq);
+                    *o = (q as i32 + BIAS) as u8;
+                    let (a, e) = (s * q, v - s * q);
+                    e2 += e * e;
+                    a2 += a * a;
+                    let q = (v / sf).round().clamp(-fq, fq);
+                    *fo = q as i8;
+                    let (a, e) = (sf * q, v - sf * q);
+                    fe2 += e * e;
+                    fa2 += a * a;
+                }
+            }
+            record(&mut coarse, i, s, e2, a2);
+            record(&mut fine, i, sf, fe2, fa2);
         }
         Some(Quant {
             chunks: c,
             codes,
-            scale,
-            err,
-            anorm,
+            coarse,
+            fcodes,
+            fine,
             qmax: qmax as f64,
         })
     }
@@ -160,12 +221,28 @@ impl Quant {
 
     /// Bytes of the codes and per-row bounds.
     pub(super) fn bytes(&self) -> usize {
-        PAD * self.codes.len() + 8 * (self.scale.len() + self.err.len() + self.anorm.len())
+        let b = |r: &RowBounds| 8 * (r.scale.len() + r.err.len() + r.anorm.len());
+        PAD * (self.codes.len() + self.fcodes.len()) + b(&self.coarse) + b(&self.fine)
     }
 
     /// Codes the query `h` coarsely into `hc` and finely into `hf` (each ≥ chunks long; the
     /// padding is zeroed). `None` for a non-finite query.
     pub(super) fn code_query(
+        &self,
+        h: &[f32],
+        hc: &mut [CoarseChunk],
+        hf: &mut [FineChunk],
+    ) -> Option<Coded> {
+        // At the dispatched SIMD level: the baseline (SSE2) has no rounding instruction, so
+        // every `round` was a libm call (two per coordinate). Same operations, same bits.
+        super::simd(
+            #[inline(always)]
+            || self.code_query_impl(h, &mut *hc, &mut *hf),
+        )
+    }
+
+    #[inline(always)]
+    fn code_query_impl(
         &self,
         h: &[f32],
         hc: &mut [CoarseChunk],
@@ -179,6 +256,11 @@ impl Quant {
         }
         let cmax = f64::from(COARSE_QMAX);
         let (sc, sf) = (m / cmax, m / self.qmax);
+        // Codes by multiplication with the reciprocal scales (two divisions per coordinate
+        // were a tenth of the search): any integer code is valid, the bounds use the error
+        // e = v − s·q of the code actually chosen. m comes from f32 values (≥ 1.4e-45, ≤ 3.4e38),
+        // so both reciprocals are finite in f64.
+        let (ic, ifine) = (cmax / m, self.qmax / m);
         let (mut ec2, mut ef2, mut h2, mut sum) = (0.0f64, 0.0f64, 0.0f64, 0i64);
         hc.iter_mut().flatten().for_each(|o| *o = 0);
         hf.iter_mut().flatten().for_each(|o| *o = 0);
@@ -186,12 +268,12 @@ impl Quant {
             let v = f64::from(v);
             h2 += v * v;
             if m > 0.0 {
-                let q = (v / sc).round().clamp(-cmax, cmax);
+                let q = (v * ic).round().clamp(-cmax, cmax);
                 *oc = q as i8;
                 sum += q as i64;
                 let e = v - sc * q;
                 ec2 += e * e;
-                let q = (v / sf).round().clamp(-self.qmax, self.qmax);
+                let q = (v * ifine).round().clamp(-self.qmax, self.qmax);
                 *of = q as i16;
                 let e = v - sf * q;
                 ef2 += e * e;
@@ -228,7 +310,7 @@ impl Quant {
         out: &mut [i32],
     ) {
         let c = self.chunks;
-        let n = self.scale.len();
+        let n = self.coarse.scale.len();
         let (Some(hc), Some(out)) = (hc.get(..m * c), out.get_mut(..m * n)) else {
             return;
         };
@@ -274,10 +356,55 @@ impl Quant {
         }
     }
 
+    /// The coarse bracket of every row from the biased coarse dots `dots` of one query and the
+    /// rows' ‖x‖² `rn`: lower bounds into `lower`, returns the smallest upper bound. The same
+    /// operations in the same order on every path (AVX 4 lanes of f64 or scalar; no FMA).
+    pub(super) fn coarse_bracket(
+        &self,
+        dots: &[i32],
+        rn: &[f64],
+        k: &BracketCoefs,
+        lower: &mut [f64],
+    ) -> f64 {
+        let b = &self.coarse;
+        let n = b.scale.len();
+        let (Some(dots), Some(rn), Some(lower), Some(s), Some(a), Some(e)) = (
+            dots.get(..n),
+            rn.get(..n),
+            lower.get_mut(..n),
+            b.scale.get(..n),
+            b.anorm.get(..n),
+            b.err.get(..n),
+        ) else {
+            return f64::NEG_INFINITY;
+        };
+        let split = n - n % 4;
+        #[cfg(target_arch = "x86_64")]
+        let upper = match x86::V3::try_new() {
+            Some(simd) => faer::traits::pulp::Simd::vectorize(
+                simd,
+                x86::Bracket {
+                    simd,
+                    k,
+                    dots,
+                    rn,
+                    s,
+                    a,
+                    e,
+                    lower: &mut *lower,
+                },
+            ),
+            None => bracket_portable(k, dots, rn, s, a, e, lower, 0..split),
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let upper = bracket_portable(k, dots, rn, s, a, e, lower, 0..split);
+        upper.min(bracket_portable(k, dots, rn, s, a, e, lower, split..n))
+    }
+
     /// The fine dot product q_x(i)·q_f of row i (exact).
     pub(super) fn fine_dot(&self, i: usize, hf: &[FineChunk]) -> i64 {
         let c = self.chunks;
-        let (Some(row), Some(hf)) = (self.codes.get(i * c..(i + 1) * c), hf.get(..c)) else {
+        let (Some(row), Some(hf)) = (self.fcodes.get(i * c..(i + 1) * c), hf.get(..c)) else {
             return 0;
         };
         #[cfg(target_arch = "x86_64")]
@@ -292,20 +419,47 @@ impl Quant {
         i64::from(fine_portable(row, hf))
     }
 
-    /// (s_x, ‖e_x‖ bounds, ‖a‖ bounds) of every row.
-    pub(super) fn row_arrays(&self) -> (&[f64], &[f64], &[f64]) {
-        (&self.scale, &self.err, &self.anorm)
-    }
-
-    /// (s_x, ‖e_x‖ bound, ‖a‖ bound) of row i.
+    /// (s_x, ‖e_x‖ bound, ‖a‖ bound) of row i's fine coding.
     #[inline]
     pub(super) fn row(&self, i: usize) -> (f64, f64, f64) {
         (
-            self.scale.get(i).copied().unwrap_or(0.0),
-            self.err.get(i).copied().unwrap_or(f64::INFINITY),
-            self.anorm.get(i).copied().unwrap_or(f64::INFINITY),
+            self.fine.scale.get(i).copied().unwrap_or(0.0),
+            self.fine.err.get(i).copied().unwrap_or(f64::INFINITY),
+            self.fine.anorm.get(i).copied().unwrap_or(f64::INFINITY),
         )
     }
+}
+
+/// The coarse bracket of rows `range` (see [`Quant::coarse_bracket`]); returns their smallest
+/// upper bound.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn bracket_portable(
+    k: &BracketCoefs,
+    dots: &[i32],
+    rn: &[f64],
+    s: &[f64],
+    a: &[f64],
+    e: &[f64],
+    lower: &mut [f64],
+    range: core::ops::Range<usize>,
+) -> f64 {
+    let mut upper = f64::INFINITY;
+    for i in range {
+        if let (Some(lo), Some(&dot), Some(&r), Some(&sv), Some(&av), Some(&ev)) = (
+            lower.get_mut(i),
+            dots.get(i),
+            rn.get(i),
+            s.get(i),
+            a.get(i),
+            e.get(i),
+        ) {
+            let (lw, up) = bracket_one(k, dot, r, sv, av, ev);
+            *lo = lw;
+            upper = if up < upper { up } else { upper };
+        }
+    }
+    upper
 }
 
 /// The portable coarse kernel (other targets and CPUs without AVX2): Σ (q_x + 128)·q_c, as
@@ -322,14 +476,14 @@ fn coarse_portable(row: &[RowChunk], h: &[CoarseChunk]) -> i32 {
     acc.iter().sum()
 }
 
-/// The portable fine kernel: q_x·q_f with q_x = code − 128.
+/// The portable fine kernel: q_x·q_f (8-bit signed row codes).
 #[inline]
-fn fine_portable(row: &[RowChunk], h: &[FineChunk]) -> i32 {
+fn fine_portable(row: &[FineRowChunk], h: &[FineChunk]) -> i32 {
     let mut acc = [0i32; 16];
     for (x, y) in row.iter().zip(h) {
         for l in 0..16 {
-            acc[l] += (i32::from(x[2 * l]) - BIAS) * i32::from(y[2 * l])
-                + (i32::from(x[2 * l + 1]) - BIAS) * i32::from(y[2 * l + 1]);
+            acc[l] += i32::from(x[2 * l]) * i32::from(y[2 * l])
+                + i32::from(x[2 * l + 1]) * i32::from(y[2 * l + 1]);
         }
     }
     acc.iter().sum()
@@ -337,10 +491,10 @@ fn fine_portable(row: &[RowChunk], h: &[FineChunk]) -> i32 {
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use core::arch::x86_64::{__m128i, __m256i};
+    use core::arch::x86_64::{__m128i, __m256d, __m256i};
     use faer::traits::pulp::{self, Simd};
 
-    use super::{CoarseChunk, FineChunk, RowChunk};
+    use super::{CoarseChunk, FineChunk, FineRowChunk, RowChunk};
 
     pub(super) use pulp::x86::V3;
 
@@ -361,11 +515,32 @@ mod x86 {
         pub out: &'a mut [i32],
     }
 
-    /// One row against one query.
+    /// One row against one query: two chunks' `vpmaddubsw` pair sums are added in i16 (each
+    /// at most 2·127·63 = 16002 in magnitude, so their sum fits) before one `vpmaddwd` by ones
+    /// widens them to i32: 1.5 multiplies per 32 codes instead of 2.
     #[inline(always)]
     fn row_one(simd: V3, ones: __m256i, row: &[RowChunk], h: &[CoarseChunk]) -> i32 {
         let mut acc = simd.avx._mm256_setzero_si256();
-        for (x, y) in row.iter().zip(h) {
+        let pairs = row.chunks_exact(2).zip(h.chunks_exact(2));
+        for (x, y) in pairs {
+            let (Some(x0), Some(x1), Some(y0), Some(y1)) =
+                (x.first(), x.get(1), y.first(), y.get(1))
+            else {
+                continue;
+            };
+            let p0 = simd
+                .avx2
+                ._mm256_maddubs_epi16(pulp::cast(*x0), pulp::cast(*y0));
+            let p1 = simd
+                .avx2
+                ._mm256_maddubs_epi16(pulp::cast(*x1), pulp::cast(*y1));
+            let p = simd.avx2._mm256_add_epi16(p0, p1);
+            acc = simd
+                .avx2
+                ._mm256_add_epi32(acc, simd.avx2._mm256_madd_epi16(p, ones));
+        }
+        let tail = row.len() / 2 * 2;
+        for (x, y) in row.iter().zip(h).skip(tail) {
             let p = simd
                 .avx2
                 ._mm256_maddubs_epi16(pulp::cast(*x), pulp::cast(*y));
@@ -378,7 +553,8 @@ mod x86 {
     }
 
     /// One row against [`BLOCK`] queries interleaved chunk by chunk (`hb[c][b]`: chunk c of
-    /// query b), so each row chunk is loaded once for all of them.
+    /// query b), so each row chunk is loaded once for all of them; chunks in pairs as in
+    /// [`row_one`].
     #[inline(always)]
     fn row_block(
         simd: V3,
@@ -387,7 +563,24 @@ mod x86 {
         hb: &[[CoarseChunk; BLOCK]],
     ) -> [i32; BLOCK] {
         let mut acc = [simd.avx._mm256_setzero_si256(); BLOCK];
-        for (x, ys) in row.iter().zip(hb) {
+        for (x, ys) in row.chunks_exact(2).zip(hb.chunks_exact(2)) {
+            let (Some(x0), Some(x1), Some(y0), Some(y1)) =
+                (x.first(), x.get(1), ys.first(), ys.get(1))
+            else {
+                continue;
+            };
+            let (x0, x1): (__m256i, __m256i) = (pulp::cast(*x0), pulp::cast(*x1));
+            for ((a, y0), y1) in acc.iter_mut().zip(y0).zip(y1) {
+                let p0 = simd.avx2._mm256_maddubs_epi16(x0, pulp::cast(*y0));
+                let p1 = simd.avx2._mm256_maddubs_epi16(x1, pulp::cast(*y1));
+                let p = simd.avx2._mm256_add_epi16(p0, p1);
+                *a = simd
+                    .avx2
+                    ._mm256_add_epi32(*a, simd.avx2._mm256_madd_epi16(p, ones));
+            }
+        }
+        let tail = row.len() / 2 * 2;
+        for (x, ys) in row.iter().zip(hb).skip(tail) {
             let x: __m256i = pulp::cast(*x);
             for (a, y) in acc.iter_mut().zip(ys) {
                 let p = simd.avx2._mm256_maddubs_epi16(x, pulp::cast(*y));
@@ -429,11 +622,76 @@ mod x86 {
         }
     }
 
-    /// AVX2 fine kernel for one row: the biased codes are unbiased (`vpxor` 0x80) and
-    /// sign-extended to i16, `vpmaddwd` against the i16 query, i32 accumulators.
+    /// The coarse bracket of the rows 0..⌊n/4⌋·4, four rows per step (AVX f64: the same
+    /// operations in the same order as [`super::bracket_one`]); returns their smallest upper
+    /// bound.
+    pub(super) struct Bracket<'a> {
+        pub simd: V3,
+        pub k: &'a super::BracketCoefs,
+        pub dots: &'a [i32],
+        pub rn: &'a [f64],
+        pub s: &'a [f64],
+        pub a: &'a [f64],
+        pub e: &'a [f64],
+        pub lower: &'a mut [f64],
+    }
+
+    impl pulp::WithSimd for Bracket<'_> {
+        type Output = f64;
+
+        #[inline(always)]
+        fn with_simd<S: Simd>(self, _: S) -> f64 {
+            let (simd, k) = (self.simd, self.k);
+            let v = |x: f64| simd.avx._mm256_set1_pd(x);
+            let (h2, ks, ka, ke, bias, gamma, c0) = (
+                v(k.h2),
+                v(k.ks),
+                v(k.ka),
+                v(k.ke),
+                v(k.bias),
+                v(k.gamma),
+                v(k.c0),
+            );
+            let mut up = v(f64::INFINITY);
+            let rows = pulp::as_arrays_mut::<4, f64>(self.lower)
+                .0
+                .iter_mut()
+                .zip(pulp::as_arrays::<4, i32>(self.dots).0)
+                .zip(pulp::as_arrays::<4, f64>(self.rn).0)
+                .zip(pulp::as_arrays::<4, f64>(self.s).0)
+                .zip(pulp::as_arrays::<4, f64>(self.a).0)
+                .zip(pulp::as_arrays::<4, f64>(self.e).0);
+            let avx = simd.avx;
+            for (((((lo, dot), rn), s), a), e) in rows {
+                let dot: __m256d = avx._mm256_cvtepi32_pd(pulp::cast(*dot));
+                let (rn, s, a, e): (__m256d, __m256d, __m256d, __m256d) = (
+                    pulp::cast(*rn),
+                    pulp::cast(*s),
+                    pulp::cast(*a),
+                    pulp::cast(*e),
+                );
+                let approx = avx._mm256_sub_pd(
+                    avx._mm256_add_pd(rn, h2),
+                    avx._mm256_mul_pd(avx._mm256_mul_pd(ks, s), avx._mm256_sub_pd(dot, bias)),
+                );
+                let err = avx._mm256_add_pd(
+                    avx._mm256_add_pd(avx._mm256_mul_pd(ka, a), avx._mm256_mul_pd(ke, e)),
+                    avx._mm256_add_pd(avx._mm256_mul_pd(gamma, rn), c0),
+                );
+                *lo = pulp::cast(avx._mm256_sub_pd(approx, err));
+                // min_pd(x, up) = x < up ? x : up, as in the scalar path
+                up = avx._mm256_min_pd(avx._mm256_add_pd(approx, err), up);
+            }
+            let up: [f64; 4] = pulp::cast(up);
+            up.iter()
+                .fold(f64::INFINITY, |m, &u| if u < m { u } else { m })
+        }
+    }
+
+    /// AVX2 fine kernel for one row: the 8-bit row codes are sign-extended to i16, `vpmaddwd` against the i16 query, i32 accumulators.
     pub(super) struct FineDot<'a> {
         pub simd: V3,
-        pub row: &'a [RowChunk],
+        pub row: &'a [FineRowChunk],
         pub hf: &'a [FineChunk],
     }
 
@@ -443,18 +701,13 @@ mod x86 {
         #[inline(always)]
         fn with_simd<S: Simd>(self, _: S) -> i32 {
             let simd = self.simd;
-            let flip = simd.sse2._mm_set1_epi8(-128);
             let zero = simd.avx._mm256_setzero_si256();
             let (mut a0, mut a1) = (zero, zero);
             for (x, y) in self.row.iter().zip(self.hf) {
                 let [x0, x1]: [__m128i; 2] = pulp::cast(*x);
                 let [y0, y1]: [__m256i; 2] = pulp::cast(*y);
-                let x0 = simd
-                    .avx2
-                    ._mm256_cvtepi8_epi16(simd.sse2._mm_xor_si128(x0, flip));
-                let x1 = simd
-                    .avx2
-                    ._mm256_cvtepi8_epi16(simd.sse2._mm_xor_si128(x1, flip));
+                let x0 = simd.avx2._mm256_cvtepi8_epi16(x0);
+                let x1 = simd.avx2._mm256_cvtepi8_epi16(x1);
                 a0 = simd
                     .avx2
                     ._mm256_add_epi32(a0, simd.avx2._mm256_madd_epi16(x0, y0));
@@ -495,7 +748,7 @@ mod tests {
             q.codes[i * c..(i + 1) * c]
                 .iter()
                 .flatten()
-                .map(|&v| i64::from(v) - 128)
+                .map(|&v| i64::from(v) - i64::from(BIAS))
                 .collect()
         };
         for m in 1..10 {
@@ -520,9 +773,9 @@ mod tests {
                         .zip(h.iter().flatten())
                         .map(|(&a, &b)| a * i64::from(b))
                         .sum();
-                    assert_eq!(i64::from(got[j * n + i]) - 128 * sum, want);
+                    assert_eq!(i64::from(got[j * n + i]) - i64::from(BIAS) * sum, want);
                     let port = coarse_portable(&q.codes[i * c..(i + 1) * c], h);
-                    assert_eq!(i64::from(port) - 128 * sum, want);
+                    assert_eq!(i64::from(port) - i64::from(BIAS) * sum, want);
                 }
             }
         }
@@ -535,32 +788,58 @@ mod tests {
             };
         }
         for i in 0..n {
-            let want: i64 = signed(i)
+            let frow = &q.fcodes[i * c..(i + 1) * c];
+            let want: i64 = frow
                 .iter()
+                .flatten()
                 .zip(hf.iter().flatten())
-                .map(|(&a, &b)| a * i64::from(b))
+                .map(|(&a, &b)| i64::from(a) * i64::from(b))
                 .sum();
             assert_eq!(q.fine_dot(i, &hf), want);
-            assert_eq!(
-                i64::from(fine_portable(&q.codes[i * c..(i + 1) * c], &hf)),
-                want
-            );
+            assert_eq!(i64::from(fine_portable(frow, &hf)), want);
         }
+        // Every coarse code is within its 7 bits and every fine code within its 8 bits.
+        assert!(q.codes.iter().flatten().all(|&v| (1..=127).contains(&v)));
+        assert!(q.fcodes.iter().flatten().all(|&v| v != i8::MIN));
         // Extreme codes everywhere: the largest possible sums still fit (fine: 127·Q·dp;
-        // coarse: 255·63·dp for the largest accepted d).
+        // coarse: 127·63·dp for the largest accepted d), in the dispatched kernels too.
+        let hi = (ROW_QMAX + BIAS) as u8;
         let top = vec![[q.qmax as i16; PAD]; c];
-        let all = vec![[255u8; PAD]; c];
-        assert_eq!(
-            i64::from(fine_portable(&all, &top)),
-            127 * q.qmax as i64 * (c * PAD) as i64
-        );
+        let all = vec![[127i8; PAD]; c];
+        let want = 127 * q.qmax as i64 * (c * PAD) as i64;
+        assert_eq!(i64::from(fine_portable(&all, &top)), want);
         let dmax = 65_536usize;
-        assert!(255 * 63 * padded(dmax) as i64 <= i64::from(i32::MAX));
-        let all = vec![[255u8; PAD]; chunks(dmax)];
-        let top = vec![[63i8; PAD]; chunks(dmax)];
-        assert_eq!(
-            i64::from(coarse_portable(&all, &top)),
-            255 * 63 * padded(dmax) as i64
-        );
+        let cmax = i64::from(COARSE_QMAX);
+        assert!(i64::from(hi) * cmax * padded(dmax) as i64 <= i64::from(i32::MAX));
+        let all = vec![[hi; PAD]; chunks(dmax)];
+        let top = vec![[COARSE_QMAX as i8; PAD]; chunks(dmax)];
+        let want = i64::from(hi) * cmax * padded(dmax) as i64;
+        assert_eq!(i64::from(coarse_portable(&all, &top)), want);
+        // The dispatched kernel on the largest codes: one extreme row of 5 chunks (a pair
+        // remainder), every block shape, positive and negative queries.
+        let one = || RowBounds {
+            scale: vec![1.0],
+            err: vec![0.0],
+            anorm: vec![0.0],
+        };
+        let ext = Quant {
+            chunks: 5,
+            codes: vec![[hi; PAD]; 5],
+            coarse: one(),
+            fcodes: vec![[127; PAD]; 5],
+            fine: one(),
+            qmax: 127.0,
+        };
+        for m in 1..10 {
+            for sign in [1i8, -1] {
+                let v = sign * COARSE_QMAX as i8;
+                let hc = vec![[v; PAD]; m * 5];
+                let mut got = vec![0i32; m];
+                let mut hb = vec![[[0i8; PAD]; BLOCK]; m * 5];
+                ext.coarse_dots(&hc, m, &mut hb, &mut got);
+                let want = i64::from(hi) * i64::from(v) * (5 * PAD) as i64;
+                assert!(got.iter().all(|&g| i64::from(g) == want), "{m} {sign}");
+            }
+        }
     }
 }
