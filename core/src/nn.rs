@@ -140,11 +140,11 @@ pub enum Strategy {
     BruteForce,
 }
 
-/// Whether [`NnIndex::new`] builds the integer prefilter. Natively it wins (AVX2 through pulp);
-/// in wasm32 (simd128) it measured slower than the f32 filters it replaces (1 isotropic token
-/// 1277 vs 277 µs, docs/apply-performance.md, "wasm"), so there [`Strategy::Auto`] goes from
-/// the PCA bound to the f32 GEMV/GEMM filters.
-const BUILD_QUANT: bool = !cfg!(target_arch = "wasm32");
+/// Whether [`NnIndex::new`] builds the integer prefilter: natively (AVX2 through pulp) and in
+/// wasm32, where the pass over every row is the fine one (`i32x4.dot_i16x8_s`, see
+/// `quant::FINE_PASS`; the portable coarse kernel measured slower than the f32 filters there,
+/// docs/apply-performance.md, "wasm").
+const BUILD_QUANT: bool = true;
 
 /// A prepared nearest-neighbour index over the source rows of one step. Immutable after
 /// [`NnIndex::new`] (apart from the strategy), so one index serves any number of threads, each
@@ -447,7 +447,7 @@ impl NnIndex {
         let hf = scratch.hf.get_mut(..c)?;
         let code = q.code_query(h, hc, hf)?;
         let idots = scratch.idots.get_mut(..self.n)?;
-        q.coarse_dots(hc, 1, &mut scratch.hb, idots);
+        q.pass_dots(hc, hf, 1, &mut scratch.hb, idots);
         self.quant_finish(
             q,
             h,
@@ -510,13 +510,17 @@ impl NnIndex {
         // The coarse bracket of every row (AVX f64 lanes where available): lower bounds into
         // `lower`, the smallest upper bound into `upper` (the same terms as `bracket`,
         // associated for the lanes; the margin γ covers either order).
-        let qc = &code.coarse;
+        let (qc, bias) = if q.fine_pass() {
+            (&code.fine, 0.0)
+        } else {
+            (&code.coarse, code.bias as f64)
+        };
         let coefs = quant::BracketCoefs {
             h2,
             ks: 2.0 * qc.scale,
             ka: 2.0 * qc.err,
             ke: 2.0 * qc.norm,
-            bias: code.bias as f64,
+            bias,
             gamma,
             c0: gamma * h2 + tiny,
         };
@@ -528,28 +532,51 @@ impl NnIndex {
         };
         let upper = q.coarse_bracket(idots, rn, &coefs, lower);
         // The rows the coarse bracket keeps, with their fine brackets (in increasing index).
-        // Blocks of 8 rows none of which passes are skipped with one vectorised test.
+        // The rows the coarse bracket keeps (blocks of 8 rows none of which passes are skipped
+        // with one vectorised test).
         const SKIP: usize = 8;
         let mut kept = 0usize;
-        let mut upper_fine = upper;
-        for (b, (lo, rb)) in lower.chunks(SKIP).zip(rn.chunks(SKIP)).enumerate() {
+        for (b, lo) in lower.chunks(SKIP).enumerate() {
             if !lo.iter().fold(false, |any, &lw| any | (lw <= upper)) {
                 continue;
             }
-            for (t, (&lw, &r)) in lo.iter().zip(rb).enumerate() {
-                if lw > upper {
-                    continue;
-                }
-                let i = b * SKIP + t;
-                let (approx, err) = bracket(i, q.fine_dot(i, hf), r, &code.fine);
-                upper_fine = upper_fine.min(approx + err);
-                if let Some(slot) = cand.get_mut(kept) {
-                    *slot = (i, approx - err);
-                    kept += 1;
+            for (t, &lw) in lo.iter().enumerate() {
+                if lw <= upper {
+                    if let Some(slot) = cand.get_mut(kept) {
+                        *slot = (b * SKIP + t, lw);
+                        kept += 1;
+                    }
                 }
             }
         }
-        self.rerank(h, upper_fine, cand.get(..kept)?.iter().copied())
+        let cand = cand.get_mut(..kept)?;
+        // Their fine brackets; the fine codes of the candidate FETCH_AHEAD places on are
+        // requested from the cache meanwhile (they are scattered over the codes: each one was
+        // a cache miss).
+        const FETCH_AHEAD: usize = 4;
+        let mut upper_fine = upper;
+        for k in 0..cand.len() {
+            if let Some(&(j, _)) = cand.get(k + FETCH_AHEAD) {
+                q.prefetch_fine(j);
+            }
+            let Some((i, lw)) = cand.get_mut(k) else {
+                continue;
+            };
+            let r = rn.get(*i).copied().unwrap_or(f64::INFINITY);
+            let (approx, err) = bracket(*i, q.fine_dot(*i, hf), r, &code.fine);
+            upper_fine = upper_fine.min(approx + err);
+            *lw = approx - err;
+        }
+        // The source rows that still need their exact distance, requested all at once.
+        let d = self.d;
+        for &(i, lw) in cand.iter() {
+            if lw <= upper_fine {
+                if let Some(x) = self.rows.get(i * d..(i + 1) * d) {
+                    quant::prefetch(x);
+                }
+            }
+        }
+        self.rerank(h, upper_fine, cand.iter().copied())
     }
 
     /// Decides the `m` queries coded in `scratch` (slots 0..m, see [`NnIndex::search_many`]):
@@ -566,11 +593,14 @@ impl NnIndex {
     ) {
         let Some(q) = self.quant.as_ref() else { return };
         let (n, d, c) = (self.n, self.d, q.chunks());
-        let (Some(hc), Some(idots)) = (scratch.hc.get(..m * c), scratch.idots.get_mut(..m * n))
-        else {
+        let (Some(hc), Some(hf), Some(idots)) = (
+            scratch.hc.get(..m * c),
+            scratch.hf.get(..m * c),
+            scratch.idots.get_mut(..m * n),
+        ) else {
             return;
         };
-        q.coarse_dots(hc, m, &mut scratch.hb, idots);
+        q.pass_dots(hc, hf, m, &mut scratch.hb, idots);
         for g in 0..m {
             let (Some(&j), Some(code), Some(hf), Some(dots)) = (
                 scratch.coded_ids.get(g),
@@ -1259,6 +1289,40 @@ mod tests {
         let q = rows2[3 * d..4 * d].to_vec();
         assert_eq!(idx.search(&q, &mut NnScratch::default()), Some(3));
         assert_eq!(brute_force(&rows2, d, &q), Some(3));
+    }
+
+    /// The wasm32 variant of the integer prefilter (the pass over every row with the fine
+    /// coding), run natively: the same answers as brute force, one query at a time and in
+    /// blocks (full blocks and a remainder), with duplicate rows and queries on rows.
+    #[test]
+    fn fine_pass_equals_brute_force() {
+        let mut s = 11u64;
+        for (n, d) in [(300usize, 64usize), (200, 100), (90, 720)] {
+            let mut rows: Vec<f32> = (0..n * d).map(|_| lcg(&mut s)).collect();
+            let (a, b) = rows.split_at_mut(7 * d);
+            b[..d].copy_from_slice(&a[2 * d..3 * d]);
+            let mut idx = NnIndex::new(rows.clone(), d);
+            idx.quant = quant::Quant::build_with(&rows, n, d, true).map(Box::new);
+            assert!(idx.quant.as_ref().is_some_and(|q| q.fine_pass()));
+            idx.set_strategy(Strategy::QuantFilter);
+            let mut scratch = idx.scratch();
+            let mut qs: Vec<f32> = (0..37 * d).map(|_| lcg(&mut s)).collect();
+            qs[..d].copy_from_slice(&rows[2 * d..3 * d]);
+            for (t, v) in qs[d..2 * d].iter_mut().enumerate() {
+                *v = 0.5 * (rows[t] + rows[d + t]);
+            }
+            let want: Vec<Option<usize>> = qs
+                .chunks_exact(d)
+                .map(|h| brute_force(&rows, d, h))
+                .collect();
+            for (h, w) in qs.chunks_exact(d).zip(&want) {
+                assert_eq!(idx.search(h, &mut scratch), *w);
+                assert_eq!(scratch.last_stats().strategy, Strategy::QuantFilter);
+            }
+            let mut out = vec![None; want.len()];
+            idx.search_many(&qs, d, &[], &mut out, &mut scratch);
+            assert_eq!(out, want);
+        }
     }
 
     #[test]

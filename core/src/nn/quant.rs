@@ -75,7 +75,15 @@ pub(super) struct Quant {
     fine: RowBounds,
     /// Fine query code magnitude Q.
     qmax: f64,
+    /// Whether the pass over every row uses the fine coding ([`FINE_PASS`]).
+    fine_pass: bool,
 }
+
+/// Whether the pass over every row uses the fine coding (8-bit rows × i16 query) instead of the
+/// coarse one: wasm32, where simd128 has no u8 × i8 pair product (the coarse kernel's
+/// `vpmaddubsw`) and `i32x4.dot_i16x8_s` on the sign-extended 8-bit rows is the densest exact
+/// integer product; the fine bracket then leaves only the rows to re-rank.
+pub(super) const FINE_PASS: bool = cfg!(target_arch = "wasm32");
 
 /// One coding of a query: scale, ‖e_h‖ bound, ‖h‖ (codes are in the caller's buffer).
 #[derive(Debug, Clone, Copy, Default)]
@@ -141,6 +149,11 @@ pub(super) fn padded(d: usize) -> usize {
 impl Quant {
     /// Codes `rows` (n × d); `None` when d is so large that i32 sums could overflow.
     pub(super) fn build(rows: &[f32], n: usize, d: usize) -> Option<Quant> {
+        Quant::build_with(rows, n, d, FINE_PASS)
+    }
+
+    /// [`Quant::build`] with the choice of the pass over every row (tests run both natively).
+    pub(super) fn build_with(rows: &[f32], n: usize, d: usize, fine_pass: bool) -> Option<Quant> {
         let dp = padded(d);
         if d == 0 {
             return None;
@@ -211,6 +224,7 @@ impl Quant {
             fcodes,
             fine,
             qmax: qmax as f64,
+            fine_pass,
         })
     }
 
@@ -298,6 +312,46 @@ impl Quant {
         })
     }
 
+    /// Whether [`Quant::pass_dots`] gives fine dots (bracket them with the fine coding, no
+    /// bias) rather than biased coarse dots.
+    pub(super) fn fine_pass(&self) -> bool {
+        self.fine_pass
+    }
+
+    /// The dot products of the pass over every row for the `m` queries coded in `hc` / `hf`
+    /// (m × chunks each): [`Quant::coarse_dots`], or with [`Quant::fine_pass`] the exact fine
+    /// dots `out[j·n + i] = q_x(i)·q_f(j)` (8-bit rows × i16 queries).
+    pub(super) fn pass_dots(
+        &self,
+        hc: &[CoarseChunk],
+        hf: &[FineChunk],
+        m: usize,
+        hb: &mut [[CoarseChunk; BLOCK]],
+        out: &mut [i32],
+    ) {
+        if !self.fine_pass {
+            return self.coarse_dots(hc, m, hb, out);
+        }
+        let c = self.chunks;
+        let n = self.fine.scale.len();
+        let (Some(hf), Some(out)) = (hf.get(..m * c), out.get_mut(..m * n)) else {
+            return;
+        };
+        #[cfg(target_arch = "wasm32")]
+        {
+            if let Some(simd) = faer::traits::pulp::wasm::Simd128::try_new() {
+                return wasm::fine_dots(simd, &self.fcodes, hf, c, n, m, out);
+            }
+        }
+        for (i, row) in self.fcodes.chunks_exact(c).enumerate() {
+            for (j, h) in hf.chunks_exact(c).enumerate() {
+                if let Some(o) = out.get_mut(j * n + i) {
+                    *o = fine_portable(row, h);
+                }
+            }
+        }
+    }
+
     /// Biased coarse dot products `out[j·n + i] = Σ (q_x(i) + 128)·q_c(j)` for every row i and
     /// each of the `m` coarse queries in `hc` (m × chunks); subtract [`Coded::bias`] for
     /// q_x·q_c. Every row is read once for all m queries.
@@ -366,7 +420,11 @@ impl Quant {
         k: &BracketCoefs,
         lower: &mut [f64],
     ) -> f64 {
-        let b = &self.coarse;
+        let b = if self.fine_pass {
+            &self.fine
+        } else {
+            &self.coarse
+        };
         let n = b.scale.len();
         let (Some(dots), Some(rn), Some(lower), Some(s), Some(a), Some(e)) = (
             dots.get(..n),
@@ -401,6 +459,15 @@ impl Quant {
         upper.min(bracket_portable(k, dots, rn, s, a, e, lower, split..n))
     }
 
+    /// Asks the cache for row i's fine codes (a hint only).
+    #[inline(always)]
+    pub(super) fn prefetch_fine(&self, i: usize) {
+        let c = self.chunks;
+        if let Some(row) = self.fcodes.get(i * c..(i + 1) * c) {
+            prefetch(row);
+        }
+    }
+
     /// The fine dot product q_x(i)·q_f of row i (exact).
     pub(super) fn fine_dot(&self, i: usize, hf: &[FineChunk]) -> i64 {
         let c = self.chunks;
@@ -428,6 +495,25 @@ impl Quant {
             self.fine.anorm.get(i).copied().unwrap_or(f64::INFINITY),
         )
     }
+}
+
+/// Asks the cache for the bytes of `data` (a hint: `prefetcht0` per 64-byte line; no effect
+/// on any result; nothing on other targets).
+#[inline(always)]
+pub(super) fn prefetch<T>(data: &[T]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if let Some(simd) = x86::V3::try_new() {
+            let p = data.as_ptr().cast::<i8>();
+            let bytes = core::mem::size_of_val(data);
+            for off in (0..bytes).step_by(64) {
+                simd.sse
+                    ._mm_prefetch::<{ core::arch::x86_64::_MM_HINT_T0 }>(p.wrapping_add(off));
+            }
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = data;
 }
 
 /// The coarse bracket of rows `range` (see [`Quant::coarse_bracket`]); returns their smallest
@@ -589,10 +675,20 @@ mod x86 {
                     ._mm256_add_epi32(*a, simd.avx2._mm256_madd_epi16(p, ones));
             }
         }
-        acc.map(|a| {
-            let s: [i32; 8] = pulp::cast(a);
-            s.iter().sum()
-        })
+        // The four horizontal sums at once: three `vphaddd` and one 128-bit add (instead of
+        // four separate 8-lane reductions). Wrapping adds of partial sums, each a sum of some
+        // of the products, so within the same i32 bound as the whole.
+        let [a0, a1, a2, a3] = acc;
+        let avx2 = simd.avx2;
+        let t = avx2._mm256_hadd_epi32(
+            avx2._mm256_hadd_epi32(a0, a1),
+            avx2._mm256_hadd_epi32(a2, a3),
+        );
+        let s = simd.sse2._mm_add_epi32(
+            simd.avx._mm256_castsi256_si128(t),
+            avx2._mm256_extracti128_si256::<1>(t),
+        );
+        pulp::cast(s)
     }
 
     impl pulp::WithSimd for CoarseDots<'_> {
@@ -721,6 +817,69 @@ mod x86 {
     }
 }
 
+#[cfg(target_arch = "wasm32")]
+mod wasm {
+    use core::arch::wasm32::v128;
+    use faer::traits::pulp::{self, wasm::Simd128};
+
+    use super::{FineChunk, FineRowChunk};
+
+    /// Exact fine dots of every row against m queries (`out[j·n + i]`): each 32-code row chunk
+    /// is sign-extended to i16 once (`i16x8.extend_{low,high}_i8x16_s`) for up to four
+    /// queries, `i32x4.dot_i16x8_s` against their i16 codes (a pair is at most 2·127·Q < 2³¹,
+    /// a row sum at most 127·Q·dp ≤ 2³¹ − 1 by the cap on Q, and every partial sum is a sum
+    /// of some of the products, so the wrapping i32 adds are exact).
+    pub(super) fn fine_dots(
+        simd: Simd128,
+        fcodes: &[FineRowChunk],
+        hf: &[FineChunk],
+        c: usize,
+        n: usize,
+        m: usize,
+        out: &mut [i32],
+    ) {
+        let s = simd.simd128;
+        for (i, row) in fcodes.chunks_exact(c).enumerate() {
+            let mut j = 0;
+            while j < m {
+                let b = (m - j).min(4);
+                let mut acc = [s.i32x4_splat(0); 4];
+                for (k, x) in row.iter().enumerate() {
+                    let [x0, x1]: [v128; 2] = pulp::cast(*x);
+                    let r = [
+                        s.i16x8_extend_low_i8x16(x0),
+                        s.i16x8_extend_high_i8x16(x0),
+                        s.i16x8_extend_low_i8x16(x1),
+                        s.i16x8_extend_high_i8x16(x1),
+                    ];
+                    for (t, a) in acc.iter_mut().enumerate().take(b) {
+                        let Some(y) = hf.get((j + t) * c + k) else {
+                            continue;
+                        };
+                        let y: [v128; 4] = pulp::cast(*y);
+                        let p0 = s.i32x4_add(
+                            s.i32x4_dot_i16x8(r[0], y[0]),
+                            s.i32x4_dot_i16x8(r[1], y[1]),
+                        );
+                        let p1 = s.i32x4_add(
+                            s.i32x4_dot_i16x8(r[2], y[2]),
+                            s.i32x4_dot_i16x8(r[3], y[3]),
+                        );
+                        *a = s.i32x4_add(*a, s.i32x4_add(p0, p1));
+                    }
+                }
+                for (t, a) in acc.iter().enumerate().take(b) {
+                    let v: [i32; 4] = pulp::cast(*a);
+                    if let Some(o) = out.get_mut((j + t) * n + i) {
+                        *o = v.iter().fold(0i32, |x, &y| x.wrapping_add(y));
+                    }
+                }
+                j += b;
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -829,6 +988,7 @@ mod tests {
             fcodes: vec![[127; PAD]; 5],
             fine: one(),
             qmax: 127.0,
+            fine_pass: false,
         };
         for m in 1..10 {
             for sign in [1i8, -1] {
