@@ -839,42 +839,64 @@ mod wasm {
         out: &mut [i32],
     ) {
         let s = simd.simd128;
+        // The four sign-extended i16 vectors of a 32-code row chunk.
+        let widen = |x: &FineRowChunk| -> [v128; 4] {
+            let [x0, x1]: [v128; 2] = pulp::cast(*x);
+            [
+                s.i16x8_extend_low_i8x16(x0),
+                s.i16x8_extend_high_i8x16(x0),
+                s.i16x8_extend_low_i8x16(x1),
+                s.i16x8_extend_high_i8x16(x1),
+            ]
+        };
+        // acc + the i32 pair sums of one chunk against one query chunk.
+        let dot = |acc: v128, r: &[v128; 4], y: &FineChunk| -> v128 {
+            let y: [v128; 4] = pulp::cast(*y);
+            let p0 = s.i32x4_add(s.i32x4_dot_i16x8(r[0], y[0]), s.i32x4_dot_i16x8(r[1], y[1]));
+            let p1 = s.i32x4_add(s.i32x4_dot_i16x8(r[2], y[2]), s.i32x4_dot_i16x8(r[3], y[3]));
+            s.i32x4_add(acc, s.i32x4_add(p0, p1))
+        };
+        let total = |a: v128| -> i32 {
+            let v: [i32; 4] = pulp::cast(a);
+            v.iter().fold(0i32, |x, &y| x.wrapping_add(y))
+        };
+        let blocks = m / 4;
         for (i, row) in fcodes.chunks_exact(c).enumerate() {
-            let mut j = 0;
-            while j < m {
-                let b = (m - j).min(4);
-                let mut acc = [s.i32x4_splat(0); 4];
-                for (k, x) in row.iter().enumerate() {
-                    let [x0, x1]: [v128; 2] = pulp::cast(*x);
-                    let r = [
-                        s.i16x8_extend_low_i8x16(x0),
-                        s.i16x8_extend_high_i8x16(x0),
-                        s.i16x8_extend_low_i8x16(x1),
-                        s.i16x8_extend_high_i8x16(x1),
-                    ];
-                    for (t, a) in acc.iter_mut().enumerate().take(b) {
-                        let Some(y) = hf.get((j + t) * c + k) else {
-                            continue;
-                        };
-                        let y: [v128; 4] = pulp::cast(*y);
-                        let p0 = s.i32x4_add(
-                            s.i32x4_dot_i16x8(r[0], y[0]),
-                            s.i32x4_dot_i16x8(r[1], y[1]),
-                        );
-                        let p1 = s.i32x4_add(
-                            s.i32x4_dot_i16x8(r[2], y[2]),
-                            s.i32x4_dot_i16x8(r[3], y[3]),
-                        );
-                        *a = s.i32x4_add(*a, s.i32x4_add(p0, p1));
+            // Full blocks of four queries: fixed accumulators (registers), no index checks.
+            for g in 0..blocks {
+                let Some(hg) = hf.get(g * 4 * c..(g + 1) * 4 * c) else {
+                    continue;
+                };
+                let (h0, rest) = hg.split_at(c);
+                let (h1, rest) = rest.split_at(c);
+                let (h2, h3) = rest.split_at(c);
+                let z = s.i32x4_splat(0);
+                let (mut a0, mut a1, mut a2, mut a3) = (z, z, z, z);
+                for ((((x, y0), y1), y2), y3) in row.iter().zip(h0).zip(h1).zip(h2).zip(h3) {
+                    let r = widen(x);
+                    a0 = dot(a0, &r, y0);
+                    a1 = dot(a1, &r, y1);
+                    a2 = dot(a2, &r, y2);
+                    a3 = dot(a3, &r, y3);
+                }
+                for (t, a) in [a0, a1, a2, a3].into_iter().enumerate() {
+                    if let Some(o) = out.get_mut((g * 4 + t) * n + i) {
+                        *o = total(a);
                     }
                 }
-                for (t, a) in acc.iter().enumerate().take(b) {
-                    let v: [i32; 4] = pulp::cast(*a);
-                    if let Some(o) = out.get_mut((j + t) * n + i) {
-                        *o = v.iter().fold(0i32, |x, &y| x.wrapping_add(y));
-                    }
+            }
+            // The remaining queries one at a time.
+            for j in blocks * 4..m {
+                let Some(h) = hf.get(j * c..(j + 1) * c) else {
+                    continue;
+                };
+                let mut a = s.i32x4_splat(0);
+                for (x, y) in row.iter().zip(h) {
+                    a = dot(a, &widen(x), y);
                 }
-                j += b;
+                if let Some(o) = out.get_mut(j * n + i) {
+                    *o = total(a);
+                }
             }
         }
     }
