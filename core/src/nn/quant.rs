@@ -1,14 +1,21 @@
 //! Integer prefilter for the exact nearest-neighbour search (issue 12).
 //!
-//! Every source row x is stored as i8 codes q_x with a per-row scale, `a = s_x·q_x`
-//! (s_x = max|x_l| / 127, q_x = round(x / s_x)), kept biased as u8 (q_x + 128) so that the
-//! AVX2 kernel can use `vpmaddubsw` (u8 × i8 pairs). A query h is coded twice:
+//! Every source row x is stored twice, each copy with its own per-row scale and error bounds:
 //!
-//! * **coarse**, i8 codes with |q| ≤ [`COARSE_QMAX`] = 63 (s_c = max|h_l| / 63), so that a
-//!   `vpmaddubsw` pair sum is at most 2·255·63 = 32130 < 2¹⁵ (never saturates) and the row sum
-//!   Σ (q_x + 128)·q_c ≤ 255·63·dp fits in i32 for every dp ≤ 133 672 (the format allows
-//!   d ≤ 65 536); the bias is removed exactly, q_x·q_c = Σ (q_x + 128)·q_c − 128·Σ q_c;
-//! * **fine**, i16 codes with |q| ≤ Q (Q ≤ 16383, capped so that 127·Q·dp fits in i32).
+//! * **coarse** row codes, |q_x| ≤ [`ROW_QMAX`] = 63 (s_x = max|x_l| / 63, q_x = round(x / s_x)),
+//!   kept biased as u8 (q_x + [`BIAS`], in 1 ..= 127) so that the AVX2 kernel can use
+//!   `vpmaddubsw` (u8 × i8 pairs);
+//! * **fine** row codes, |q_x| ≤ 127 (s_x = max|x_l| / 127), signed.
+//!
+//! A query h is coded twice as well:
+//!
+//! * **coarse**, i8 codes with |q| ≤ [`COARSE_QMAX`] = 63 (s_c = max|h_l| / 63): a
+//!   `vpmaddubsw` pair sum is at most 2·127·63 = 16 002, so two chunks' pair sums add in i16
+//!   without saturating (32 004 < 2¹⁵) before one `vpmaddwd`; the row sum
+//!   Σ (q_x + 64)·q_c ≤ 127·63·dp fits in i32 for the format's every d; the bias is removed
+//!   exactly, q_x·q_c = Σ (q_x + 64)·q_c − 64·Σ q_c;
+//! * **fine**, i16 codes with |q| ≤ Q (Q ≤ 16383, capped so that 127·Q·dp fits in i32), against
+//!   the fine row codes.
 //!
 //! The integer dot products are exact, and with e_x = x − a, e_h = h − b (b = s_h q_h),
 //!
@@ -19,12 +26,14 @@
 //! so `‖x‖² + ‖h‖² − 2 s_x s_h (q_x·q_h) ± 2(‖a‖‖e_h‖ + ‖e_x‖‖h‖)` brackets the squared distance
 //! for either coding; a relative margin γ(‖x‖² + ‖h‖²) covers every f64 rounding (norms,
 //! scales, the combination, and the rounding of the exact distance itself). The coarse bracket
-//! is computed for every row (a quarter of the f32 bytes, 32 codes per `vpmaddubsw`); the rows
+//! is computed for every row (a quarter of the f32 bytes, 32 codes per `vpmaddubsw`; on wasm32
+//! the fine coding takes its place, [`FINE_PASS`]); the rows
 //! it cannot exclude get the fine bracket (i16 query), and the rows the fine bracket cannot
 //! exclude get the exact f64 distance, ties to the lowest index. The bounds are evaluated in f64
 //! from integer dot products, so no input scale overflows them: no fallback is needed.
 //!
-//! Memory: n × ⌈d/32⌉·32 bytes of codes plus three f64 per row, about a quarter of the f32 rows.
+//! Memory: two copies of n × ⌈d/32⌉·32 bytes of codes plus three f64 per row and copy, about
+//! half of the f32 rows.
 
 /// Code padding (the SIMD kernels take 32 codes per step; padding codes are zero).
 pub(super) const PAD: usize = 32;
