@@ -140,12 +140,6 @@ pub enum Strategy {
     BruteForce,
 }
 
-/// Whether [`NnIndex::new`] builds the integer prefilter: natively (AVX2 through pulp) and in
-/// wasm32, where the pass over every row is the fine one (`i32x4.dot_i16x8_s`, see
-/// `quant::FINE_PASS`; the portable coarse kernel measured slower than the f32 filters there,
-/// docs/apply-performance.md, "wasm").
-const BUILD_QUANT: bool = true;
-
 /// A prepared nearest-neighbour index over the source rows of one step. Immutable after
 /// [`NnIndex::new`] (apart from the strategy), so one index serves any number of threads, each
 /// with its own [`NnScratch`].
@@ -292,7 +286,10 @@ impl NnIndex {
             .map(|x| x.iter().map(|&v| f64::from(v) * f64::from(v)).sum())
             .collect();
         let max_row_norm = row_norms.iter().copied().fold(0.0, f64::max);
-        let quant = if n > PRUNE_FRACTION && BUILD_QUANT {
+        // The integer prefilter, natively (AVX2 through pulp) and in wasm32, where the pass over
+        // every row is the fine one (`i32x4.dot_i16x8_s`, `quant::FINE_PASS`; the portable
+        // coarse kernel measured slower than the f32 filters there, docs/apply-performance.md).
+        let quant = if n > PRUNE_FRACTION {
             quant::Quant::build(&rows, n, d).map(Box::new)
         } else {
             None
