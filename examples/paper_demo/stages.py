@@ -416,6 +416,12 @@ def _fit_vlm_row(data, vlm, art_dir, feature, row, direction, seed, success_only
 
     if row not in VLM_ROWS:
         raise ValueError(f"unknown VLM row {row!r}")
+    # the null is built on the fitted mean-difference of each layer (fitted here if missing)
+    md_paths = (
+        _fit_vlm_row(data, vlm, art_dir, feature, "vlm-mean-difference", direction, seed, success_only, [])
+        if row == "vlm-random-direction"
+        else []
+    )
     paths = []
     for layer in range(vlm["means"].shape[1]):
         p = art_dir / vlm_artifact_name(feature, row, direction, layer)
@@ -427,10 +433,7 @@ def _fit_vlm_row(data, vlm, art_dir, feature, row, direction, seed, success_only
                 cfg = vlm_config(feature, direction, seed, success_only, layer)
                 art = fit_artifact(vlm_step_data(data, vlm, layer), cfg)
             else:
-                (md,) = _fit_vlm_row(
-                    data, vlm, art_dir, feature, "vlm-mean-difference", direction, seed, success_only, []
-                )[layer : layer + 1]
-                art = random_direction_control(read_file(md), seed=1000 * seed + layer)
+                art = random_direction_control(read_file(md_paths[layer]), seed=1000 * seed + layer)
             write_artifact(p, art)
             log(f"fitted {p.name} in {time.time() - t:.1f} s")
         paths.append(p)
