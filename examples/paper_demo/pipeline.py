@@ -57,7 +57,7 @@ from .stages import (
     validate_native,
     validate_wasm,
 )
-from .stats import baseline_summary, markdown, read_csv, table
+from .stats import baseline_summary, contrasts, markdown, read_csv, table
 
 FULL = {
     "seeds": (0, 1, 2),
@@ -508,11 +508,12 @@ def run(
         return res
     # the table is computed from the CSV as written, so stats.py reproduces it exactly
     back = read_csv(out / "episodes.csv")
-    tab, base = table(back), baseline_summary(back)
-    (out / "table.json").write_text(json.dumps({"baseline": base, "rows": tab}, indent=2))
-    (out / "table.md").write_text(markdown(tab, base))
+    tab, base, cons = table(back), baseline_summary(back), contrasts(back)
+    (out / "table.json").write_text(json.dumps({"baseline": base, "rows": tab, "contrasts": cons}, indent=2))
+    (out / "table.md").write_text(markdown(tab, base, cons))
     res["baseline"] = base
     res["table"] = tab
+    res["contrasts"] = cons
     (out / "results.json").write_text(json.dumps(res, indent=2, default=str))
     write_report(res, out)
     log(f"done in {time.time() - t0:.0f} s ({len(sessions)} session(s), {res['wall_s']} s): {out / 'report.md'}")

@@ -120,7 +120,7 @@ def plot_changes(tab: list[dict], path: Path) -> Path | None:
     return path
 
 
-def _verdicts(tab: list[dict], solver: str = DIMAS_SOLVER) -> list[str]:
+def _verdicts(tab: list[dict], solver: str = DIMAS_SOLVER, cons: list[dict] = ()) -> list[str]:
     out = []
     for r in tab:
         if r["kind"] == "paper" and r["metric"] in ("speed", "z_sum"):
@@ -143,6 +143,21 @@ def _verdicts(tab: list[dict], solver: str = DIMAS_SOLVER) -> list[str]:
         )
         + "."
     )
+    for r in cons:
+        if r["row"] == "dimas" and r["other_kind"] in ("null", "direction") and r["metric"] in ("speed", "z_sum"):
+            what = (
+                f"further than its null `{r['other']}`"
+                if r["other_kind"] == "null"
+                else "lower when asked to decrease than when asked to increase"
+            )
+            where = f"Setting {r['setting']}, {r['feature']}" + (
+                f" {r['direction']}" if r["other_kind"] == "null" else ""
+            )
+            verdict = "moves it " + what if r["as_intended"] else "does not move it significantly " + what
+            out.append(
+                f"- {where}: DiMaS {verdict} ({r['delta_pct']:+.1f} % of the baseline, Holm p {r['p_holm']:.3g} "
+                "in the contrast family)."
+            )
     return out
 
 
@@ -177,11 +192,11 @@ def write_report(res: dict, out: Path) -> Path:
         "",
         "## What the numbers say",
         "",
-        *_verdicts(tab, res.get("dimas_solver", DIMAS_SOLVER)),
+        *_verdicts(tab, res.get("dimas_solver", DIMAS_SOLVER), res.get("contrasts") or []),
         "",
         "## Table (recomputed by `python examples/paper_demo/stats.py episodes.csv`)",
         "",
-        markdown(tab, res["baseline"]),
+        markdown(tab, res["baseline"], res.get("contrasts")),
         f"![changes]({png.name})" if png else "",
         "",
         "## Checks",

@@ -11,6 +11,14 @@ policy seed, task and init state (same env seed and flow noise); the test is the
 (``scipy.stats.ttest_rel``) over all pairs of all policy seeds; Holm's step-down correction
 (family-wise 0.05) runs over every test in the table. A row "moves the feature as intended"
 when its change has the intended sign and its Holm-corrected p is below 0.05.
+
+A second family, :func:`contrasts`, asks whether a method does more than its null control and
+whether its direction matters: each method episode is paired with its null's episode (and
+each "decrease" episode with the same row's "increase" episode) of the same policy seed,
+setting, task and init state (the same env seed and flow noise again), the difference is given
+in % of the baseline mean over those pairs, and Holm runs over this family separately. DiMaS is
+also compared with the target-mean blend (the audit's hypothesis that the paper's solver
+behaves like it); that comparison has no intended sign.
 """
 
 from __future__ import annotations
@@ -32,6 +40,15 @@ METRIC_LABEL = {
     "z_per_frame": "mean |dz| per frame",
 }
 FAMILY_ALPHA = 0.05
+#: (row, the row it is compared with, what that row is): a method against the null fitted beside
+#: it (same gate, same alpha; shuffled labels or a random direction of the same norm), and DiMaS
+#: against the target-mean control
+CONTRASTS = (
+    ("dimas", "dimas-shuffled", "null"),
+    ("mean-difference", "random-direction", "null"),
+    ("vlm-mean-difference", "vlm-random-direction", "null"),
+    ("dimas", "target-mean", "control"),
+)
 COLUMNS = (
     "policy_seed",
     "setting",
@@ -200,6 +217,83 @@ def table(rows: list[dict]) -> list[dict]:
     return out
 
 
+def contrasts(rows: list[dict]) -> list[dict]:
+    """The second family, with Holm over all of it: each row of :data:`CONTRASTS` against the
+    other row in the same cell, and every steered row asked to decrease against the same row
+    asked to increase (does the direction knob matter?). Episodes are paired by policy seed, task
+    and init state; ``delta_pct`` = mean(row − other) in % of the baseline mean of the same
+    pairs; ``as_intended``: the difference has the intended sign (further than the null in the
+    intended direction; lower when asked to decrease than when asked to increase) and Holm p
+    below 0.05 (None for the target-mean comparison, which has no intended sign)."""
+    key = ("policy_seed", "task", "init_state")
+    base = {tuple(r[k] for k in key): r for r in rows if r["row"] == "baseline"}
+    cells: dict[tuple, dict[tuple, dict]] = {}
+    for r in rows:
+        if r["row"] != "baseline" and r["kind"] != "prompt":
+            cells.setdefault((r["setting"], r["feature"], r["direction"], r["row"]), {})[tuple(r[k] for k in key)] = r
+    # (setting, feature, label, row, other, kind, cell of the row, cell of the other, intended sign)
+    pairs = []
+    for setting, feature, direction, row in sorted(cells):
+        sign = -1 if direction == "decrease" else 1
+        for a, other, kind in CONTRASTS:
+            if a == row and (setting, feature, direction, other) in cells:
+                cell_b = (setting, feature, direction, other)
+                pairs.append(
+                    (setting, feature, direction, row, other, kind, cell_b, None if kind == "control" else sign)
+                )
+        if direction == "decrease" and (setting, feature, "increase", row) in cells:
+            pairs.append(
+                (
+                    setting,
+                    feature,
+                    "decrease − increase",
+                    row,
+                    row,
+                    "direction",
+                    (setting, feature, "increase", row),
+                    -1,
+                )
+            )
+    out = []
+    for setting, feature, label, row, other, kind, cell_b, sign in pairs:
+        ea = cells[(setting, feature, "decrease" if kind == "direction" else label, row)]
+        eb = cells[cell_b]
+        units = sorted(u for u in ea if u in eb and u in base)
+        if not units:
+            continue
+        for metric in METRICS[feature]:
+            xa, xb, x0 = (np.array([e[u][metric] for u in units]) for e in (ea, eb, base))
+            bm = float(x0.mean())
+            delta = float((xa - xb).mean())
+            per_seed = {}
+            for sd in sorted({u[0] for u in units}):
+                idx = [i for i, u in enumerate(units) if u[0] == sd]
+                per_seed[sd] = 100 * float((xa[idx] - xb[idx]).mean()) / float(x0[idx].mean())
+            out.append(
+                {
+                    "setting": setting,
+                    "feature": feature,
+                    "direction": label,
+                    "row": row,
+                    "other": other if kind != "direction" else f"{row} (increase)",
+                    "other_kind": kind,
+                    "metric": metric,
+                    "n_pairs": len(units),
+                    "delta_pct": 100 * delta / bm if bm else float("nan"),
+                    "delta_pct_per_seed": per_seed,
+                    "p": paired_t(xb, xa),
+                    "mean_dh": _mean([ea[u]["mean_dh"] for u in units]),
+                    "mean_dh_other": _mean([eb[u]["mean_dh"] for u in units]),
+                    "intended_sign": None if sign is None else bool(sign * delta > 0),
+                }
+            )
+    ps = [r["p"] if not math.isnan(r["p"]) else 1.0 for r in out]
+    for r, adj in zip(out, holm(ps), strict=True):
+        r["p_holm"] = adj
+        r["as_intended"] = None if r["intended_sign"] is None else bool(r["intended_sign"] and adj < FAMILY_ALPHA)
+    return out
+
+
 def baseline_summary(rows: list[dict]) -> dict:
     b = [r for r in rows if r["row"] == "baseline"]
     return {
@@ -224,7 +318,7 @@ def _f(x, spec=".2f") -> str:
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, spec)
 
 
-def markdown(tab: list[dict], base: dict) -> str:
+def markdown(tab: list[dict], base: dict, cons: list[dict] | None = None) -> str:
     lines = [
         f"Baseline: {base['episodes']} episodes, policy seeds {base['policy_seeds']}, success "
         f"{100 * base['success_rate']:.0f} % (per seed: "
@@ -250,6 +344,28 @@ def markdown(tab: list[dict], base: dict) -> str:
             f"| {'✓' if r['intended_and_significant'] else ''} | {_f(r['gate_fire_rate'])} | {_f(r['mean_dh'])} "
             f"| {_f(r['delta_pct_per_unit_dh'], '+.1f')} |"
         )
+    if cons:
+        lines += [
+            "",
+            "Each method against its null, DiMaS against the target-mean control, and every steered row asked "
+            "to decrease against the same row asked to increase (`decrease − increase`: does the direction "
+            "matter?), paired by policy seed, task and init state: difference of the two in % of the baseline "
+            f"mean over the same pairs. Holm over these {len(cons)} tests, a family of its own. ✓ = intended "
+            "sign (further than the null in the intended direction; lower when asked to decrease) and Holm "
+            f"p < {FAMILY_ALPHA}.",
+            "",
+            "| setting | feature | dir | row | vs | metric | pairs | difference | per seed | p | Holm p | ✓ "
+            "| ‖Δh‖ | ‖Δh‖ of the other |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in cons:
+            ps = ", ".join(f"{v:+.1f}" for v in r["delta_pct_per_seed"].values())
+            lines.append(
+                f"| {r['setting']} | {r['feature']} | {r['direction']} | {r['row']} | {r['other']} "
+                f"| {METRIC_LABEL[r['metric']]} | {r['n_pairs']} | {r['delta_pct']:+.1f} % | {ps} "
+                f"| {fmt_p(r['p'])} | {fmt_p(r['p_holm'])} | {'✓' if r['as_intended'] else ''} "
+                f"| {_f(r['mean_dh'])} | {_f(r['mean_dh_other'])} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -259,12 +375,12 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="write table.json and table.md here (default: print)")
     a = p.parse_args(argv)
     rows = read_csv(a.csv)
-    tab, base = table(rows), baseline_summary(rows)
-    md = markdown(tab, base)
+    tab, base, cons = table(rows), baseline_summary(rows), contrasts(rows)
+    md = markdown(tab, base, cons)
     if a.out:
         out = Path(a.out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "table.json").write_text(json.dumps({"baseline": base, "rows": tab}, indent=2))
+        (out / "table.json").write_text(json.dumps({"baseline": base, "rows": tab, "contrasts": cons}, indent=2))
         (out / "table.md").write_text(md)
     print(md)
     return 0

@@ -132,10 +132,17 @@ def test_csv_has_every_episode_and_stats_recomputes_the_table(run):
     assert len(rows) == n_pairs + steered + prompts
     with open(out / "episodes.csv") as f:
         assert tuple(next(csv.reader(f))) == stats.COLUMNS
-    tab = stats.table(rows)
+    tab, cons = stats.table(rows), stats.contrasts(rows)
     # the committed table is the CSV's: the same JSON text, the same markdown
-    assert json.dumps(json.loads((out / "table.json").read_text())["rows"]) == json.dumps(tab)
-    assert (out / "table.md").read_text() == stats.markdown(tab, stats.baseline_summary(rows))
+    committed = json.loads((out / "table.json").read_text())
+    assert json.dumps(committed["rows"]) == json.dumps(tab)
+    assert json.dumps(committed["contrasts"]) == json.dumps(cons)
+    assert (out / "table.md").read_text() == stats.markdown(tab, stats.baseline_summary(rows), cons)
+    # every method beside its null, and every steered row's two directions, in each cell
+    kinds = {(c["row"], c["other_kind"]) for c in cons}
+    assert {("dimas", "null"), ("mean-difference", "null"), ("vlm-mean-difference", "null")} <= kinds
+    assert ("dimas", "control") in kinds and ("dimas", "direction") in kinds
+    assert all(c["p_holm"] >= c["p"] for c in cons if not math.isnan(c["p"]))
     # Holm over every test: 1 speed metric, 2 z metrics per row
     per_dir = (len(conditions.ROWS) + 1) * (1 + 2)
     assert len(tab) == 2 * per_dir + 2 * (1 + 2)
@@ -204,3 +211,59 @@ def test_stats_pairs_by_seed_task_and_init_state():
     assert len(tab) == 1 and tab[0]["n_pairs"] == 6
     assert tab[0]["delta_pct"] == pytest.approx(-10.0) and tab[0]["intended_and_significant"]
     assert np.isclose(tab[0]["delta_pct_per_unit_dh"], -10.0)
+
+
+def _episode(row, direction, init_state, speed, kind="paper", seed=0):
+    return dict(
+        policy_seed=seed,
+        setting=2,
+        feature="" if row == "baseline" else "speed",
+        direction="" if row == "baseline" else direction,
+        row=row,
+        kind="" if row == "baseline" else kind,
+        alpha=0.5,
+        task="lift",
+        init_state=init_state,
+        success=True,
+        frames=40.0,
+        speed=speed,
+        z_sum=5.0,
+        z_per_frame=0.1,
+        gate_fire_rate=0.5,
+        mean_dh=float("nan") if row == "baseline" else 1.0,
+        mean_h=10.0,
+    )
+
+
+def test_contrasts_pair_each_method_with_its_null_and_its_other_direction():
+    rows = []
+    for i in range(8):
+        b = 1.0 + 0.1 * i + 0.03 * (i % 3)  # pairs differ, so a wrong pairing changes the test
+        rows += [
+            _episode("baseline", "", 40 + i, b),
+            _episode("dimas", "decrease", 40 + i, b * 0.9 - 0.002 * i),
+            _episode("dimas-shuffled", "decrease", 40 + i, b + 0.01 * (-1) ** i, kind="null"),
+            _episode("dimas", "increase", 40 + i, b * 1.1 + 0.001 * i),
+            _episode("dimas-shuffled", "increase", 40 + i, b * 1.0 - 0.001 * i, kind="null"),
+        ]
+    cons = {(c["direction"], c["row"], c["other"]): c for c in stats.contrasts(rows)}
+    base_mean = np.mean([r["speed"] for r in rows if r["row"] == "baseline"])
+    dec = cons[("decrease", "dimas", "dimas-shuffled")]
+    want = np.mean([(a["speed"] - o["speed"]) for a, o in zip(rows[1::5], rows[2::5], strict=True)]) / base_mean
+    assert dec["n_pairs"] == 8 and dec["delta_pct"] == pytest.approx(100 * want)
+    assert dec["as_intended"] and dec["p_holm"] < 0.05  # slower than the null when asked to slow down
+    assert cons[("increase", "dimas", "dimas-shuffled")]["as_intended"]  # faster than the null
+    both = cons[("decrease − increase", "dimas", "dimas (increase)")]
+    assert both["delta_pct"] == pytest.approx(-20, abs=1) and both["as_intended"]
+    # a null whose two directions match moves nothing: not as intended
+    assert not cons[("decrease − increase", "dimas-shuffled", "dimas-shuffled (increase)")]["as_intended"]
+    # a method that does what its null does is not beyond it
+    null = {r["init_state"]: r["speed"] for r in rows if r["row"] == "dimas-shuffled" and r["direction"] == "decrease"}
+    same = [
+        dict(r, speed=null[r["init_state"]] + 0.005 * (-1) ** (r["init_state"] // 2))
+        if r["row"] == "dimas" and r["direction"] == "decrease"
+        else r
+        for r in rows
+    ]
+    c = {(x["direction"], x["row"], x["other"]): x for x in stats.contrasts(same)}
+    assert not c[("decrease", "dimas", "dimas-shuffled")]["as_intended"]
