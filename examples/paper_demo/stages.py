@@ -192,7 +192,8 @@ def dimas_config(
         method="dimas",
         seed=seed,
         alpha=DIMAS_ALPHA,
-        solver=SolverConfig(solver),
+        # the committed full run was fitted with POT's float64 arithmetic; keep it reproducible
+        solver=SolverConfig(solver, {"products": "float64"} if solver == "lowrank" else None),
         storage=StorageConfig(plan=True),
         tails=TailConfig(max_samples=max_tail),
         split=SplitConfig(success_only=success_only),

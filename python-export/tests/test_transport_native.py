@@ -81,3 +81,20 @@ def test_lowrank_is_wired_to_the_native_solver():
     res = solve("lowrank", Xr, Xc, {"numItermax": 30})
     assert res.plan.kind == "low-rank" and res.info["solver"] == "lowrank"
     assert res.plan.q.shape == (40, 30) and res.plan.r.shape == (30, 30)
+
+
+def test_lowrank_products_default_to_float32_and_stay_close_to_float64():
+    import steermap.ot
+
+    if not hasattr(steermap.ot, "lowrank_sinkhorn"):
+        pytest.skip("this steermap build has no native lowrank_sinkhorn")
+    Xr, Xc = tails(60, 50, seed=7)
+    f32 = solve("lowrank", Xr, Xc, {"numItermax": 200})
+    f64 = solve("lowrank", Xr, Xc, {"numItermax": 200, "products": "float64"})
+    assert f32.info["params"]["products"] == "float32" and f64.info["params"]["products"] == "float64"
+    a, b = f32.plan.barycentric(Xc), f64.plan.barycentric(Xc)
+    diff = np.mean(np.linalg.norm(a - b, axis=1) / np.linalg.norm(b, axis=1))
+    assert 0 < diff < 0.05  # the products really changed precision, and the images did not move
+    with pytest.raises(ExportError) as e:
+        solve("lowrank", Xr, Xc, {"products": "float16"})
+    assert e.value.code == "invalid_argument" and "products" in str(e.value)

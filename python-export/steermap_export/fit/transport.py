@@ -15,7 +15,9 @@ for cross-checks.
 name           call                                                   plan kind
 =============  =====================================================  ==========
 lowrank        ``steermap.ot.lowrank_sinkhorn`` with POT's parameters  low-rank
-               (native reproduction of the paper's solver)
+               (native reproduction of the paper's solver; the four
+               factor products in float32 by default, ``products=
+               "float64"`` for POT's arithmetic)
 pot-lowrank    ``ot.lowrank.lowrank_sinkhorn(reg=1e-4, numItermax=     low-rank
                5000, rank=min(n, k))`` (the paper's)
 emd            ``steermap.ot.emd``: exact; Jonker-Volgenant assignment  sparse
@@ -55,7 +57,9 @@ _LOWRANK_PARAMS = {
 _SINKHORN_PARAMS = {"eps_rel": 0.01, "scale": "median", "numItermax": 10_000, "stopThr": 1e-9}
 DEFAULT_PARAMS = {
     "pot-lowrank": {**_LOWRANK_PARAMS, "dtype": "float64"},
-    "lowrank": dict(_LOWRANK_PARAMS),
+    # float32 factor products: ~2x faster at the paper's rank, images within ~2e-4 of POT's
+    # (docs/ot.md); "float64" follows POT's arithmetic to ~1e-13
+    "lowrank": {**_LOWRANK_PARAMS, "products": "float32"},
     "emd": {"algorithm": "auto", "numItermax": 100_000_000},
     "pot-emd": {"numItermax": 10_000_000, "numThreads": 1},
     "sinkhorn": {**_SINKHORN_PARAMS, "eps_scaling": 0, "eps_scaling_factor": 4.0},
@@ -91,6 +95,10 @@ def check_solver(name: str, params: dict | None = None) -> dict:
             raise ExportError("invalid_argument", "sinkhorn eps_rel must be > 0")
     if name == "pot-lowrank" and merged["dtype"] not in ("float64", "float32"):
         raise ExportError("invalid_argument", "pot-lowrank dtype must be float64 or float32")
+    if name == "lowrank" and merged["products"] not in ("float64", "float32"):
+        raise ExportError(
+            "invalid_argument", f"lowrank products must be float64 or float32, got {merged['products']!r}"
+        )
     if name in ("lowrank", "pot-lowrank") and merged["rank"] is not None and int(merged["rank"]) < 1:
         raise ExportError("invalid_argument", f"{name} rank must be >= 1")
     if name == "emd" and merged["algorithm"] not in ("auto", "assignment", "network_simplex"):
