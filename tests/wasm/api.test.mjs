@@ -7,7 +7,7 @@ import path from 'node:path';
 import { after, before, test } from 'node:test';
 
 import { sameBits } from './conformance.mjs';
-import { loadNodeModule, nearSourceInputs, pkgDir, runNative } from './helpers.mjs';
+import { loadNodeModule, nearSourceInputs, pkgDir, relaxedModuleBuilt, relaxedSimdHere, runNative } from './helpers.mjs';
 
 let api, bytes, dir;
 before(() => {
@@ -191,6 +191,8 @@ test('buildInfo: SIMD build, gemm simd128 kernels enabled', () => {
   assert.equal(typeof info.version, 'string');
   assert.equal(info.simd128, true, 'module not built with +simd128 (scripts/build-wasm.sh does)');
   assert.equal(info.gemmSimd128, true, "gemm's wasm-simd128-enable feature is off");
+  // the package entry loads the relaxed-SIMD build exactly where this engine validates it
+  assert.equal(info.relaxedSimd, relaxedModuleBuilt() && relaxedSimdHere());
 });
 
 test('TypeScript declarations (wasm-bindgen typescript output)', () => {

@@ -10,7 +10,7 @@ import http from 'node:http';
 import path from 'node:path';
 import { test } from 'node:test';
 
-import { here, pkgDir, readVectorManifest, requireFile, runChromium, vectorsDir } from './helpers.mjs';
+import { here, pkgDir, readVectorManifest, relaxedModuleBuilt, requireFile, runChromium, vectorsDir } from './helpers.mjs';
 
 const TIMEOUT_MS = Number(process.env.STEERMAP_BROWSER_TIMEOUT_MS ?? 240_000);
 const skip = process.env.STEERMAP_SKIP_BROWSER === '1';
@@ -31,7 +31,7 @@ const MIME = { '.html': 'text/html', '.mjs': 'text/javascript', '.js': 'text/jav
 /** URL prefix → directory. Paths are resolved inside their root only. */
 function routes() {
   return [
-    ['/pkg/', path.join(pkgDir, 'web')],
+    ['/pkg/', pkgDir],
     ['/vectors/', vectorsDir],
     ['/msgpack/', path.join(here, 'node_modules', '@msgpack', 'msgpack', 'dist.esm')],
     ['/conformance.mjs', path.join(here, 'conformance.mjs')],
@@ -92,11 +92,19 @@ test('conformance vectors in headless Chromium (--target web)', { skip: skip && 
   }
   assert.equal(typeof report, 'object', `${report}\nchromium stderr (tail):\n${stderr}`);
   assert.ok(!report.fatal, `page error: ${report.fatal}`);
-  t.diagnostic(`${report.userAgent}; wasm SIMD validates: ${report.simd}; buildInfo ${JSON.stringify(report.build)}; ${report.results.length} cases in ${report.ms.toFixed(0)} ms`);
-  assert.equal(report.results.length, manifest.cases.length);
-  for (const r of report.results) {
-    await t.test(`browser: ${r.id} [§${r.clause}]`, () => {
-      assert.deepEqual(r.failures, [], `${r.id}:\n  ${r.failures.join('\n  ')}`);
-    });
+  t.diagnostic(`${report.userAgent}; wasm SIMD validates: ${report.simd}; relaxed SIMD validates: ${report.relaxedValidates}; entry chose ${report.chosen}`);
+  // The entry loads the relaxed-SIMD build exactly where the browser validates it (Chromium has
+  // relaxed SIMD on by default since 114); the second run is the simd128 build.
+  assert.equal(report.chosen, relaxedModuleBuilt() && report.relaxedValidates ? 'relaxed' : 'simd128');
+  assert.deepEqual(report.runs.map((r) => r.build.relaxedSimd), [report.chosen === 'relaxed', false]);
+  for (const run of report.runs) {
+    t.diagnostic(`${run.module} (${run.build.relaxedSimd ? 'relaxed' : 'simd128'} build): buildInfo ${JSON.stringify(run.build)}; ${run.results.length} cases in ${run.ms.toFixed(0)} ms`);
+    assert.equal(run.results.length, manifest.cases.length);
+    const tag = run.module === 'entry' ? '' : ` [${run.module} module]`;
+    for (const r of run.results) {
+      await t.test(`browser: ${r.id} [§${r.clause}]${tag}`, () => {
+        assert.deepEqual(r.failures, [], `${r.id}:\n  ${r.failures.join('\n  ')}`);
+      });
+    }
   }
 });

@@ -18,11 +18,71 @@ export const nativeExample = (name) => path.join(targetDir, 'release', 'examples
 
 const BUILD_HINT = 'build it with scripts/build-wasm.sh';
 
-/** The `--target nodejs` module, or throws with a clear message. */
-export function loadNodeModule() {
-  const js = path.join(pkgDir, 'node', 'steermap_wasm.js');
+/** The Node glue of one build: 'simd128' (pkg/node) or 'relaxed' (pkg/node-relaxed). */
+export const nodeGlue = (variant) =>
+  path.join(pkgDir, variant === 'relaxed' ? 'node-relaxed' : 'node', 'steermap_wasm.js');
+
+/** The package's Node entry (pkg/node/index.js: relaxed SIMD where the engine has it, else simd128). */
+export const nodeEntry = () => path.join(pkgDir, 'node', 'index.js');
+
+/**
+ * The `--target nodejs` module, or throws with a clear message: with no `variant` through the
+ * package entry (the build this engine gets, as for users; STEERMAP_WASM_MODULE forces one; a
+ * package from before the entry existed loads its only build), else that build ('simd128' or
+ * 'relaxed') directly.
+ */
+export function loadNodeModule(variant) {
+  let js = variant ? nodeGlue(variant) : nodeEntry();
+  if (!variant && !existsSync(js)) js = nodeGlue('simd128');
   if (!existsSync(js)) throw new Error(`wasm module not found at ${js}: ${BUILD_HINT}`);
   return createRequire(import.meta.url)(js);
+}
+
+/** Whether the package has the relaxed-SIMD build (scripts/build-wasm.sh, unless STEERMAP_WASM_NO_SIMD=1). */
+export const relaxedModuleBuilt = () => existsSync(nodeGlue('relaxed'));
+
+/** The V8 flag that turns relaxed SIMD on in Node 20 (on by default from V8 11.4 / Node 22). */
+export const RELAXED_SIMD_FLAG = '--experimental-wasm-relaxed-simd';
+
+// The probe of wasm/loader: one function computing i32x4.relaxed_dot_i8x16_i7x16_add_s.
+const RELAXED_PROBE = new Uint8Array([
+  0, 97, 115, 109, 1, 0, 0, 0, 1, 5, 1, 96, 0, 1, 123, 3, 2, 1, 0, 10, 61, 1, 59, 0,
+  253, 12, ...new Array(16).fill(1), 253, 12, ...new Array(16).fill(2), 253, 12, ...new Array(16).fill(3),
+  253, 147, 2, 11,
+]);
+
+/** Whether this process's engine validates relaxed SIMD. */
+export const relaxedSimdHere = () => WebAssembly.validate(RELAXED_PROBE);
+
+/**
+ * The builds a test that covers both modules runs here: STEERMAP_WASM_TEST_VARIANT (one of
+ * simd128, relaxed) when set (the child of {@link runRelaxedChild} gets it), else simd128 and,
+ * when the package has it, relaxed.
+ */
+export function moduleVariants() {
+  const only = process.env.STEERMAP_WASM_TEST_VARIANT;
+  if (only) return [only];
+  return relaxedModuleBuilt() ? ['simd128', 'relaxed'] : ['simd128'];
+}
+
+/**
+ * Runs the test file `file` again in a child Node with relaxed SIMD on and only the relaxed
+ * build (STEERMAP_WASM_TEST_VARIANT=relaxed); throws with its report unless every test passed
+ * and at least `minTests` ran.
+ */
+export function runRelaxedChild(file, minTests = 1) {
+  // (without the parent's NODE_TEST_CONTEXT: the child is a test run of its own)
+  const { NODE_TEST_CONTEXT: _, ...env } = process.env;
+  const r = spawnSync(process.execPath, [RELAXED_SIMD_FLAG, '--test', '--test-reporter=tap', file], {
+    encoding: 'utf8', maxBuffer: 1 << 28, env: { ...env, STEERMAP_WASM_TEST_VARIANT: 'relaxed' },
+  });
+  const out = `${r.stdout}\n${r.stderr}`;
+  const count = (k) => Number(new RegExp(`^# ${k} (\\d+)$`, 'm').exec(r.stdout)?.[1] ?? NaN);
+  if (r.status !== 0 || count('fail') !== 0 || !(count('pass') >= minTests)) {
+    throw new Error(`relaxed-SIMD child run of ${path.basename(file)} failed (exit ${r.status ?? r.signal}, ` +
+      `pass ${count('pass')}, fail ${count('fail')}):\n${out.slice(-6000)}`);
+  }
+  return count('pass');
 }
 
 export function requireFile(p, what) {

@@ -1,6 +1,9 @@
-// The wasm integer prefilter (issue 12, round 4: the pass over every row with the fine coding,
-// i32x4.dot_i16x8_s, four queries per row chunk and single remainders) against the native core:
-// fresh isotropic queries (far from the source rows, so the PCA bound cannot decide and the
+// The wasm integer prefilter (issue 12) against the native core, in both wasm builds: simd128
+// (the pass over every row with the fine coding, i32x4.dot_i16x8_s, four queries per row chunk
+// and single remainders) and relaxed SIMD (the coarse pass as natively, with
+// i32x4.relaxed_dot_i8x16_i7x16_add_s: four queries per row, or four rows per remaining query;
+// run in a child Node with --experimental-wasm-relaxed-simd when this one lacks relaxed SIMD).
+// Fresh isotropic queries (far from the source rows, so the PCA bound cannot decide and the
 // integer pass does) through applyInPlace (one query) and applyBatchInPlace (7 and 20 calls of
 // one token: blocks of four and remainders), each output bit-identical to the native apply of the
 // same block (the native search takes its own AVX2 coarse path: any wrong nearest row shows).
@@ -9,9 +12,10 @@ import { mkdtempSync, readFileSync, rmSync, writeFileSync } from 'node:fs';
 import os from 'node:os';
 import path from 'node:path';
 import { test } from 'node:test';
+import { fileURLToPath } from 'node:url';
 
 import { sameBits } from './conformance.mjs';
-import { loadNodeModule, rng, runNative } from './helpers.mjs';
+import { loadNodeModule, moduleVariants, relaxedSimdHere, rng, runNative, runRelaxedChild } from './helpers.mjs';
 
 /** len standard normal values (Box–Muller on the helpers' seeded generator, mapped to [0, 1)). */
 function normals(len, seed) {
@@ -27,8 +31,7 @@ function normals(len, seed) {
   return out;
 }
 
-test('wasm integer prefilter = native on isotropic queries (single and batched)', () => {
-  const api = loadNodeModule();
+function checkAgainstNative(api) {
   const dir = mkdtempSync(path.join(os.tmpdir(), 'steermap-nn-integer-'));
   try {
     const art = path.join(dir, 'a.steer.safetensors');
@@ -65,4 +68,17 @@ test('wasm integer prefilter = native on isotropic queries (single and batched)'
   } finally {
     rmSync(dir, { recursive: true, force: true });
   }
-});
+}
+
+for (const variant of moduleVariants()) {
+  const name = `wasm integer prefilter = native on isotropic queries (single and batched), ${variant} module`;
+  if (variant === 'relaxed' && !relaxedSimdHere()) {
+    test(`${name} (child Node with relaxed SIMD)`, () => runRelaxedChild(fileURLToPath(import.meta.url)));
+    continue;
+  }
+  test(name, () => {
+    const api = loadNodeModule(variant);
+    assert.equal(api.buildInfo().relaxedSimd, variant === 'relaxed', 'loaded the other build');
+    checkAgainstNative(api);
+  });
+}

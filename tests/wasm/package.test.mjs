@@ -17,7 +17,7 @@ import { fileURLToPath } from 'node:url';
 
 import { decode } from '@msgpack/msgpack';
 
-import { pkgDir, repoRoot, requireFile, runChromium, vectorsDir } from './helpers.mjs';
+import { RELAXED_SIMD_FLAG, pkgDir, relaxedModuleBuilt, relaxedSimdHere, repoRoot, requireFile, runChromium, vectorsDir } from './helpers.mjs';
 
 const wasmDir = path.join(repoRoot, 'wasm');
 const TIMEOUT_MS = Number(process.env.STEERMAP_BROWSER_TIMEOUT_MS ?? 240_000);
@@ -48,7 +48,7 @@ function steer(steermap, job) {
   const { hidden, steered } = steerer.apply(job.step, new Float32Array(job.hidden), job.nTokens, job.alpha);
   let code = null;
   try { steermap.loadArtifact(new Uint8Array(job.artifact.slice(0, 20))); } catch (e) { code = e.code; }
-  return { version: steermap.buildInfo().version, policy: artifact.manifest().target.policy_id,
+  return { version: steermap.buildInfo().version, relaxed: steermap.buildInfo().relaxedSimd, policy: artifact.manifest().target.policy_id,
     hidden: [...hidden], steered: [...steered], corruptCode: code };
 }`;
 
@@ -95,9 +95,16 @@ test('npm pack: the tarball holds the package files only, at the workspace versi
   assert.equal(meta.version, cargoVersion(), 'wasm/package.json version = workspace version');
   const want = ['README.md', 'package.json'];
   for (const dir of ['pkg/node', 'pkg/web']) {
-    for (const f of ['package.json', 'steermap_wasm.d.ts', 'steermap_wasm.js', 'steermap_wasm_bg.wasm', 'steermap_wasm_bg.wasm.d.ts']) {
+    for (const f of ['index.d.ts', 'index.js', 'package.json', 'steermap_wasm.d.ts', 'steermap_wasm.js', 'steermap_wasm_bg.wasm', 'steermap_wasm_bg.wasm.d.ts']) {
       want.push(`${dir}/${f}`);
     }
+  }
+  // the relaxed-SIMD build: its own Node glue, and only the module for the web entry
+  if (relaxedModuleBuilt()) {
+    for (const f of ['package.json', 'steermap_wasm.d.ts', 'steermap_wasm.js', 'steermap_wasm_bg.wasm', 'steermap_wasm_bg.wasm.d.ts']) {
+      want.push(`pkg/node-relaxed/${f}`);
+    }
+    want.push('pkg/web-relaxed/steermap_wasm_bg.wasm');
   }
   assert.deepEqual(tarball.files, want.sort());
   const installed = path.join(project, 'node_modules', 'steermap');
@@ -112,7 +119,15 @@ const job = require('./job.json');
 if (require.resolve('steermap') !== require.resolve('steermap/node')) throw new Error('require resolves ' + require.resolve('steermap'));
 process.stdout.write(JSON.stringify(steer(steermap, job)));`);
   const out = execFileSync(process.execPath, ['cjs.cjs'], { cwd: project, encoding: 'utf8' });
-  checkResult(JSON.parse(out), 'require');
+  const r = JSON.parse(out);
+  checkResult(r, 'require');
+  assert.equal(r.relaxed, relaxedModuleBuilt() && relaxedSimdHere(), 'require: the build for this engine');
+  // with relaxed SIMD on, the same require loads the relaxed-SIMD build, with the same results
+  if (relaxedModuleBuilt()) {
+    const flagged = JSON.parse(execFileSync(process.execPath, [RELAXED_SIMD_FLAG, 'cjs.cjs'], { cwd: project, encoding: 'utf8' }));
+    checkResult(flagged, `require (${RELAXED_SIMD_FLAG})`);
+    assert.equal(flagged.relaxed, true, 'require: relaxed-SIMD build');
+  }
 });
 
 test('installed package loads from Node through import (ESM, named and namespace imports)', () => {
@@ -125,6 +140,11 @@ const job = JSON.parse(readFileSync(new URL('./job.json', import.meta.url), 'utf
 process.stdout.write(JSON.stringify(steer(steermap, job)));`);
   const out = execFileSync(process.execPath, ['esm.mjs'], { cwd: project, encoding: 'utf8' });
   checkResult(JSON.parse(out), 'import');
+  if (relaxedModuleBuilt()) {
+    const flagged = JSON.parse(execFileSync(process.execPath, [RELAXED_SIMD_FLAG, 'esm.mjs'], { cwd: project, encoding: 'utf8' }));
+    checkResult(flagged, `import (${RELAXED_SIMD_FLAG})`);
+    assert.equal(flagged.relaxed, true, 'import: relaxed-SIMD build');
+  }
 });
 
 function findChromium() {
@@ -147,7 +167,7 @@ test('installed package loads in headless Chromium through the browser export', 
   const resolved = execFileSync(process.execPath, ['--conditions=browser', '--input-type=module', '-e',
     "process.stdout.write(import.meta.resolve('steermap'))"], { cwd: project, encoding: 'utf8' });
   const entry = fileURLToPath(resolved);
-  assert.equal(path.relative(project, entry), path.join('node_modules', 'steermap', 'pkg', 'web', 'steermap_wasm.js'));
+  assert.equal(path.relative(project, entry), path.join('node_modules', 'steermap', 'pkg', 'web', 'index.js'));
   const entryUrl = '/' + path.relative(project, entry).split(path.sep).join('/');
   writeFileSync(path.join(project, 'index.html'), `<!doctype html><html><head><meta charset="utf-8">
 <script type="importmap">${JSON.stringify({ imports: { steermap: entryUrl } })}</script></head><body>
@@ -191,4 +211,6 @@ try {
   assert.equal(typeof report, 'object', `${report}\nchromium stderr (tail):\n${stderr}`);
   assert.ok(!report.fatal, `page error: ${report.fatal}`);
   checkResult(report, 'browser');
+  // Chromium has relaxed SIMD on by default (since 114): the browser entry loads that build
+  assert.equal(report.relaxed, relaxedModuleBuilt(), 'browser: the relaxed-SIMD build');
 });

@@ -70,6 +70,10 @@ export interface BuildInfo {
   simd128: boolean;
   /** gemm (faer's matrix-multiply backend) dispatches to its simd128 kernels. */
   gemmSimd128: boolean;
+  /** Compiled with `relaxed-simd` too (the second module of scripts/build-wasm.sh: the
+   *  integer prefilter of the exact nearest-neighbour search uses
+   *  `i32x4.relaxed_dot_i8x16_i7x16_add_s`). */
+  relaxedSimd: boolean;
 }
 
 /** One row of `errorCatalogue()`: a spec §8 code, the clauses that raise it, its meaning. */
@@ -148,7 +152,7 @@ pub fn alpha_arg(alpha: f64) -> f32 {
     }
 }
 
-/// How this module was built: `{version, simd128, gemmSimd128}` (see `BuildInfo`).
+/// How this module was built: `{version, simd128, gemmSimd128, relaxedSimd}` (see `BuildInfo`).
 #[wasm_bindgen(js_name = buildInfo, unchecked_return_type = "BuildInfo")]
 pub fn build_info() -> Result<JsValue, JsValue> {
     let o = Object::new();
@@ -159,6 +163,11 @@ pub fn build_info() -> Result<JsValue, JsValue> {
         &cfg!(target_feature = "simd128").into(),
     )?;
     Reflect::set(&o, &"gemmSimd128".into(), &gemm_simd128().into())?;
+    Reflect::set(
+        &o,
+        &"relaxedSimd".into(),
+        &cfg!(target_feature = "relaxed-simd").into(),
+    )?;
     Ok(o.into())
 }
 

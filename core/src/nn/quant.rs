@@ -92,7 +92,13 @@ pub(super) struct Quant {
 /// coarse one: wasm32, where simd128 has no u8 × i8 pair product (the coarse kernel's
 /// `vpmaddubsw`) and `i32x4.dot_i16x8_s` on the sign-extended 8-bit rows is the densest exact
 /// integer product; the fine bracket then leaves only the rows to re-rank.
-pub(super) const FINE_PASS: bool = cfg!(target_arch = "wasm32");
+/// With relaxed SIMD (`+relaxed-simd`, the second wasm module of `scripts/build-wasm.sh`) the
+/// coarse pass runs as natively: `i32x4.relaxed_dot_i8x16_i7x16_add_s` takes the biased 7-bit
+/// row codes (1 ..= 127, the operand that must be 7-bit) against the i8 query codes.
+pub(super) const FINE_PASS: bool = cfg!(all(
+    target_arch = "wasm32",
+    not(target_feature = "relaxed-simd")
+));
 
 /// One coding of a query: scale, ‖e_h‖ bound, ‖h‖ (codes are in the caller's buffer).
 #[derive(Debug, Clone, Copy, Default)]
@@ -143,6 +149,27 @@ fn bracket_one(k: &BracketCoefs, dot: i32, rn: f64, s: f64, a: f64, e: f64) -> (
     let approx = (rn + k.h2) - (k.ks * s) * (f64::from(dot) - k.bias);
     let err = (k.ka * a + k.ke * e) + (k.gamma * rn + k.c0);
     (approx - err, approx + err)
+}
+
+/// `x.round()` (half away from zero), the same value on every target. wasm32 has no such
+/// instruction (f64.nearest rounds half to even) and `round` was a libm call there, two per
+/// coordinate of every query (13 % of the wasm isotropic batch); `trunc` is one instruction and
+/// `x − trunc(x)` is exact.
+#[inline(always)]
+fn round(x: f64) -> f64 {
+    #[cfg(target_arch = "wasm32")]
+    {
+        let t = x.trunc();
+        if (x - t).abs() >= 0.5 {
+            t + 1f64.copysign(x)
+        } else {
+            t
+        }
+    }
+    #[cfg(not(target_arch = "wasm32"))]
+    {
+        x.round()
+    }
 }
 
 /// Chunks of a padded row for dimension d.
@@ -291,12 +318,12 @@ impl Quant {
             let v = f64::from(v);
             h2 += v * v;
             if m > 0.0 {
-                let q = (v * ic).round().clamp(-cmax, cmax);
+                let q = round(v * ic).clamp(-cmax, cmax);
                 *oc = q as i8;
                 sum += q as i64;
                 let e = v - sc * q;
                 ec2 += e * e;
-                let q = (v * ifine).round().clamp(-self.qmax, self.qmax);
+                let q = round(v * ifine).clamp(-self.qmax, self.qmax);
                 *of = q as i16;
                 let e = v - sf * q;
                 ef2 += e * e;
@@ -380,6 +407,8 @@ impl Quant {
         // only the blocked x86-64 kernel uses the working memory
         #[cfg(not(target_arch = "x86_64"))]
         let _ = hb;
+        #[cfg(all(target_arch = "wasm32", target_feature = "relaxed-simd"))]
+        wasm::coarse_dots(&self.codes, hc, c, n, m, out);
         #[cfg(target_arch = "x86_64")]
         {
             if let Some(simd) = x86::V3::try_new() {
@@ -410,6 +439,7 @@ impl Quant {
                 return;
             }
         }
+        #[cfg(not(all(target_arch = "wasm32", target_feature = "relaxed-simd")))]
         for (i, row) in self.codes.chunks_exact(c).enumerate() {
             for (j, h) in hc.chunks_exact(c).enumerate() {
                 if let Some(o) = out.get_mut(j * n + i) {
@@ -463,7 +493,12 @@ impl Quant {
             ),
             None => bracket_portable(k, dots, rn, s, a, e, lower, 0..split),
         };
-        #[cfg(not(target_arch = "x86_64"))]
+        #[cfg(all(target_arch = "wasm32", target_feature = "simd128"))]
+        let upper = wasm::bracket(k, dots, rn, s, a, e, lower, split);
+        #[cfg(not(any(
+            target_arch = "x86_64",
+            all(target_arch = "wasm32", target_feature = "simd128")
+        )))]
         let upper = bracket_portable(k, dots, rn, s, a, e, lower, 0..split);
         upper.min(bracket_portable(k, dots, rn, s, a, e, lower, split..n))
     }
@@ -490,6 +525,12 @@ impl Quant {
                     simd,
                     x86::FineDot { simd, row, hf },
                 ));
+            }
+        }
+        #[cfg(target_arch = "wasm32")]
+        {
+            if let Some(simd) = faer::traits::pulp::wasm::Simd128::try_new() {
+                return i64::from(wasm::fine_dot(simd, row, hf));
             }
         }
         i64::from(fine_portable(row, hf))
@@ -559,6 +600,7 @@ fn bracket_portable(
 
 /// The portable coarse kernel (other targets and CPUs without AVX2): Σ (q_x + 128)·q_c, as
 /// pairs of products.
+#[cfg(not(all(target_arch = "wasm32", target_feature = "relaxed-simd")))]
 #[inline]
 fn coarse_portable(row: &[RowChunk], h: &[CoarseChunk]) -> i32 {
     let mut acc = [0i32; 16];
@@ -865,10 +907,7 @@ mod wasm {
             let p1 = s.i32x4_add(s.i32x4_dot_i16x8(r[2], y[2]), s.i32x4_dot_i16x8(r[3], y[3]));
             s.i32x4_add(acc, s.i32x4_add(p0, p1))
         };
-        let total = |a: v128| -> i32 {
-            let v: [i32; 4] = pulp::cast(a);
-            v.iter().fold(0i32, |x, &y| x.wrapping_add(y))
-        };
+        let total = |a: v128| -> i32 { hsum(a) };
         let blocks = m / 4;
         for (i, row) in fcodes.chunks_exact(c).enumerate() {
             // Full blocks of four queries: fixed accumulators (registers), no index checks.
@@ -904,6 +943,190 @@ mod wasm {
                     a = dot(a, &widen(x), y);
                 }
                 if let Some(o) = out.get_mut(j * n + i) {
+                    *o = total(a);
+                }
+            }
+        }
+    }
+
+    /// The wrapping sum of the four i32 lanes (exact: a sum of some of the products).
+    #[inline(always)]
+    fn hsum(a: v128) -> i32 {
+        let v: [i32; 4] = pulp::cast(a);
+        v.iter().fold(0i32, |x, &y| x.wrapping_add(y))
+    }
+
+    /// The coarse bracket of rows 0..split (a multiple of 2), two rows per `f64x2`: the
+    /// operations of [`super::bracket_one`] in the same order, lane by lane (IEEE, no fused
+    /// multiply-add in wasm), so the same bits as the scalar loop; the smallest upper bound.
+    #[cfg(target_feature = "simd128")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn bracket(
+        k: &super::BracketCoefs,
+        dots: &[i32],
+        rn: &[f64],
+        s: &[f64],
+        a: &[f64],
+        e: &[f64],
+        lower: &mut [f64],
+        split: usize,
+    ) -> f64 {
+        use core::arch::wasm32::{f64x2, f64x2_add, f64x2_mul, f64x2_pmin, f64x2_splat, f64x2_sub};
+        let (h2, ks, bias) = (f64x2_splat(k.h2), f64x2_splat(k.ks), f64x2_splat(k.bias));
+        let (ka, ke, gamma, c0) = (
+            f64x2_splat(k.ka),
+            f64x2_splat(k.ke),
+            f64x2_splat(k.gamma),
+            f64x2_splat(k.c0),
+        );
+        let mut upper = f64x2_splat(f64::INFINITY);
+        let lanes = |x: &[f64]| {
+            f64x2(
+                x.first().copied().unwrap_or(0.0),
+                x.get(1).copied().unwrap_or(0.0),
+            )
+        };
+        let (Some(dots), Some(lower)) = (dots.get(..split), lower.get_mut(..split)) else {
+            return f64::INFINITY;
+        };
+        let rows = dots
+            .chunks_exact(2)
+            .zip(rn.chunks_exact(2))
+            .zip(s.chunks_exact(2))
+            .zip(a.chunks_exact(2))
+            .zip(e.chunks_exact(2))
+            .zip(lower.chunks_exact_mut(2));
+        for (((((dot, rn), sv), av), ev), lo) in rows {
+            let dot = f64x2(
+                f64::from(dot.first().copied().unwrap_or(0)),
+                f64::from(dot.get(1).copied().unwrap_or(0)),
+            );
+            let rn = lanes(rn);
+            let approx = f64x2_sub(
+                f64x2_add(rn, h2),
+                f64x2_mul(f64x2_mul(ks, lanes(sv)), f64x2_sub(dot, bias)),
+            );
+            let err = f64x2_add(
+                f64x2_add(f64x2_mul(ka, lanes(av)), f64x2_mul(ke, lanes(ev))),
+                f64x2_add(f64x2_mul(gamma, rn), c0),
+            );
+            let lw: [f64; 2] = pulp::cast(f64x2_sub(approx, err));
+            lo.copy_from_slice(&lw);
+            upper = f64x2_pmin(upper, f64x2_add(approx, err));
+        }
+        let u: [f64; 2] = pulp::cast(upper);
+        let [u0, u1] = u;
+        if u1 < u0 { u1 } else { u0 }
+    }
+
+    /// The exact fine dot q_x·q_f of one row (the candidates of the coarse pass): the same
+    /// widening and `i32x4.dot_i16x8_s` pairs as [`fine_dots`], two accumulators.
+    pub(super) fn fine_dot(simd: Simd128, row: &[FineRowChunk], hf: &[FineChunk]) -> i32 {
+        let s = simd.simd128;
+        let (mut a0, mut a1) = (s.i32x4_splat(0), s.i32x4_splat(0));
+        for (x, y) in row.iter().zip(hf) {
+            let [x0, x1]: [v128; 2] = pulp::cast(*x);
+            let y: [v128; 4] = pulp::cast(*y);
+            a0 = s.i32x4_add(a0, s.i32x4_dot_i16x8(s.i16x8_extend_low_i8x16(x0), y[0]));
+            a1 = s.i32x4_add(a1, s.i32x4_dot_i16x8(s.i16x8_extend_high_i8x16(x0), y[1]));
+            a0 = s.i32x4_add(a0, s.i32x4_dot_i16x8(s.i16x8_extend_low_i8x16(x1), y[2]));
+            a1 = s.i32x4_add(a1, s.i32x4_dot_i16x8(s.i16x8_extend_high_i8x16(x1), y[3]));
+        }
+        hsum(s.i32x4_add(a0, a1))
+    }
+
+    /// Biased coarse dots `out[j·n + i] = Σ (q_x(i) + 64)·q_c(j)` with relaxed SIMD: per 32
+    /// codes and query two `i16x8.relaxed_dot_i8x16_i7x16_s`, the query codes (i8, |q| ≤ 63) as
+    /// the first operand and the biased row codes (1 ..= 127) as the second, the operand whose
+    /// high bit would make the result implementation-defined; it is never set, and no pair sum
+    /// (≤ 2·127·63 = 16 002) can saturate, so every engine computes the exact pairs. The two
+    /// halves' pairs add in i16 (≤ 32 004 < 2¹⁵) before one `i32x4.extadd_pairwise_i16x8_s`
+    /// (V8: one `pmaddwd`, the native kernel's scheme at half the width); the row sum
+    /// ≤ 127·63·dp < 2³¹ (see [`super::Quant::build_with`]). Not
+    /// `i32x4.relaxed_dot_i8x16_i7x16_add_s`: Node 20's baseline compiler (Liftoff, V8 11.3)
+    /// returns twice the dot without the addend for it (docs/apply-performance.md, round 5).
+    /// Rows are read once for blocks of four queries; the remaining queries take four rows at
+    /// a time.
+    #[cfg(target_feature = "relaxed-simd")]
+    pub(super) fn coarse_dots(
+        codes: &[super::RowChunk],
+        hc: &[super::CoarseChunk],
+        c: usize,
+        n: usize,
+        m: usize,
+        out: &mut [i32],
+    ) {
+        use core::arch::wasm32::{
+            i16x8_add, i16x8_relaxed_dot_i8x16_i7x16 as dot, i32x4_add,
+            i32x4_extadd_pairwise_i16x8 as widen, i32x4_splat,
+        };
+        let z = i32x4_splat(0);
+        // acc + one 32-code chunk: query y (i8) against row x (7-bit).
+        let step = |acc: v128, x: &[v128; 2], y: &super::CoarseChunk| -> v128 {
+            let y: [v128; 2] = pulp::cast(*y);
+            i32x4_add(acc, widen(i16x8_add(dot(y[0], x[0]), dot(y[1], x[1]))))
+        };
+        let total = hsum;
+        let blocks = m / 4;
+        let quads = n / 4;
+        for (r, rows) in codes.chunks_exact(4 * c).take(quads).enumerate() {
+            for (t, row) in rows.chunks_exact(c).enumerate() {
+                let i = 4 * r + t;
+                for g in 0..blocks {
+                    let Some(hg) = hc.get(g * 4 * c..(g + 1) * 4 * c) else {
+                        continue;
+                    };
+                    let (h0, rest) = hg.split_at(c);
+                    let (h1, rest) = rest.split_at(c);
+                    let (h2, h3) = rest.split_at(c);
+                    let (mut a0, mut a1, mut a2, mut a3) = (z, z, z, z);
+                    for ((((x, y0), y1), y2), y3) in row.iter().zip(h0).zip(h1).zip(h2).zip(h3) {
+                        let x: [v128; 2] = pulp::cast(*x);
+                        a0 = step(a0, &x, y0);
+                        a1 = step(a1, &x, y1);
+                        a2 = step(a2, &x, y2);
+                        a3 = step(a3, &x, y3);
+                    }
+                    for (q, a) in [a0, a1, a2, a3].into_iter().enumerate() {
+                        if let Some(o) = out.get_mut((g * 4 + q) * n + i) {
+                            *o = total(a);
+                        }
+                    }
+                }
+            }
+            // The remaining queries one at a time, against these four rows.
+            let (x0, rest) = rows.split_at(c);
+            let (x1, rest) = rest.split_at(c);
+            let (x2, x3) = rest.split_at(c);
+            for j in blocks * 4..m {
+                let Some(h) = hc.get(j * c..(j + 1) * c) else {
+                    continue;
+                };
+                let (mut a0, mut a1, mut a2, mut a3) = (z, z, z, z);
+                for ((((y, r0), r1), r2), r3) in h.iter().zip(x0).zip(x1).zip(x2).zip(x3) {
+                    a0 = step(a0, &pulp::cast(*r0), y);
+                    a1 = step(a1, &pulp::cast(*r1), y);
+                    a2 = step(a2, &pulp::cast(*r2), y);
+                    a3 = step(a3, &pulp::cast(*r3), y);
+                }
+                for (t, a) in [a0, a1, a2, a3].into_iter().enumerate() {
+                    if let Some(o) = out.get_mut(j * n + 4 * r + t) {
+                        *o = total(a);
+                    }
+                }
+            }
+        }
+        // The last n mod 4 rows, every query alone.
+        for (t, row) in codes.chunks_exact(c).enumerate().skip(4 * quads) {
+            for j in 0..m {
+                let Some(h) = hc.get(j * c..(j + 1) * c) else {
+                    continue;
+                };
+                let mut a = z;
+                for (x, y) in row.iter().zip(h) {
+                    a = step(a, &pulp::cast(*x), y);
+                }
+                if let Some(o) = out.get_mut(j * n + t) {
                     *o = total(a);
                 }
             }
