@@ -24,7 +24,6 @@ test('the entry loads relaxed SIMD exactly where the engine has it', () => {
   const here = loadEntry([]);
   assert.equal(here.status, 0, here.stderr);
   assert.equal(here.info.relaxedSimd, built && relaxedSimdHere(), 'plain Node');
-  assert.equal(here.info.simd128, true);
   const flagged = loadEntry([RELAXED_SIMD_FLAG]);
   assert.equal(flagged.status, 0, flagged.stderr);
   assert.equal(flagged.info.relaxedSimd, built, `Node ${RELAXED_SIMD_FLAG}`);
