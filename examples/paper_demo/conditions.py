@@ -8,7 +8,7 @@ paper's parameters, reg 1e-4, rank min(n, m); switch to the native ``"lowrank"``
 Kinds: ``paper`` (the paper's method), ``variant`` (the paper's method with another solver),
 ``baseline`` (the paper's linear baselines at full strength as in the paper's appendix: in the
 flow-matching expert at layer -2, and the mean-difference also where the paper puts it, in the
-VLM at every layer, ``vlm-mean-difference``), ``control`` (tests what an effect is made of) and ``null``
+VLM at every layer, ``vlm-mean-difference``, and the regression there too, ``vlm-regression``), ``control`` (tests what an effect is made of) and ``null``
 (should do nothing specific: an effect of a null is what any perturbation of that size does).
 """
 
@@ -61,10 +61,17 @@ ROWS = (
         BASELINE_ALPHA,
         "NULL: random direction in the VLM, vlm-mean-difference's norm and gate at every layer",
     ),
+    Row(
+        "vlm-regression",
+        "baseline",
+        BASELINE_ALPHA,
+        "VLM regression (every VLM layer, the ridge probe on the token mean, one shift for every token: the "
+        "paper's placement)",
+    ),
 )
 ROW = {r.name: r for r in ROWS}
 #: the rows applied in the VLM (one artifact per VLM layer, all applied together in the prefix pass)
-VLM_ROWS = ("vlm-mean-difference", "vlm-random-direction")
+VLM_ROWS = ("vlm-mean-difference", "vlm-random-direction", "vlm-regression")
 
 #: the paper's prompt baseline, one instruction suffix per (feature, direction)
 PROMPTS = {

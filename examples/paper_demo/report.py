@@ -47,7 +47,7 @@ DIFFERENCES = (
         "layer (all 4 of the truncated tiny VLM; a shift at the last one cannot reach the actions), "
         "token-averaged over every prefix position, gated per layer, full shift, once per chunk in the prefix "
         "pass (its mean ||dh|| is in the VLM's 128-d space, the FM rows' in the expert's 96-d space); "
-        "VLM regression is not run",
+        "`vlm-regression` likewise (the ridge probe on each layer's token mean, one shift for every token)",
     ),
     ("alpha", "0.5 for DiMaS; baselines at full strength", "the same (0.5; 1.0)"),
     ("chunk", "50 actions (SmolVLA, 1 executed) / 10 (pi0.5)", "10 actions, 5 executed, 10 flow steps"),
@@ -70,8 +70,9 @@ DIFFERENCES = (
     ),
     (
         "prompts",
-        "instruction suffixes for faster/slower/higher/lower",
-        "the four suffixes are run, but the tiny word-level tokenizer knows only the training "
+        '"Do this quickly." / "Do this slowly." / "Do this at high height." / "Do this at low height."',
+        '" Move faster." / " Move slower." / " Lift higher." / " Lift lower." are run, but the tiny word-level '
+        "tokenizer knows only the training "
         "instructions' words: every suffix tokenizes to `<unk> <unk> .`, so the four prompt rows are one "
         "perturbation (two unknown tokens), not instructions the policy can follow",
     ),

@@ -287,16 +287,19 @@ def vlm_step_data(data, vlm: dict, layer: int):
     return dataclasses.replace(data, hidden=[np.ascontiguousarray(means[:, layer, :])], meta=meta, _validated=False)
 
 
-def vlm_config(feature: str, direction: str, seed: int, success_only: bool, layer: int):
-    """The paper's VLM mean-difference at one layer: the tails of the FM rows (same feature,
-    direction, tau, training rows), the gate fitted and evaluated on the token mean (the call's
-    one-row block, :mod:`steermap_export.lerobot.vlm`), the shift added to every prefix token by
-    the hook, full strength."""
+def vlm_config(
+    feature: str, direction: str, seed: int, success_only: bool, layer: int, method: str = "mean-difference"
+):
+    """The paper's VLM baseline (``method``: mean-difference or regression) at one layer: the tails
+    of the FM rows (same feature, direction, tau, training rows), the gate fitted and evaluated on
+    the token mean (the call's one-row block, :mod:`steermap_export.lerobot.vlm`), the shift added
+    to every prefix token by the hook (regression: computed once from the token mean, spec §6.4),
+    full strength."""
     import dataclasses
 
     from steermap_export.lerobot.vlm import vlm_hook_path
 
-    cfg = baseline_config(feature, "mean-difference", direction, seed, success_only)
+    cfg = baseline_config(feature, method, direction, seed, success_only)
     return dataclasses.replace(
         cfg,
         target=TargetBinding(hook=vlm_hook_path(layer), layer=layer, tokens=(0,), aggregation="token-mean"),
@@ -410,8 +413,9 @@ def fit_rows(
 
 def _fit_vlm_row(data, vlm, art_dir, feature, row, direction, seed, success_only, reused) -> list[Path]:
     """One artifact per VLM layer (applied together: :func:`steered_vlm_condition`):
-    ``vlm-mean-difference`` fitted, ``vlm-random-direction`` its per-layer null (each layer's
-    shift replaced by a random direction of the same norm, its own random stream, same gate)."""
+    ``vlm-mean-difference`` and ``vlm-regression`` fitted, ``vlm-random-direction`` the
+    mean-difference's per-layer null (each layer's shift replaced by a random direction of the
+    same norm, its own random stream, same gate)."""
     from steermap_export.fit.baselines import random_direction_control
     from steermap_export.reference import read_file
 
@@ -430,8 +434,9 @@ def _fit_vlm_row(data, vlm, art_dir, feature, row, direction, seed, success_only
             reused.append(p.name)
         else:
             t = time.time()
-            if row == "vlm-mean-difference":
-                cfg = vlm_config(feature, direction, seed, success_only, layer)
+            if row in ("vlm-mean-difference", "vlm-regression"):
+                method = row.removeprefix("vlm-")
+                cfg = vlm_config(feature, direction, seed, success_only, layer, method)
                 art = fit_artifact(vlm_step_data(data, vlm, layer), cfg)
             else:
                 art = random_direction_control(read_file(md_paths[layer]), seed=1000 * seed + layer)

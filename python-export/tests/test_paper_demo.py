@@ -96,9 +96,10 @@ def test_every_row_fits_and_validates_natively_and_in_wasm(run):
         if row.startswith(("mean-difference", "regression", "random-direction")):
             assert man["alpha"] == conditions.BASELINE_ALPHA
         if ".vlm" in p.name:
-            assert ("vlm-mean-difference" in p.name or "vlm-random-direction" in p.name) and man["method"] == (
-                "mean-difference"
-            )
+            vlm_row = next(r for r in conditions.VLM_ROWS if f"-{r}-" in p.name)
+            assert man["method"] == ("regression" if vlm_row == "vlm-regression" else "mean-difference")
+            if vlm_row == "vlm-regression":  # the ridge probe on the token mean, shift from the tail quantile
+                assert {"steps.0.regression.weight", "steps.0.regression.bias"} <= set(read_file(p).tensors)
             if "vlm-random-direction" in p.name:
                 # the null of the layer's mean-difference: its gate, its shift's norm, another direction
                 assert control == "random-direction"
@@ -154,6 +155,7 @@ def test_csv_has_every_episode_and_stats_recomputes_the_table(run):
     vlm = [r for r in tab if r["row"] == "vlm-mean-difference"]
     assert len(vlm) == 2 * 3 and all(0 <= r["gate_fire_rate"] <= 1 for r in vlm)
     assert len([r for r in tab if r["row"] == "vlm-random-direction"]) == 2 * 3
+    assert len([r for r in tab if r["row"] == "vlm-regression"]) == 2 * 3
     md = {(r["feature"], r["direction"]): r["mean_dh"] for r in tab if r["row"] == "mean-difference"}
     rd = {(r["feature"], r["direction"]): r["mean_dh"] for r in tab if r["row"] == "random-direction"}
     for k in md:
