@@ -20,7 +20,8 @@ DIFFERENCES = (
         "SmolVLA (450 M, pretrained SmolVLM) and pi0.5 (3 B), LIBERO-finetuned",
         "a 1.2 M-parameter SmolVLA: random, frozen vision encoder and random text model (never pretrained), "
         "trained on scripted demos; privileged object positions in the state, so the vision-language part is "
-        "vestigial and the paper's arguments about pretrained representations are not tested",
+        "vestigial (measured: one fixed image in place of the camera leaves success unchanged, "
+        "`results/image-only.md`) and the paper's arguments about pretrained representations are not tested",
     ),
     (
         "data",
@@ -60,7 +61,9 @@ DIFFERENCES = (
     (
         "statistics",
         "paired t-test per condition; no multiple-testing correction is described",
-        "paired t-test over (seed, task, init state) pairs, Holm over every test of the table",
+        "paired t-test over (seed, task, init state) pairs, Holm over every test of the table; a second "
+        "family (its own Holm) pairs each method with its null, DiMaS with the target-mean control, and each "
+        "row's decrease with its increase",
     ),
     (
         "settings",
@@ -76,7 +79,12 @@ DIFFERENCES = (
         "instructions' words: every suffix tokenizes to `<unk> <unk> .`, so the four prompt rows are one "
         "perturbation (two unknown tokens), not instructions the policy can follow",
     ),
-    ("policy seeds", "one released checkpoint per model", "see the run's policy seeds and their training"),
+    (
+        "policy seeds",
+        "one released checkpoint per model",
+        "3 policies trained from scratch with one recipe (`checkpoints/seed{0,1,2}`, `train --seed N` "
+        "regenerates them); every table row pools their pairs and lists the change per seed",
+    ),
 )
 
 
