@@ -488,6 +488,9 @@ def run(
     ledger = Ledger(out, resume=resume, max_episodes=max_episodes)
     if ledger.resumed:
         log(f"   {ledger.resumed} episodes recorded by earlier sessions are skipped")
+    # recorded now, completed at the end: a killed session stays in the record (seconds unknown)
+    sessions.append({"started": started, "seconds": None, "new_episodes": None, "complete": False})
+    sessions_path.write_text(json.dumps(sessions, indent=2))
     complete = True
     try:
         for seed in seeds:
@@ -497,17 +500,21 @@ def run(
     except Stopped as e:
         complete = False
         log(f"stopped: {e}; go on with --resume")
-    sessions.append(
-        {"started": started, "seconds": round(time.time() - t0), "new_episodes": ledger.new, "complete": complete}
-    )
+    sessions[-1] = {
+        "started": started,
+        "seconds": round(time.time() - t0),
+        "new_episodes": ledger.new,
+        "complete": complete,
+    }
     sessions_path.write_text(json.dumps(sessions, indent=2))
     res["sessions"] = sessions
     res["complete"] = complete
-    res["wall_s"] = sum(s["seconds"] for s in sessions)
+    res["wall_s"] = sum(s["seconds"] or 0 for s in sessions)
     if not complete:
         return res
     # the table is computed from the CSV as written, so stats.py reproduces it exactly
     back = read_csv(out / "episodes.csv")
+    res["episodes"] = len(back)
     tab, base, cons = table(back), baseline_summary(back), contrasts(back)
     (out / "table.json").write_text(json.dumps({"baseline": base, "rows": tab, "contrasts": cons}, indent=2))
     (out / "table.md").write_text(markdown(tab, base, cons))

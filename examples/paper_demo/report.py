@@ -129,6 +129,21 @@ def plot_changes(tab: list[dict], path: Path) -> Path | None:
     return path
 
 
+def _wall(res: dict) -> str:
+    """The run's time as far as its sessions recorded it (a killed session has no duration; runs
+    from before sessions were recorded at their start have none for their early sessions)."""
+    sessions = res.get("sessions") or []
+    text = f"{res['wall_s'] / 60:.1f} min over {len(sessions)} recorded session(s)"
+    unknown = sum(s.get("seconds") is None for s in sessions)
+    if unknown:
+        text += f", {unknown} of them killed before recording their time"
+    recorded = sum(s.get("new_episodes") or 0 for s in sessions)
+    total = res.get("episodes")
+    if total and recorded < total:
+        text += f"; {recorded} of the {total} episodes ran in recorded sessions (earlier ones were not recorded)"
+    return text
+
+
 def _verdicts(tab: list[dict], solver: str = DIMAS_SOLVER, cons: list[dict] = ()) -> list[str]:
     out = []
     for r in tab:
@@ -181,7 +196,7 @@ def write_report(res: dict, out: Path) -> Path:
     lines = [
         "# Paper demo: DiMaS speed and height steering in a toy setting",
         "",
-        f"Run started {res['started']} on {res['machine']}; {res['wall_s'] / 60:.1f} min; "
+        f"Run started {res['started']} on {res['machine']}; {_wall(res)}; "
         f"{'QUICK run (one seed, few episodes): not evidence' if res['quick'] else 'run'}. Policy seeds "
         f"{res['policy_seeds']}, {res['n_fit_per_task']} fitting rollouts and {res['n_eval_per_task']} "
         "held-out episodes per task and condition.",

@@ -21,7 +21,7 @@ from helpers.skip_policy import require
 os.environ.setdefault("MUJOCO_GL", "egl")
 torch = require("torch", "lerobot", "mujoco", "matplotlib")
 
-from paper_demo import conditions, pipeline, stages, stats  # noqa: E402 - examples/ is on sys.path
+from paper_demo import conditions, pipeline, report, stages, stats  # noqa: E402 - examples/ is on sys.path
 from paper_demo.policy import CHECKPOINTS, SEEDS  # noqa: E402
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -269,3 +269,13 @@ def test_contrasts_pair_each_method_with_its_null_and_its_other_direction():
     ]
     c = {(x["direction"], x["row"], x["other"]): x for x in stats.contrasts(same)}
     assert not c[("decrease", "dimas", "dimas-shuffled")]["as_intended"]
+
+
+def test_report_says_how_much_of_the_run_its_sessions_recorded():
+    killed = {"started": "a", "seconds": None, "new_episodes": None, "complete": False}
+    last = {"started": "b", "seconds": 180, "new_episodes": 600, "complete": True}
+    text = report._wall({"wall_s": 180, "episodes": 7050, "sessions": [killed, last]})
+    assert text.startswith("3.0 min over 2 recorded session(s), 1 of them killed")
+    assert "600 of the 7050 episodes ran in recorded sessions" in text
+    whole = report._wall({"wall_s": 180, "episodes": 600, "sessions": [last]})
+    assert whole == "3.0 min over 1 recorded session(s)"
