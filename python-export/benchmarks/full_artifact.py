@@ -7,8 +7,9 @@ Synthetic structured data (``steermap_export.data.synthetic``, d = 720 by defaul
 frames that every step's training tails hold at least ``--n`` rows; ``fit_artifact`` then fits
 the paper's recipe (tau 0.25, linear-SVM gate with Platt calibration, the ``--solver`` map on
 exactly ``--n`` samples per tail, i.e. ``TailConfig(max_samples=n)``), with the steps in
-``--jobs`` worker processes (default: one per core). Reports the wall and CPU time of the whole
-fit (data generation excluded), the machine load before and after, and per step the solver's
+``--jobs`` worker processes (default: one per core). Reports the wall time of the whole fit
+(data generation and writing excluded; the workers fork from a fork server, so their CPU time is
+not this process's to read), the machine load before and after, and per step the solver's
 iterations from the artifact's provenance. The issue's target is the paper-sized case:
 ``--n 3500 --steps 10`` with the paper's solver (``lowrank``) in under 5 minutes on this 2-core
 machine; run it on a quiet machine, it is one measurement, not a comparison.
@@ -19,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import time
 from pathlib import Path
 
@@ -38,12 +38,6 @@ def make_data(n: int, d: int, steps: int, seed: int):
     return make_synthetic(
         d=d, num_steps=steps, n_suites=1, tasks_per_suite=1, episodes_per_task=episodes, frames=FRAMES, seed=seed
     )
-
-
-def _cpu_seconds() -> float:
-    own = resource.getrusage(resource.RUSAGE_SELF)
-    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 def main(argv=None) -> int:
@@ -70,9 +64,9 @@ def main(argv=None) -> int:
     )
     load0 = os.getloadavg()[0]
     print(f"[full-artifact] n={a.n} d={a.d} steps={a.steps} solver={a.solver} (load {load0:.2f}) ...", flush=True)
-    t0, c0 = time.perf_counter(), _cpu_seconds()
+    t0 = time.perf_counter()
     art = fit_artifact(data, cfg, progress=True)
-    wall, cpu = time.perf_counter() - t0, _cpu_seconds() - c0
+    wall = time.perf_counter() - t0
     load1 = os.getloadavg()[0]
     prov = art.manifest["provenance"]
     samples = prov["samples"]
@@ -85,7 +79,6 @@ def main(argv=None) -> int:
         "jobs": a.jobs,
         "seconds": wall,
         "seconds_per_step": wall / a.steps,
-        "cpu_seconds": cpu,
         "load": [load0, load1],
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "source_samples": samples["source"],
@@ -94,7 +87,7 @@ def main(argv=None) -> int:
         "gate_accuracy": prov["gate_accuracy"],
     }
     print(
-        f"[full-artifact] {wall:.1f} s wall ({wall / a.steps:.1f} s per step), {cpu:.1f} s CPU, "
+        f"[full-artifact] {wall:.1f} s wall ({wall / a.steps:.1f} s per step), "
         f"load {load0:.2f}-{load1:.2f}; samples per step {samples['source']} -> {samples['target']}",
         flush=True,
     )
