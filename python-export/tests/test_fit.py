@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -305,3 +307,34 @@ def test_custom_feature_callable(data):
     )
     assert art.manifest["feature"]["name"] == "gripper-weighted"
     assert art.manifest["feature"]["definition"] == "|dx|+|dy|"
+
+
+def _worker_waiting_for(parent: int, ready) -> None:
+    from steermap_export.fit.fitter import end_with_parent
+
+    end_with_parent(parent, poll_s=0.1)
+    ready.set()
+    time.sleep(60)  # a long step: only the watcher can end it early
+
+
+def test_step_workers_end_when_the_fitting_process_dies():
+    import multiprocessing
+    import subprocess
+    import sys
+
+    fitting = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    ctx = multiprocessing.get_context("fork")
+    ready = ctx.Event()
+    worker = ctx.Process(target=_worker_waiting_for, args=(fitting.pid, ready))
+    worker.start()
+    try:
+        assert ready.wait(10)
+        time.sleep(0.3)
+        assert worker.is_alive()  # the parent lives: the worker goes on
+        fitting.kill()
+        fitting.wait()
+        worker.join(10)
+        assert not worker.is_alive() and worker.exitcode == 1
+    finally:
+        fitting.kill()
+        worker.kill()

@@ -41,9 +41,11 @@ from .transport import PLAN_KINDS
 __all__ = [
     "Prepared",
     "cpu_count",
+    "end_with_parent",
     "fit_artifact",
     "limit_threads",
     "parse_steps",
+    "pool_of",
     "prepare",
     "process_context",
     "resolve_jobs",
@@ -330,6 +332,38 @@ def _picklable(obj) -> bool:
 _PRELOAD = ["steermap_export.fit.fitter", "sklearn.svm", "sklearn.calibration", "ot"]
 
 
+def end_with_parent(parent: int, poll_s: float = 1.0) -> None:
+    """Pool initializer: end this worker process soon after the process ``parent`` is gone.
+
+    A pool's workers notice a dead parent only between tasks, and a paper-sized step runs for
+    minutes, so a fit killed with SIGTERM (a scheduler's cancel, ``kill``) would leave its
+    workers computing for nobody. A daemon thread polls ``parent`` and exits the worker."""
+    import threading
+    import time
+
+    def watch() -> None:
+        while True:
+            time.sleep(poll_s)
+            try:
+                os.kill(parent, 0)
+            except ProcessLookupError:
+                os._exit(1)  # nothing to clean up: the results had nowhere to go
+            except PermissionError:  # pragma: no cover - alive, another user's pid
+                pass
+
+    threading.Thread(target=watch, name="steermap-parent-watch", daemon=True).start()
+
+
+def pool_of(jobs: int):
+    """The step and sweep pools: ``jobs`` workers of :func:`process_context` that end with this
+    process (:func:`end_with_parent`)."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(
+        max_workers=jobs, mp_context=process_context(), initializer=end_with_parent, initargs=(os.getpid(),)
+    )
+
+
 def process_context():
     """The multiprocessing context of the step and sweep pools: ``forkserver`` where the OS has it
     (the workers fork from a clean single-threaded server that imported :data:`_PRELOAD`, so a
@@ -345,10 +379,10 @@ def process_context():
 
 def _fit_steps_parallel(prep: Prepared, cfg: FitConfig, jobs: int, bar, done: dict) -> None:
     """Steps in ``jobs`` worker processes, into ``done``; each step's data goes to its worker."""
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import as_completed
 
     threads = max(1, cpu_count() // jobs)
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=process_context()) as pool:
+    with pool_of(jobs) as pool:
         futures = [pool.submit(_step_worker, m, _slim(prep, m), cfg, threads) for m in prep.steps]
         try:
             for fut in as_completed(futures):

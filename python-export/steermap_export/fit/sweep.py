@@ -38,7 +38,7 @@ from .._util import json_safe
 from ..errors import ExportError
 from .config import SECTIONS, FitConfig, build
 from .finalize import write_artifact
-from .fitter import cpu_count, fit_artifact, limit_threads, process_context
+from .fitter import cpu_count, fit_artifact, limit_threads, pool_of
 
 __all__ = ["ALIASES", "INDEX_COLUMNS", "Cell", "expand_grid", "load_grid", "run_cell", "run_sweep"]
 
@@ -274,7 +274,7 @@ def run_cell(cell: Cell, input_template: str, out_dir, resume: bool = False, thr
 
 # ------------------------------------------------------------------ executors
 def _local(cells, input_template, out_dir, resume, jobs, on_done):
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import as_completed
 
     workers = max(1, min(jobs or cpu_count(), len(cells)))
     threads = max(1, cpu_count() // workers)
@@ -282,7 +282,7 @@ def _local(cells, input_template, out_dir, resume, jobs, on_done):
         for i, c in enumerate(cells):
             on_done(i, run_cell(c, input_template, out_dir, resume, threads))
         return
-    with ProcessPoolExecutor(max_workers=workers, mp_context=process_context()) as pool:
+    with pool_of(workers) as pool:
         futs = {pool.submit(run_cell, c, input_template, out_dir, resume, threads): i for i, c in enumerate(cells)}
         for fut in as_completed(futs):
             on_done(futs[fut], fut.result())
