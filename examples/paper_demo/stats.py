@@ -231,7 +231,7 @@ def contrasts(rows: list[dict]) -> list[dict]:
     for r in rows:
         if r["row"] != "baseline" and r["kind"] != "prompt":
             cells.setdefault((r["setting"], r["feature"], r["direction"], r["row"]), {})[tuple(r[k] for k in key)] = r
-    # (setting, feature, label, row, other, kind, cell of the row, cell of the other, intended sign)
+    # (setting, feature, label, row, other, kind, cell of the other, intended sign or None)
     pairs = []
     for setting, feature, direction, row in sorted(cells):
         sign = -1 if direction == "decrease" else 1
